@@ -1,0 +1,30 @@
+"""metarelabel: meta-reinforcement learning with experience relabeling and sample transfer.
+
+The Python API mirrors the command line::
+
+    from metarelabel import make_config, train, load_run
+
+    cfg = make_config("point-robot", preset="fast", seed=1)
+    result = train(cfg, run_dir="runs/demo")
+    run = load_run(result.run_dir)
+    adapter = run.adapter()          # online adaptation to a new task, one episode at a time
+"""
+
+from metarelabel.api import Adapter, Run, load_run
+from metarelabel.config import ConfigError, RunConfig, apply_overrides, make_config
+from metarelabel.train import TrainResult, train
+
+__version__ = "0.1.0"
+
+__all__ = [
+    "Adapter",
+    "ConfigError",
+    "Run",
+    "RunConfig",
+    "TrainResult",
+    "apply_overrides",
+    "load_run",
+    "make_config",
+    "train",
+    "__version__",
+]

@@ -1,0 +1,160 @@
+"""Networks of PEARL: MLPs, a batched ensemble MLP for the twin Q, the tanh-Gaussian policy.
+
+Initialisation follows the reference (rlkit): hidden layers use fan-in uniform weights ``U(-1/sqrt(fan_in), ...)``
+and bias 0.1; the output layer is ``U(-3e-3, 3e-3)`` (weights and bias), the policy heads ``U(-1e-3, 1e-3)``.
+All randomness comes from an explicit ``torch.Generator``.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Sequence
+from dataclasses import dataclass
+
+import torch
+from torch import nn
+from torch.nn import functional as F
+
+LOG_STD_MIN, LOG_STD_MAX = -20.0, 2.0
+
+
+def _fanin_init_(weight: torch.Tensor, fan_in: int, gen: torch.Generator | None) -> None:
+    bound = 1.0 / math.sqrt(fan_in)
+    with torch.no_grad():
+        weight.uniform_(-bound, bound, generator=gen)
+
+
+def _uniform_(t: torch.Tensor, bound: float, gen: torch.Generator | None) -> None:
+    with torch.no_grad():
+        t.uniform_(-bound, bound, generator=gen)
+
+
+class MLP(nn.Module):
+    """ReLU MLP ``in -> hidden... -> out`` with rlkit initialisation."""
+
+    def __init__(
+        self,
+        in_dim: int,
+        out_dim: int,
+        hidden: Sequence[int],
+        gen: torch.Generator | None = None,
+        init_w: float = 3e-3,
+    ) -> None:
+        super().__init__()
+        layers: list[nn.Linear] = []
+        d = in_dim
+        for h in hidden:
+            lin = nn.Linear(d, h)
+            _fanin_init_(lin.weight, d, gen)
+            nn.init.constant_(lin.bias, 0.1)
+            layers.append(lin)
+            d = h
+        self.hidden = nn.ModuleList(layers)
+        self.out = nn.Linear(d, out_dim)
+        _uniform_(self.out.weight, init_w, gen)
+        _uniform_(self.out.bias, init_w, gen)
+
+    def trunk(self, x: torch.Tensor) -> torch.Tensor:
+        for lin in self.hidden:
+            x = F.relu(lin(x))
+        return x
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        return self.out(self.trunk(x))
+
+
+class EnsembleMLP(nn.Module):
+    """``E`` independent ReLU MLPs evaluated as one batched matmul per layer (used for the twin Q).
+
+    Weights are ``[E, in, out]``; the input ``[N, in]`` is shared by all members and the output is ``[E, N, out]``.
+    Each member is initialised exactly as an :class:`MLP` would be.
+    """
+
+    def __init__(
+        self,
+        n_members: int,
+        in_dim: int,
+        out_dim: int,
+        hidden: Sequence[int],
+        gen: torch.Generator | None = None,
+        init_w: float = 3e-3,
+    ) -> None:
+        super().__init__()
+        self.n_members = n_members
+        dims = [in_dim, *hidden, out_dim]
+        self.weights = nn.ParameterList()
+        self.biases = nn.ParameterList()
+        for i, (d_in, d_out) in enumerate(zip(dims[:-1], dims[1:], strict=True)):
+            w = torch.empty(n_members, d_in, d_out)
+            b = torch.empty(n_members, 1, d_out)
+            last = i == len(dims) - 2
+            for m in range(n_members):
+                if last:
+                    _uniform_(w[m], init_w, gen)
+                    _uniform_(b[m], init_w, gen)
+                else:
+                    _fanin_init_(w[m], d_in, gen)
+                    b[m].fill_(0.1)
+            self.weights.append(nn.Parameter(w))
+            self.biases.append(nn.Parameter(b))
+
+    def forward(self, x: torch.Tensor, detach_params: bool = False) -> torch.Tensor:
+        """Args:
+            x: ``[N, in]`` input shared by all members.
+            detach_params: evaluate with detached weights, so a loss backpropagates into ``x`` only
+                (the policy loss needs dQ/da but no Q weight gradients).
+
+        Returns:
+            ``[E, N, out]``.
+        """
+        h = x.unsqueeze(0).expand(self.n_members, *x.shape)
+        n_layers = len(self.weights)
+        for i in range(n_layers):
+            w, b = self.weights[i], self.biases[i]
+            if detach_params:
+                w, b = w.detach(), b.detach()
+            h = torch.baddbmm(b, h, w)
+            if i < n_layers - 1:
+                h = F.relu(h)
+        return h
+
+
+@dataclass(frozen=True)
+class PolicyOutput:
+    """A sampled action and what the SAC losses need from it (shapes ``[..., action_dim]`` / ``[...]``)."""
+
+    action: torch.Tensor
+    log_prob: torch.Tensor
+    mean: torch.Tensor
+    log_std: torch.Tensor
+    pre_tanh: torch.Tensor
+
+
+class TanhGaussianPolicy(nn.Module):
+    """``pi(a | s, z)``: a Gaussian squashed by tanh, actions in ``[-1, 1]``."""
+
+    def __init__(self, in_dim: int, action_dim: int, hidden: Sequence[int], gen: torch.Generator | None = None):
+        super().__init__()
+        self.net = MLP(in_dim, action_dim, hidden, gen, init_w=1e-3)
+        last = hidden[-1] if hidden else in_dim
+        self.log_std_head = nn.Linear(last, action_dim)
+        _uniform_(self.log_std_head.weight, 1e-3, gen)
+        _uniform_(self.log_std_head.bias, 1e-3, gen)
+
+    def forward(
+        self, x: torch.Tensor, deterministic: bool = False, generator: torch.Generator | None = None
+    ) -> PolicyOutput:
+        h = self.net.trunk(x)
+        mean = self.net.out(h)
+        log_std = self.log_std_head(h).clamp(LOG_STD_MIN, LOG_STD_MAX)
+        std = log_std.exp()
+        if deterministic:
+            pre_tanh = mean
+        else:
+            eps = torch.randn(mean.shape, generator=generator, device=mean.device, dtype=mean.dtype)
+            pre_tanh = mean + std * eps
+        action = torch.tanh(pre_tanh)
+        # log N(pre_tanh; mean, std) - sum log(1 - tanh^2 + 1e-6): rlkit's change of variables (with its epsilon).
+        normal_lp = -0.5 * ((pre_tanh - mean) / std) ** 2 - log_std - 0.5 * math.log(2 * math.pi)
+        log_prob = (normal_lp - torch.log1p(1e-6 - action.pow(2))).sum(-1)
+        return PolicyOutput(action, log_prob, mean, log_std, pre_tanh)

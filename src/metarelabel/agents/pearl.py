@@ -1,0 +1,159 @@
+"""PEARL (Rakelly et al., 2019): SAC on (s, z) with a probabilistic context encoder.
+
+:class:`PearlAgent` owns the networks and optimizers and nothing else: it keeps no hidden "current task" or
+"current z". The posterior is returned by :meth:`PearlAgent.infer_posterior` and passed back in by the caller.
+"""
+
+from __future__ import annotations
+
+import torch
+from torch import nn
+
+from metarelabel.agents.losses import actor_value_loss, critic_loss, flatten, kl_loss
+from metarelabel.agents.networks import MLP, EnsembleMLP, TanhGaussianPolicy
+from metarelabel.agents.posterior import Posterior, encode_posterior, prior
+from metarelabel.config import AgentConfig
+from metarelabel.data.types import TorchTransitions, context_tensor
+
+
+class PearlAgent(nn.Module):
+    """PEARL's encoder, tanh-Gaussian policy, twin Q, V and target V, with their Adam optimizers.
+
+    Args:
+        obs_dim, action_dim: sizes of the family's spaces.
+        cfg: network and loss settings.
+        device: where every module lives.
+        generator: RNG used for the initialisation of every weight.
+    """
+
+    def __init__(
+        self,
+        obs_dim: int,
+        action_dim: int,
+        cfg: AgentConfig,
+        device: torch.device,
+        generator: torch.Generator | None = None,
+    ) -> None:
+        super().__init__()
+        self.cfg = cfg
+        self.obs_dim, self.action_dim = obs_dim, action_dim
+        self.ctx_dim = obs_dim + action_dim + 1 + (obs_dim if cfg.use_next_obs_in_context else 0)
+        z = cfg.latent_dim
+        hidden = [cfg.net_size] * cfg.n_layers
+        enc_out = 2 * z if cfg.use_information_bottleneck else z
+        self.encoder = MLP(self.ctx_dim, enc_out, cfg.encoder_hidden, generator)
+        self.policy = TanhGaussianPolicy(obs_dim + z, action_dim, hidden, generator)
+        self.qf = EnsembleMLP(2, obs_dim + action_dim + z, 1, hidden, generator)
+        self.vf = MLP(obs_dim + z, 1, hidden, generator)
+        self.target_vf = MLP(obs_dim + z, 1, hidden, generator)
+        self.target_vf.load_state_dict(self.vf.state_dict())
+        self.target_vf.requires_grad_(False)
+        self.to(device)
+        self.device = device
+        self.context_optim = torch.optim.Adam(self.encoder.parameters(), lr=cfg.context_lr)
+        self.policy_optim = torch.optim.Adam(self.policy.parameters(), lr=cfg.policy_lr)
+        self.qf_optim = torch.optim.Adam(self.qf.parameters(), lr=cfg.qf_lr)
+        self.vf_optim = torch.optim.Adam(self.vf.parameters(), lr=cfg.vf_lr)
+
+    # ------------------------------------------------------------------ inference
+
+    def infer_posterior(self, context: torch.Tensor) -> Posterior:
+        """``q(z | c)`` for every task at once.
+
+        Args:
+            context: ``[T, N, ctx_dim]`` context transitions (s, a, r[, s']) of each task.
+        """
+        return encode_posterior(self.encoder(context), self.cfg.latent_dim, self.cfg.use_information_bottleneck)
+
+    def prior(self, n_tasks: int) -> Posterior:
+        return prior(n_tasks, self.cfg.latent_dim, self.device)
+
+    @torch.no_grad()
+    def act(
+        self,
+        obs: torch.Tensor,
+        z: torch.Tensor,
+        deterministic: bool = False,
+        generator: torch.Generator | None = None,
+    ) -> tuple[torch.Tensor, torch.Tensor]:
+        """Actions for ``n`` episodes in one forward pass.
+
+        Args:
+            obs: ``[n, obs_dim]``.
+            z: ``[n, latent]`` latent of each episode's task.
+
+        Returns:
+            ``([n, action_dim]`` actions in ``[-1, 1]``, ``[n]`` log-probabilities; 0 when deterministic).
+        """
+        out = self.policy(torch.cat([obs, z], -1), deterministic=deterministic, generator=generator)
+        lp = torch.zeros_like(out.log_prob) if deterministic else out.log_prob
+        return out.action, lp
+
+    # ------------------------------------------------------------------ training
+
+    def update(
+        self,
+        rl_batch: TorchTransitions,
+        ctx_batch: TorchTransitions,
+        generator: torch.Generator | None = None,
+    ) -> dict[str, torch.Tensor]:
+        """One PEARL gradient step on a meta-batch.
+
+        Args:
+            rl_batch: ``[T, B, ...]`` transitions for the SAC losses.
+            ctx_batch: ``[T, Nc, ...]`` context transitions of the same T tasks, in the same order.
+            generator: RNG of the latent and action samples.
+
+        Returns:
+            Detached scalar diagnostics.
+        """
+        cfg = self.cfg
+        posterior = self.infer_posterior(context_tensor(ctx_batch, cfg.use_next_obs_in_context))
+        z = posterior.sample(generator)
+        fb = flatten(rl_batch, z)
+        z_det = fb.z.detach()
+        policy_out = self.policy(torch.cat([fb.obs, z_det], -1), generator=generator)
+
+        # encoder + twin Q: one backward through the encoder for KL and Q loss together
+        q_loss, info = critic_loss(self.qf, self.target_vf, fb, cfg)
+        if cfg.use_information_bottleneck:
+            k_loss, k_info = kl_loss(posterior, cfg)
+            info.update(k_info)
+            q_loss = q_loss + k_loss
+        self.context_optim.zero_grad(set_to_none=True)
+        self.qf_optim.zero_grad(set_to_none=True)
+        q_loss.backward()
+        self.qf_optim.step()
+        self.context_optim.step()
+
+        # V and policy, against the freshly updated Q (as the reference)
+        av_loss, av_info = actor_value_loss(policy_out, self.qf, self.vf, fb.obs, z_det, cfg)
+        info.update(av_info)
+        self.vf_optim.zero_grad(set_to_none=True)
+        self.policy_optim.zero_grad(set_to_none=True)
+        av_loss.backward()
+        self.vf_optim.step()
+        self.policy_optim.step()
+
+        with torch.no_grad():
+            torch._foreach_lerp_(list(self.target_vf.parameters()), list(self.vf.parameters()), cfg.soft_target_tau)
+        info["train/z_mean"] = posterior.mean.detach().abs().mean()
+        info["train/z_var"] = posterior.var.detach().mean()
+        return info
+
+    # ------------------------------------------------------------------ state
+
+    def full_state(self) -> dict:
+        """Networks and optimizers, for checkpoints."""
+        return {
+            "modules": self.state_dict(),
+            "context_optim": self.context_optim.state_dict(),
+            "policy_optim": self.policy_optim.state_dict(),
+            "qf_optim": self.qf_optim.state_dict(),
+            "vf_optim": self.vf_optim.state_dict(),
+        }
+
+    def load_full_state(self, state: dict) -> None:
+        self.load_state_dict(state["modules"])
+        for name in ("context_optim", "policy_optim", "qf_optim", "vf_optim"):
+            getattr(self, name).load_state_dict(state[name])

@@ -1,0 +1,165 @@
+"""``metarelabel bench``: speed and memory of the PEARL pipeline, printed as JSON.
+
+Each preset is measured in a fresh subprocess (so its peak RSS is its own): buffers are filled by the real
+collection code, then it times gradient steps, one iteration's collection, and one full evaluation, and counts the
+FLOPs of a gradient step with ``torch.utils.flop_counter``. A matmul of the shape that dominates the step
+(``4096x300 @ 300x300``) is timed in the same process as the rate to compare against.
+"""
+
+from __future__ import annotations
+
+import json
+import platform
+import resource
+import statistics
+import subprocess
+import sys
+import time
+from typing import Any
+
+import torch
+
+from metarelabel.config import ConfigError, apply_overrides, make_config
+
+
+def matmul_gflops(threads: int, device: torch.device, repeats: int = 50) -> float:
+    """Best-of-5 rate of ``4096x300 @ 300x300`` (fp32) in GFLOP/s."""
+    torch.set_num_threads(threads)
+    a = torch.randn(4096, 300, device=device)
+    b = torch.randn(300, 300, device=device)
+    flops = 2 * 4096 * 300 * 300 * repeats
+    best = float("inf")
+    for _ in range(5):
+        _sync(device)
+        t = time.perf_counter()
+        for _ in range(repeats):
+            a @ b
+        _sync(device)
+        best = min(best, time.perf_counter() - t)
+    return flops / best / 1e9
+
+
+def _sync(device: torch.device) -> None:
+    if device.type == "cuda":
+        torch.cuda.synchronize(device)
+
+
+def bench_preset(family: str, preset: str, steps: int, threads: int, device_name: str) -> dict[str, Any]:
+    """Measure one preset in this process (see the module docstring)."""
+    from torch.utils.flop_counter import FlopCounterMode
+
+    from metarelabel.train import Trainer
+
+    cfg = make_config(family, preset=preset)
+    cfg = apply_overrides(cfg, {"num_threads": str(threads), "device": device_name})
+    torch.set_num_threads(threads)
+    tr = Trainer.create(cfg)
+    dev = tr.device
+    c = cfg.collect
+
+    t = time.perf_counter()
+    steps_before = tr.env_steps
+    tr.collect_iteration()  # iteration 0: initial pool + one iteration's collection
+    first_collect_s = time.perf_counter() - t
+    tr.iteration = 1
+    t = time.perf_counter()
+    steps_before = tr.env_steps
+    tr.collect_iteration()
+    collect_s = time.perf_counter() - t
+    collect_steps = tr.env_steps - steps_before
+
+    # gradient steps: warm up, then time each step
+    tr.train_steps(2)
+    per_step = []
+    for _ in range(steps):
+        _sync(dev)
+        t = time.perf_counter()
+        tr.train_steps(1)
+        _sync(dev)
+        per_step.append(time.perf_counter() - t)
+    step_s = statistics.median(per_step)
+
+    # sampling alone (buffers -> device), the part of a step that is not the update
+    t = time.perf_counter()
+    for _ in range(steps):
+        ids = tr.rngs.sample.integers(0, tr.split.train.shape[0], size=c.meta_batch)
+        tr.rl_buffer.sample(ids, c.batch_size, tr.rngs.sample, "dense").to_torch(dev)
+        tr.enc_buffer.sample_context(ids, c.embedding_batch_size, tr.rngs.sample, "dense").to_torch(dev)
+    sample_ms = (time.perf_counter() - t) / steps * 1e3
+
+    with FlopCounterMode(display=False) as fc:
+        tr.train_steps(1)
+    flops = fc.get_total_flops()
+
+    t = time.perf_counter()
+    tr.evaluate()
+    eval_s = time.perf_counter() - t
+    n_eval_steps = (
+        (tr.split.test.shape[0] + (cfg.eval.n_train_tasks or tr.split.test.shape[0]))
+        * cfg.eval.num_evals
+        * -(-cfg.eval.num_steps_per_eval // tr.family.horizon)
+        * tr.family.horizon
+    )
+    mm = matmul_gflops(threads, dev)
+    iteration_s = collect_s + c.num_train_steps_per_itr * step_s + eval_s / cfg.eval.every
+    return {
+        "preset": preset,
+        "family": family,
+        "device": str(dev),
+        "threads": threads,
+        "meta_batch": c.meta_batch,
+        "batch_size": c.batch_size,
+        "embedding_batch_size": c.embedding_batch_size,
+        "net": f"{cfg.agent.net_size}x{cfg.agent.n_layers}",
+        "grad_step_s_median": step_s,
+        "grad_step_s_min": min(per_step),
+        "grad_steps_per_s": 1.0 / step_s,
+        "sample_ms_per_step": sample_ms,
+        "gflop_per_grad_step": flops / 1e9,
+        "achieved_gflops": flops / 1e9 / step_s,
+        "matmul_gflops": mm,
+        "fraction_of_matmul_rate": flops / 1e9 / step_s / mm,
+        "collect_env_steps": collect_steps,
+        "collect_s": collect_s,
+        "collect_env_steps_per_s": collect_steps / collect_s,
+        "initial_collect_s": first_collect_s,
+        "eval_s": eval_s,
+        "eval_env_steps": n_eval_steps,
+        "eval_env_steps_per_s": n_eval_steps / eval_s,
+        "iteration_s_estimate": iteration_s,
+        "collect_and_eval_share_of_iteration": (collect_s + eval_s / cfg.eval.every) / iteration_s,
+        "peak_rss_mb": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024,
+    }
+
+
+def run_bench(
+    presets: list[str], family: str = "point-robot", steps: int = 10, threads: int = 1, device: str = "cpu"
+) -> dict[str, Any]:
+    """Run :func:`bench_preset` for each preset in its own subprocess and collect the results."""
+    for p in presets:
+        make_config(family, preset=p)  # validate names before spawning anything
+    if steps < 1:
+        raise ConfigError(f"--steps must be >= 1, got {steps}")
+    results = []
+    for p in presets:
+        code = (
+            "import json, sys; from metarelabel.bench import bench_preset; "
+            f"print(json.dumps(bench_preset({family!r}, {p!r}, {steps}, {threads}, {device!r})))"
+        )
+        proc = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=False)
+        if proc.returncode != 0:
+            raise RuntimeError(f"benchmark of preset {p!r} failed:\n{proc.stderr[-2000:]}")
+        results.append(json.loads(proc.stdout.strip().splitlines()[-1]))
+    return {
+        "machine": {
+            "python": platform.python_version(),
+            "torch": torch.__version__,
+            "cpu": platform.processor() or platform.machine(),
+            "cuda": torch.cuda.get_device_name(0) if torch.cuda.is_available() else None,
+        },
+        "reference": {
+            "oyster_paper_sparse_point_robot_grad_step_s_1_thread": 0.515,
+            "oyster_gflop_per_step": 41.97,
+        },
+        "results": results,
+    }

@@ -1,0 +1,183 @@
+"""``metarelabel`` command line: a thin layer over the Python API.
+
+Every command that fails on bad input prints one line ``metarelabel: error: ...`` and exits with status 2.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+from pathlib import Path
+
+from metarelabel.config import (
+    ALGOS,
+    PRESETS,
+    ConfigError,
+    apply_overrides,
+    config_help,
+    from_dict,
+    make_config,
+    parse_override_args,
+    validate,
+)
+
+
+def _fail(msg: str) -> int:
+    print(f"metarelabel: error: {msg}", file=sys.stderr)
+    return 2
+
+
+def _build_config(args: argparse.Namespace):
+    if args.config:
+        path = Path(args.config)
+        if not path.exists():
+            raise ConfigError(f"--config {path}: no such file")
+        try:
+            data = json.loads(path.read_text())
+        except json.JSONDecodeError as e:
+            raise ConfigError(f"--config {path}: not valid JSON ({e})") from e
+        cfg = from_dict(data)
+    else:
+        cfg = make_config(args.family, preset=args.preset, algo=args.algo)
+    overrides = parse_override_args(args.overrides)
+    if args.seed is not None:
+        overrides["seed"] = str(args.seed)
+    return validate(apply_overrides(cfg, overrides))
+
+
+def cmd_train(args: argparse.Namespace) -> int:
+    if args.help_config:
+        for key, tp, doc in config_help():
+            print(f"{key:<42} {tp:<22} {doc}")
+        return 0
+    from metarelabel.train import train
+
+    try:
+        cfg = _build_config(args)
+        if args.progress is False:
+            cfg = apply_overrides(cfg, {"progress_bar": "false"})
+        train(cfg, run_dir=args.run_dir, overwrite=args.overwrite, quiet=args.quiet)
+    except (ConfigError, FileExistsError) as e:
+        return _fail(str(e))
+    return 0
+
+
+def cmd_eval(args: argparse.Namespace) -> int:
+    from metarelabel.api import load_run
+    from metarelabel.io import atomic_write_json
+    from metarelabel.train import eval_json, format_eval_table
+
+    try:
+        run = load_run(args.run, device=args.device)
+    except FileNotFoundError as e:
+        return _fail(str(e))
+    results = run.evaluate(num_evals=args.num_evals, seed=args.seed)
+    summary: dict[str, float] = {}
+    for name, res in results.items():
+        summary.update(res.summary(f"eval_{name}", f"AverageReturn_all_{name}_tasks"))
+    print(f"Evaluation of {args.run} ({run.config.reward.eval} return):")
+    print(format_eval_table(results))
+    if args.json:
+        atomic_write_json(Path(args.json), eval_json(results, summary, run.config))
+    return 0
+
+
+def cmd_plot(args: argparse.Namespace) -> int:
+    from metarelabel.plot import plot_runs
+
+    try:
+        plot_runs([Path(r) for r in args.runs], Path(args.output), x=args.x, y=args.y, title=args.title)
+    except ValueError as e:
+        return _fail(str(e))
+    print(f"wrote {args.output}")
+    return 0
+
+
+def cmd_list(args: argparse.Namespace) -> int:
+    from metarelabel.envs.registry import GYM_ENVS, family_names
+
+    print("task families:")
+    for name in family_names():
+        presets = ", ".join(PRESETS.get(name, {})) or "-"
+        print(f"  {name:<20} presets: {presets}")
+    print("algorithms:")
+    for a in ALGOS:
+        print(f"  {a}")
+    print("gymnasium ids:")
+    for gid in GYM_ENVS:
+        print(f"  {gid}")
+    return 0
+
+
+def cmd_bench(args: argparse.Namespace) -> int:
+    from metarelabel.bench import run_bench
+
+    try:
+        out = run_bench(
+            presets=args.presets,
+            family=args.family,
+            steps=args.steps,
+            threads=args.threads,
+            device=args.device,
+        )
+    except ConfigError as e:
+        return _fail(str(e))
+    print(json.dumps(out, indent=2))
+    return 0
+
+
+def build_parser() -> argparse.ArgumentParser:
+    p = argparse.ArgumentParser(prog="metarelabel", description=__doc__.splitlines()[0])
+    sub = p.add_subparsers(dest="command", required=True)
+
+    t = sub.add_parser("train", help="meta-train a run (default: PEARL, dense point robot, fast preset)")
+    t.add_argument("overrides", nargs="*", help="config overrides key=value, e.g. agent.kl_lambda=0.5")
+    t.add_argument("--family", default="point-robot", help="task family (metarelabel list)")
+    t.add_argument("--preset", default="fast", help="preset: paper or fast")
+    t.add_argument("--algo", default="pearl", help="algorithm")
+    t.add_argument("--seed", type=int, default=None)
+    t.add_argument("--config", help="a config.json to start from (e.g. a previous run's)")
+    t.add_argument("--run-dir", help="output directory (default runs/<family>/<algo>/<time>_s<seed>)")
+    t.add_argument("--overwrite", action="store_true", help="replace an existing run directory")
+    t.add_argument("--quiet", action="store_true", help="no progress bar and no final table")
+    t.add_argument("--no-progress", dest="progress", action="store_false", default=None)
+    t.add_argument("--help-config", action="store_true", help="list every config key with its type and meaning")
+    t.set_defaults(func=cmd_train)
+
+    e = sub.add_parser("eval", help="re-evaluate a run with the online-adaptation protocol")
+    e.add_argument("run")
+    e.add_argument("--num-evals", type=int, default=None, help="adaptation runs per task (default: the run's)")
+    e.add_argument("--seed", type=int, default=0)
+    e.add_argument("--device", default="cpu")
+    e.add_argument("--json", help="also write the results to this JSON file")
+    e.set_defaults(func=cmd_eval)
+
+    pl = sub.add_parser("plot", help="learning curves: mean and 95%% bootstrap band over seeds")
+    pl.add_argument("runs", nargs="+")
+    pl.add_argument("-o", "--output", required=True)
+    pl.add_argument("--x", default="Number of env steps total")
+    pl.add_argument("--y", default="AverageReturn_all_test_tasks")
+    pl.add_argument("--title", default=None)
+    pl.set_defaults(func=cmd_plot)
+
+    ls = sub.add_parser("list", help="task families, presets, algorithms")
+    ls.set_defaults(func=cmd_list)
+
+    b = sub.add_parser("bench", help="speed and memory benchmark, printed as JSON")
+    b.add_argument("--presets", nargs="+", default=["paper", "fast"])
+    b.add_argument("--family", default="point-robot")
+    b.add_argument("--steps", type=int, default=10, help="timed gradient steps per preset")
+    b.add_argument("--threads", type=int, default=1)
+    b.add_argument("--device", default="cpu")
+    b.set_defaults(func=cmd_bench)
+    return p
+
+
+def main(argv: list[str] | None = None) -> int:
+    args = build_parser().parse_args(argv)
+    return int(args.func(args))
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,99 @@
+"""Vectorised data collection: ``n`` episodes, each under its own task, one policy forward per step for all.
+
+Nothing here writes to a buffer: :func:`rollout` returns :class:`~metarelabel.data.Episodes` and the caller decides
+where they go.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+import torch
+
+from metarelabel.agents.pearl import PearlAgent
+from metarelabel.data.types import Episodes
+from metarelabel.envs.base import BatchedEnv
+
+
+@dataclass
+class RolloutRng:
+    """The RNGs of acting: ``env`` for initial states, ``torch`` for latents and actions."""
+
+    env: np.random.Generator
+    torch: torch.Generator
+
+
+def rollout(
+    env: BatchedEnv,
+    agent: PearlAgent,
+    tasks: np.ndarray,
+    z: torch.Tensor,
+    horizon: int,
+    rng: RolloutRng,
+    deterministic: bool = False,
+) -> Episodes:
+    """Run one episode in each of ``env.n`` parallel environments with a fixed latent per episode.
+
+    Args:
+        env: batched environment with ``n`` slots.
+        agent: acts with ``pi(a | s, z)``.
+        tasks: ``[n, task_dim]`` task of each slot.
+        z: ``[n, latent]`` latent each slot acts with for the whole episode.
+        horizon: number of steps (the family's horizon).
+        rng: RNGs for the initial state and the policy's noise.
+        deterministic: act with the mean action.
+
+    Returns:
+        The ``n`` episodes, padded to ``horizon`` (``valid`` marks steps before an early termination).
+    """
+    n = env.n
+    obs = env.reset(tasks, rng.env)
+    obs_buf = np.zeros((n, horizon, obs.shape[-1]), np.float32)
+    next_buf = np.zeros_like(obs_buf)
+    act_buf = np.zeros((n, horizon, agent.action_dim), np.float32)
+    lp_buf = np.zeros((n, horizon), np.float32)
+    rew_buf: dict[str, np.ndarray] = {}
+    term = np.zeros((n, horizon), bool)
+    trunc = np.zeros((n, horizon), bool)
+    succ = np.zeros((n, horizon), bool)
+    valid = np.zeros((n, horizon), bool)
+    alive = np.ones(n, bool)
+    device = agent.device
+    for t in range(horizon):
+        a, lp = agent.act(torch.from_numpy(obs).to(device), z, deterministic, rng.torch)
+        a_np = a.cpu().numpy()
+        res = env.step(a_np)
+        obs_buf[:, t] = obs
+        act_buf[:, t] = a_np
+        lp_buf[:, t] = lp.cpu().numpy()
+        next_buf[:, t] = res.next_obs
+        for kind, r in res.rewards.items():
+            if kind not in rew_buf:
+                rew_buf[kind] = np.zeros((n, horizon), np.float32)
+            rew_buf[kind][:, t] = r
+        valid[:, t] = alive
+        term[:, t] = res.terminated & alive
+        trunc[:, t] = res.truncated & alive
+        succ[:, t] = res.success & alive
+        alive = alive & ~res.terminated
+        obs = res.next_obs
+        if not alive.any():
+            break
+    # the last valid step of an episode that was not terminated is a truncation (horizon cut)
+    last = valid.sum(1) - 1
+    rows = np.arange(n)
+    trunc[rows, last] |= ~term[rows, last]
+    for r in rew_buf.values():
+        r *= valid
+    return Episodes(
+        obs=obs_buf,
+        action=act_buf,
+        rewards=rew_buf,
+        next_obs=next_buf,
+        terminated=term,
+        truncated=trunc,
+        log_prob=lp_buf,
+        success=succ,
+        valid=valid,
+    )

@@ -1,0 +1,8 @@
+"""Experience containers and per-task replay storage."""
+
+from __future__ import annotations
+
+from metarelabel.data.replay import TaskReplay
+from metarelabel.data.types import Episodes, TorchTransitions, Transitions, context_tensor
+
+__all__ = ["Episodes", "TaskReplay", "TorchTransitions", "Transitions", "context_tensor"]

@@ -1,0 +1,147 @@
+"""The task-family interface every environment of the library implements.
+
+A *task family* is a distribution over tasks that share observation and action spaces and differ in a
+task parameter vector (a goal, a target velocity, body parameters, ...). Everything a meta-RL algorithm or a
+relabeling strategy needs from an environment goes through this interface:
+
+* :meth:`TaskFamily.sample_tasks` draws a seeded train/test split of task parameter vectors;
+* :meth:`TaskFamily.make_env` builds a :class:`BatchedEnv` that steps ``n`` episodes at once, each under its own task;
+* :meth:`TaskFamily.reward` is the reward as a *pure*, vectorised function of ``(task, obs, action, next_obs)``.
+  The batched env's ``step`` calls this very function, so relabeling never needs an env instance;
+* :meth:`TaskFamily.hindsight_task` maps an achieved transition to the task it solved (for hindsight relabeling);
+* :meth:`TaskFamily.success` says whether a transition is inside the task's success region.
+
+Tasks are plain ``float64`` arrays ``[n, task_dim]``; observations and actions are ``float32`` arrays. Actions are
+always normalised to ``[-1, 1]`` per dimension; the env scales them to its physical range.
+"""
+
+from __future__ import annotations
+
+from abc import ABC, abstractmethod
+from dataclasses import dataclass
+from typing import ClassVar
+
+import numpy as np
+
+REWARD_KINDS: tuple[str, ...] = ("dense", "sparse")
+"""Reward variants a family may provide. ``dense`` is the shaped reward, ``sparse`` the goal-only reward."""
+
+
+@dataclass(frozen=True)
+class TaskSplit:
+    """A train/test split of task parameter vectors.
+
+    Attributes:
+        train: ``[n_train, task_dim]`` meta-training tasks.
+        test: ``[n_test, task_dim]`` held-out meta-test tasks (disjoint from ``train``).
+    """
+
+    train: np.ndarray
+    test: np.ndarray
+
+
+@dataclass(frozen=True)
+class StepResult:
+    """What :meth:`BatchedEnv.step` returns for ``n`` parallel episodes.
+
+    Attributes:
+        next_obs: ``[n, obs_dim]`` float32 observation after the step.
+        rewards: reward kind (``"dense"``, ``"sparse"``) -> ``[n]`` float32 reward of this step under the
+            episode's own task, computed by :meth:`TaskFamily.reward`.
+        terminated: ``[n]`` bool, the MDP reached a terminal state (bootstrapping stops).
+        truncated: ``[n]`` bool, the episode was cut by the horizon (bootstrapping continues).
+        success: ``[n]`` bool, the step's next state lies in the task's success region.
+    """
+
+    next_obs: np.ndarray
+    rewards: dict[str, np.ndarray]
+    terminated: np.ndarray
+    truncated: np.ndarray
+    success: np.ndarray
+
+
+class BatchedEnv(ABC):
+    """``n`` episodes stepped together, each under its own task.
+
+    All episodes start together in :meth:`reset` and are truncated together at the family's horizon. An episode that
+    terminates early keeps returning ``terminated=True``; the collector masks its later steps.
+    """
+
+    n: int
+
+    @abstractmethod
+    def reset(self, tasks: np.ndarray, rng: np.random.Generator) -> np.ndarray:
+        """Start ``n`` new episodes.
+
+        Args:
+            tasks: ``[n, task_dim]`` task of each episode.
+            rng: generator for any randomness of the initial state.
+
+        Returns:
+            ``[n, obs_dim]`` float32 initial observations.
+        """
+
+    @abstractmethod
+    def step(self, action: np.ndarray) -> StepResult:
+        """Advance every episode by one step.
+
+        Args:
+            action: ``[n, action_dim]`` normalised actions in ``[-1, 1]`` (values outside are clipped).
+        """
+
+
+class TaskFamily(ABC):
+    """A distribution over tasks plus the pure functions that define them. See the module docstring."""
+
+    name: ClassVar[str]
+    obs_dim: int
+    action_dim: int
+    task_dim: int
+    horizon: int
+    reward_kinds: tuple[str, ...] = REWARD_KINDS
+    default_n_train: int
+    default_n_test: int
+
+    @abstractmethod
+    def sample_tasks(
+        self, rng: np.random.Generator, n_train: int | None = None, n_test: int | None = None
+    ) -> TaskSplit:
+        """Draw a train/test split; ``None`` counts mean the paper's defaults."""
+
+    @abstractmethod
+    def make_env(self, n: int) -> BatchedEnv:
+        """A batched environment of ``n`` parallel episodes."""
+
+    @abstractmethod
+    def reward(
+        self,
+        tasks: np.ndarray,
+        obs: np.ndarray,
+        action: np.ndarray,
+        next_obs: np.ndarray,
+        kind: str = "dense",
+    ) -> np.ndarray:
+        """Reward of transitions under tasks, broadcasting over leading dimensions.
+
+        Args:
+            tasks: ``[..., task_dim]``.
+            obs, next_obs: ``[..., obs_dim]``.
+            action: ``[..., action_dim]`` normalised actions.
+            kind: one of :attr:`reward_kinds`.
+
+        Returns:
+            ``[...]`` float32 rewards. Pure: no state, no RNG.
+        """
+
+    @abstractmethod
+    def success(self, tasks: np.ndarray, obs: np.ndarray, action: np.ndarray, next_obs: np.ndarray) -> np.ndarray:
+        """``[...]`` bool: whether each transition ends inside its task's success region."""
+
+    @abstractmethod
+    def hindsight_task(self, obs: np.ndarray, action: np.ndarray, next_obs: np.ndarray) -> np.ndarray:
+        """``[..., task_dim]``: the task that each transition achieved (its success region contains ``next_obs``)."""
+
+    def check_reward_kind(self, kind: str) -> None:
+        """Raise ``ValueError`` naming the allowed kinds if ``kind`` is not one of them."""
+        if kind not in self.reward_kinds:
+            raise ValueError(f"unknown reward kind {kind!r} for {self.name}; allowed: {', '.join(self.reward_kinds)}")

@@ -1,0 +1,85 @@
+"""Name -> task-family registry, and the Gymnasium ids of the library's environments."""
+
+from __future__ import annotations
+
+import difflib
+from collections.abc import Callable
+from typing import Any
+
+import gymnasium as gym
+import numpy as np
+
+from metarelabel.envs.base import TaskFamily
+from metarelabel.envs.gym_env import FamilyEnv
+from metarelabel.envs.point_robot import PointRobot
+
+FAMILIES: dict[str, Callable[..., TaskFamily]] = {
+    "point-robot": PointRobot,
+    "point-robot-far": PointRobot.far_goal,
+}
+"""Family name -> constructor taking the family's keyword parameters."""
+
+GYM_ENVS: dict[str, tuple[str, str]] = {
+    "metarelabel/PointRobot-v0": ("point-robot", "dense"),
+    "metarelabel/SparsePointRobot-v0": ("point-robot", "sparse"),
+    "metarelabel/PointRobotFar-v0": ("point-robot-far", "sparse"),
+}
+"""Gymnasium id -> (family name, reward kind)."""
+
+
+def family_names() -> list[str]:
+    """Sorted names accepted by :func:`make_family`."""
+    return sorted(FAMILIES)
+
+
+def make_family(name: str, **params: Any) -> TaskFamily:
+    """Build a task family by name.
+
+    Args:
+        name: a key of :data:`FAMILIES`.
+        **params: keyword parameters of the family's constructor.
+
+    Raises:
+        ValueError: if ``name`` is unknown (the message lists valid names and the closest match).
+    """
+    if name not in FAMILIES:
+        close = difflib.get_close_matches(str(name), family_names(), n=1)
+        hint = f" Did you mean {close[0]!r}?" if close else ""
+        raise ValueError(f"unknown task family {name!r}; valid names: {', '.join(family_names())}.{hint}")
+    return FAMILIES[name](**params)
+
+
+def make_gym_env(
+    family: str,
+    reward_kind: str = "dense",
+    task: np.ndarray | None = None,
+    render_mode: str | None = None,
+    **family_params: Any,
+) -> FamilyEnv:
+    """Gymnasium entry point: a :class:`FamilyEnv` over ``make_family(family, **family_params)``.
+
+    Args:
+        family: family name (see :func:`family_names`).
+        reward_kind: reward returned by ``step``.
+        task: optional fixed ``[task_dim]`` task.
+        render_mode: must be None.
+        **family_params: family constructor parameters.
+    """
+    return FamilyEnv(make_family(family, **family_params), task=task, reward_kind=reward_kind, render_mode=render_mode)
+
+
+def register_gym_envs() -> None:
+    """Register the ids of :data:`GYM_ENVS` with Gymnasium (idempotent; ids already registered are kept).
+
+    ``max_episode_steps`` is the family's default horizon; pass ``max_episode_steps`` to ``gymnasium.make``
+    too when overriding ``horizon``.
+    """
+    for env_id, (family, reward_kind) in GYM_ENVS.items():
+        if env_id in gym.registry:
+            continue
+        gym.register(
+            id=env_id,
+            entry_point=f"{__name__}:make_gym_env",
+            kwargs={"family": family, "reward_kind": reward_kind},
+            max_episode_steps=make_family(family).horizon,
+        )

@@ -1,0 +1,104 @@
+"""PEARL's online-adaptation evaluation protocol (oyster ``collect_paths``), all tasks and runs in parallel.
+
+For each task and each of ``num_evals`` runs: start from the prior and an empty context; play
+``ceil(num_steps_per_eval / horizon)`` trajectories; z is redrawn before every trajectory; the first
+``num_exp_traj_eval`` trajectories draw z from the prior (posterior-sampling exploration), every later one from the
+posterior of all the context gathered so far in that run. Returns are in the ``eval`` reward kind, the context
+carries the ``context`` reward kind.
+
+Reported per task set (``test`` = held-out tasks, ``train`` = train tasks drawn with replacement, as the
+reference; reported apart):
+
+* ``AverageReturn_all_{test,train}_tasks``: mean over tasks of the mean over runs of the **last** trajectory's
+  return (the reference's column);
+* ``eval_{set}/return_ep{k}``: the same for every adaptation trajectory ``k`` (the online curve);
+* ``eval_{set}/success_last``: share of runs whose last trajectory entered the success region;
+* ``eval_{set}/success_any``: share of runs that entered it in any trajectory.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import numpy as np
+import torch
+
+from metarelabel.agents.pearl import PearlAgent
+from metarelabel.agents.posterior import OnlinePosterior
+from metarelabel.collect import RolloutRng, rollout
+from metarelabel.config import EvalConfig
+from metarelabel.data.types import Episodes
+from metarelabel.envs.base import BatchedEnv, TaskFamily
+
+
+@dataclass(frozen=True)
+class AdaptationResult:
+    """Raw results of online adaptation: ``[n_tasks, num_evals, n_traj]`` arrays."""
+
+    returns: np.ndarray
+    success: np.ndarray
+
+    def summary(self, prefix: str, legacy_name: str) -> dict[str, float]:
+        """Flat scalars (see the module docstring)."""
+        per_traj = self.returns.mean(axis=(0, 1))
+        out = {legacy_name: float(self.returns[..., -1].mean(axis=1).mean())}
+        for k, r in enumerate(per_traj):
+            out[f"{prefix}/return_ep{k + 1:02d}"] = float(r)
+        out[f"{prefix}/return_first"] = float(per_traj[0])
+        out[f"{prefix}/success_last"] = float(self.success[..., -1].mean())
+        out[f"{prefix}/success_any"] = float(self.success.any(-1).mean())
+        return out
+
+
+def context_from_episodes(eps: Episodes, reward_kind: str, use_next_obs: bool) -> np.ndarray:
+    """``[n, L, ctx_dim]`` context rows (s, a, r[, s']) of collected episodes."""
+    parts = [eps.obs, eps.action, eps.rewards[reward_kind][..., None]]
+    if use_next_obs:
+        parts.append(eps.next_obs)
+    return np.concatenate(parts, axis=-1)
+
+
+@torch.no_grad()
+def adapt_online(
+    family: TaskFamily,
+    env: BatchedEnv,
+    agent: PearlAgent,
+    tasks: np.ndarray,
+    cfg: EvalConfig,
+    context_reward: str,
+    eval_reward: str,
+    rng: RolloutRng,
+) -> AdaptationResult:
+    """Run the online-adaptation protocol on ``tasks`` ``[n_tasks, task_dim]``, ``cfg.num_evals`` runs each.
+
+    ``env`` must have ``n_tasks * cfg.num_evals`` slots.
+    """
+    n_tasks = tasks.shape[0]
+    n = n_tasks * cfg.num_evals
+    if env.n != n:
+        raise ValueError(f"env has {env.n} slots, evaluation needs {n}")
+    slot_tasks = np.repeat(tasks, cfg.num_evals, axis=0)
+    n_traj = math.ceil(cfg.num_steps_per_eval / family.horizon)
+    post = OnlinePosterior(n, agent.cfg.latent_dim, agent.cfg.use_information_bottleneck, agent.device)
+    returns = np.zeros((n, n_traj))
+    success = np.zeros((n, n_traj), bool)
+    prior = agent.prior(n)
+    pending: list[Episodes] = []
+    for k in range(n_traj):
+        if k >= cfg.num_exp_traj_eval:
+            # fold the trajectories gathered since the last inference into the running posterior
+            for eps in pending:
+                ctx = context_from_episodes(eps, context_reward, agent.cfg.use_next_obs_in_context)
+                ctx_t = torch.from_numpy(ctx).to(agent.device)
+                post.add(agent.encoder(ctx_t), torch.from_numpy(eps.valid).to(agent.device))
+            pending = []
+            z = post.posterior().sample(rng.torch)
+        else:
+            z = prior.sample(rng.torch)
+        eps = rollout(env, agent, slot_tasks, z, family.horizon, rng, deterministic=cfg.deterministic)
+        returns[:, k] = (eps.rewards[eval_reward] * eps.valid).sum(1)
+        success[:, k] = (eps.success & eps.valid).any(1)
+        pending.append(eps)
+    shape = (n_tasks, cfg.num_evals, n_traj)
+    return AdaptationResult(returns.reshape(shape), success.reshape(shape))

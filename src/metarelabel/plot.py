@@ -1,0 +1,272 @@
+"""Learning-curve plots with bootstrap confidence bands over seeds.
+
+Uses matplotlib's object-oriented API (``Figure`` + ``FigureCanvasAgg``) so pyplot's global state and
+the process-wide backend are left untouched.
+"""
+
+from __future__ import annotations
+
+import json
+from collections.abc import Callable, Sequence
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from metarelabel.logger import PROGRESS_FILE, read_progress
+
+__all__ = ["bootstrap_ci", "plot_runs"]
+
+# Upper bound on the number of float64 elements materialised at once by bootstrap_ci (~128 MiB).
+_MAX_BOOT_ELEMS = 1 << 24
+
+
+def bootstrap_ci(
+    samples: np.ndarray,
+    axis: int = 0,
+    n_boot: int = 2000,
+    ci: float = 0.95,
+    rng: np.random.Generator | None = None,
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Percentile bootstrap confidence interval of the mean.
+
+    Resampling with replacement is done via multinomial resample counts and a matrix product, i.e.
+    fully vectorised; the bootstrap replicates are processed in chunks to bound memory.
+
+    Args:
+        samples: Array whose ``axis`` indexes i.i.d. samples (e.g. seeds); other axes (e.g. x) are kept.
+        axis: Sample axis.
+        n_boot: Number of bootstrap replicates.
+        ci: Confidence level in (0, 1).
+        rng: Random generator (``np.random.default_rng(0)`` if None, for reproducibility).
+
+    Returns:
+        ``(mean, lo, hi)``, each with ``axis`` removed. ``mean`` is exactly ``np.mean(samples, axis)``.
+        With a single sample, ``lo == hi == mean``.
+
+    Raises:
+        ValueError: If there are no samples, ``n_boot < 1`` or ``ci`` is not in (0, 1).
+    """
+    x = np.asarray(samples, dtype=np.float64)
+    if x.ndim == 0:
+        raise ValueError("samples must have at least one dimension")
+    if not 0.0 < ci < 1.0:
+        raise ValueError(f"ci must be in (0, 1), got {ci}")
+    if n_boot < 1:
+        raise ValueError(f"n_boot must be >= 1, got {n_boot}")
+    x = np.moveaxis(x, axis, 0)
+    n = x.shape[0]
+    if n == 0:
+        raise ValueError("bootstrap_ci needs at least one sample")
+    mean = np.mean(x, axis=0)
+    if n == 1:
+        return mean, mean.copy(), mean.copy()
+    rng = np.random.default_rng(0) if rng is None else rng
+
+    rest_shape = x.shape[1:]
+    flat = x.reshape(n, -1)  # (n, m)
+    m = flat.shape[1]
+    # Memory is bounded by processing column blocks (at most n_boot x col_block replicate means) and,
+    # inside each, chunks of replicates (at most boot_chunk x n resample counts). Each replicate chunk has
+    # its own seed so every column block sees the same resamples, independent of the block size.
+    col_block = max(1, _MAX_BOOT_ELEMS // n_boot)
+    boot_chunk = max(1, _MAX_BOOT_ELEMS // max(n, min(m, col_block)))
+    starts = range(0, n_boot, boot_chunk)
+    chunk_seeds = rng.integers(0, np.iinfo(np.int64).max, size=len(starts))
+    probs = np.full(n, 1.0 / n)
+    alpha = 1.0 - ci
+    q = [100.0 * alpha / 2.0, 100.0 * (1.0 - alpha / 2.0)]
+    lo = np.empty(m, dtype=np.float64)
+    hi = np.empty(m, dtype=np.float64)
+    for c0 in range(0, m, col_block):
+        c1 = min(m, c0 + col_block)
+        block = flat[:, c0:c1]
+        boot = np.empty((n_boot, c1 - c0), dtype=np.float64)
+        for start, seed in zip(starts, chunk_seeds, strict=True):
+            stop = min(n_boot, start + boot_chunk)
+            counts = np.random.default_rng(seed).multinomial(n, probs, size=stop - start)  # (b, n)
+            boot[start:stop] = (counts.astype(np.float64) @ block) / n
+        lo[c0:c1], hi[c0:c1] = np.percentile(boot, q, axis=0)
+    return mean, lo.reshape(rest_shape), hi.reshape(rest_shape)
+
+
+# ---------------------------------------------------------------------------------------------------- runs
+
+
+def _load_config(run_dir: Path) -> dict[str, Any] | None:
+    path = run_dir / "config.json"
+    if not path.is_file():
+        return None
+    with open(path, encoding="utf-8") as f:
+        cfg = json.load(f)
+    return cfg if isinstance(cfg, dict) else {"_config": cfg}
+
+
+def _drop_key_path(cfg: dict[str, Any], dotted: str) -> dict[str, Any]:
+    """Returns a deep-ish copy of ``cfg`` without the (dot-separated) key path ``dotted``."""
+    head, _, tail = dotted.partition(".")
+    out = dict(cfg)
+    if head in out:
+        if tail:
+            if isinstance(out[head], dict):
+                out[head] = _drop_key_path(out[head], tail)
+        else:
+            del out[head]
+    return out
+
+
+def _flatten(cfg: Any, prefix: str = "") -> dict[str, Any]:
+    if not isinstance(cfg, dict):
+        return {prefix: cfg}
+    out: dict[str, Any] = {}
+    for k, v in cfg.items():
+        key = f"{prefix}.{k}" if prefix else str(k)
+        if isinstance(v, dict) and v:
+            out.update(_flatten(v, key))
+        else:
+            out[key] = v
+    return out
+
+
+def _default_label(run_dir: Path, cfg: dict[str, Any] | None) -> str:
+    if cfg is not None:
+        algo = cfg.get("algo")
+        env = cfg.get("env")
+        family = env.get("family") if isinstance(env, dict) else None
+        if algo is not None and family is not None:
+            return f"{algo} / {family}"
+        if algo is not None:
+            return str(algo)
+    return run_dir.parent.name or run_dir.name
+
+
+def _curve(data: dict[str, np.ndarray], x: str, y: str, run_dir: Path) -> tuple[np.ndarray, np.ndarray]:
+    """Extracts a sorted (x, y) curve with unique x (last value wins) and no nan."""
+    for col in (x, y):
+        if col not in data:
+            raise ValueError(f"{run_dir / PROGRESS_FILE}: column {col!r} not found; available columns: {list(data)}")
+        if data[col].dtype.kind != "f":
+            raise ValueError(f"{run_dir / PROGRESS_FILE}: column {col!r} is not numeric")
+    xs, ys = data[x], data[y]
+    keep = ~(np.isnan(xs) | np.isnan(ys))
+    xs, ys = xs[keep], ys[keep]
+    if xs.size == 0:
+        raise ValueError(f"{run_dir / PROGRESS_FILE}: no rows with both {x!r} and {y!r} set")
+    order = np.argsort(xs, kind="stable")
+    xs, ys = xs[order], ys[order]
+    # Unique x, keeping the last occurrence (e.g. rows re-logged after a resume).
+    last = np.r_[xs[1:] != xs[:-1], True]
+    return xs[last], ys[last]
+
+
+def plot_runs(
+    run_dirs: Sequence[Path],
+    out: Path,
+    x: str = "Number of env steps total",
+    y: str = "AverageReturn_all_test_tasks",
+    label_by: Callable[[Path, dict[str, Any] | None], str] | None = None,
+    title: str | None = None,
+    rng_seed: int = 0,
+    ignore_keys: Sequence[str] = ("seed",),
+) -> None:
+    """Plots mean learning curves with 95% bootstrap bands, one line per group of seeds.
+
+    Runs are grouped by their ``config.json`` with the key paths in ``ignore_keys`` removed (default: the
+    top-level ``"seed"``); runs without ``config.json`` are grouped by the name of their parent
+    directory. Within a group every seed's curve is linearly interpolated onto the union of the seeds'
+    x values, truncated to the smallest final x among them.
+
+    Args:
+        run_dirs: Run directories, each containing ``progress.csv`` (and optionally ``config.json``).
+        out: Output image; the format follows the suffix (``.png``, ``.pdf``, ...). Parents are created.
+        x: Column for the x axis.
+        y: Column for the y axis.
+        label_by: Optional ``f(run_dir, config_or_None) -> str`` giving a group's legend label (called on
+            the group's first run). Default: ``"<algo> / <env.family>"`` from the config when available,
+            else the parent directory name. Groups with equal default labels are disambiguated by the
+            config entries in which they differ.
+        title: Optional axes title.
+        rng_seed: Seed for the bootstrap.
+        ignore_keys: Dot-separated config key paths ignored when grouping.
+
+    Raises:
+        ValueError: If ``run_dirs`` is empty, a run has no ``progress.csv``, or ``x``/``y`` is missing or
+            not numeric (the message lists the available columns).
+    """
+    from matplotlib.backends.backend_agg import FigureCanvasAgg
+    from matplotlib.figure import Figure
+
+    run_dirs = [Path(d) for d in run_dirs]
+    if not run_dirs:
+        raise ValueError("plot_runs needs at least one run directory")
+
+    # --- load and group
+    groups: dict[str, dict[str, Any]] = {}
+    for run_dir in run_dirs:
+        progress = run_dir / PROGRESS_FILE
+        if not progress.is_file():
+            raise ValueError(f"run directory {run_dir} has no {PROGRESS_FILE}")
+        curve = _curve(read_progress(progress), x, y, run_dir)
+        cfg = _load_config(run_dir)
+        if cfg is not None:
+            stripped = cfg
+            for key_path in ignore_keys:
+                stripped = _drop_key_path(stripped, key_path)
+            gkey = "cfg:" + json.dumps(stripped, sort_keys=True, default=str)
+        else:
+            stripped = None
+            gkey = "dir:" + str(run_dir.parent.resolve())
+        group = groups.setdefault(gkey, {"runs": [], "curves": [], "cfg": stripped, "raw_cfg": cfg})
+        group["runs"].append(run_dir)
+        group["curves"].append(curve)
+
+    # --- labels
+    for g in groups.values():
+        first = g["runs"][0]
+        if label_by is not None:
+            g["label"] = str(label_by(first, g["raw_cfg"]))
+        else:
+            g["label"] = _default_label(first, g["cfg"])
+    if label_by is None:
+        by_label: dict[str, list[dict[str, Any]]] = {}
+        for g in groups.values():
+            by_label.setdefault(g["label"], []).append(g)
+        for label, clash in by_label.items():
+            if len(clash) < 2:
+                continue
+            flats = [_flatten(g["cfg"]) if g["cfg"] is not None else {} for g in clash]
+            keys = sorted(set().union(*flats))
+            differing = [k for k in keys if len({json.dumps(f.get(k), default=str) for f in flats}) > 1]
+            for g, flat in zip(clash, flats, strict=True):
+                if differing:
+                    extra = ", ".join(f"{k}={flat.get(k)}" for k in differing[:3])
+                else:
+                    extra = str(g["runs"][0].parent)
+                g["label"] = f"{label} [{extra}]"
+
+    # --- draw
+    rng = np.random.default_rng(rng_seed)
+    fig = Figure(figsize=(7.0, 4.5))
+    FigureCanvasAgg(fig)
+    ax = fig.add_subplot(1, 1, 1)
+    for g in sorted(groups.values(), key=lambda g: g["label"]):
+        curves: list[tuple[np.ndarray, np.ndarray]] = g["curves"]
+        x_max = min(float(cx[-1]) for cx, _ in curves)
+        grid = np.unique(np.concatenate([cx for cx, _ in curves]))
+        grid = grid[grid <= x_max]
+        ys = np.stack([np.interp(grid, cx, cy) for cx, cy in curves])  # (seeds, len(grid))
+        mean, lo, hi = bootstrap_ci(ys, axis=0, n_boot=2000, ci=0.95, rng=rng)
+        (line,) = ax.plot(
+            grid, mean, label=f"{g['label']} (n={len(curves)} seeds)", marker="o" if grid.size == 1 else None
+        )
+        ax.fill_between(grid, lo, hi, alpha=0.25, color=line.get_color(), linewidth=0)
+    ax.set_xlabel(x)
+    ax.set_ylabel(y)
+    if title is not None:
+        ax.set_title(title)
+    ax.grid(True, alpha=0.3)
+    ax.legend(fontsize="small", loc="best")
+    fig.tight_layout()
+    out = Path(out)
+    out.parent.mkdir(parents=True, exist_ok=True)
+    fig.savefig(out, dpi=150)

@@ -1,0 +1,338 @@
+"""PEARL meta-training, top to bottom: collect -> store -> sample -> update -> evaluate -> log -> checkpoint.
+
+:func:`train` is the one entry point; the CLI is a thin layer over it. The schedule is the reference's
+(oyster ``rl_algorithm.py::train``); the differences are that all tasks of a phase are collected together and that
+the evaluation is batched over tasks and runs (see ``docs/pearl.md``).
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import math
+import time
+from collections.abc import Callable
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import torch
+
+from metarelabel.agents.pearl import PearlAgent
+from metarelabel.collect import RolloutRng, rollout
+from metarelabel.config import RunConfig, to_dict, validate
+from metarelabel.data.replay import TaskReplay
+from metarelabel.data.types import context_tensor
+from metarelabel.envs.base import BatchedEnv, TaskFamily, TaskSplit
+from metarelabel.envs.registry import make_family
+from metarelabel.evaluate import AdaptationResult, adapt_online
+from metarelabel.io import atomic_torch_save, atomic_write_json
+from metarelabel.logger import RunLogger
+from metarelabel.utils import RunRngs, resolve_device
+
+CHECKPOINT_FORMAT = 1
+
+
+def config_hash(cfg: RunConfig) -> str:
+    """Stable hash of the resolved config (what a checkpoint was made with)."""
+    return hashlib.sha256(json.dumps(to_dict(cfg), sort_keys=True).encode()).hexdigest()[:16]
+
+
+def default_run_dir(cfg: RunConfig, root: Path = Path("runs")) -> Path:
+    stamp = time.strftime("%Y%m%d-%H%M%S")
+    return root / cfg.env.family / cfg.algo / f"{stamp}_s{cfg.seed}"
+
+
+class EnvPool:
+    """Batched environments of a family, one per slot count, built on first use."""
+
+    def __init__(self, family: TaskFamily) -> None:
+        self.family = family
+        self._envs: dict[int, BatchedEnv] = {}
+
+    def get(self, n: int) -> BatchedEnv:
+        if n not in self._envs:
+            self._envs[n] = self.family.make_env(n)
+        return self._envs[n]
+
+
+@dataclass
+class Trainer:
+    """The mutable state of a meta-training run. Built by :meth:`Trainer.create`; driven by :func:`train`."""
+
+    cfg: RunConfig
+    family: TaskFamily
+    split: TaskSplit
+    agent: PearlAgent
+    rl_buffer: TaskReplay
+    enc_buffer: TaskReplay
+    rngs: RunRngs
+    device: torch.device
+    envs: EnvPool
+    iteration: int = 0
+    env_steps: int = 0
+    grad_steps: int = 0
+    timers: dict[str, float] = field(default_factory=lambda: {"collect": 0.0, "train": 0.0, "eval": 0.0})
+
+    @classmethod
+    def create(cls, cfg: RunConfig, device: torch.device | None = None) -> Trainer:
+        cfg = validate(cfg)
+        device = device or resolve_device(cfg.device)
+        family = make_family(cfg.env.family, **cfg.env.params)
+        for consumer, kind in (
+            ("rl", cfg.reward.rl),
+            ("context", cfg.reward.context),
+            ("eval", cfg.reward.eval),
+        ):
+            if kind not in family.reward_kinds:
+                raise ValueError(f"reward.{consumer}={kind!r}: {family.name} has {', '.join(family.reward_kinds)}")
+        rngs = RunRngs.from_seed(cfg.seed, device)
+        split = family.sample_tasks(rngs.tasks, cfg.env.n_train_tasks, cfg.env.n_test_tasks)
+        agent = PearlAgent(family.obs_dim, family.action_dim, cfg.agent, device, rngs.init)
+        n_train = split.train.shape[0]
+        c = cfg.collect
+        rl = TaskReplay(n_train, c.replay_buffer_size, family.obs_dim, family.action_dim, family.reward_kinds)
+        enc = TaskReplay(n_train, c.replay_buffer_size, family.obs_dim, family.action_dim, family.reward_kinds)
+        return cls(cfg, family, split, agent, rl, enc, rngs, device, EnvPool(family))
+
+    @property
+    def act_rng(self) -> RolloutRng:
+        return RolloutRng(self.rngs.collect_env, self.rngs.act)
+
+    # ------------------------------------------------------------------ collection
+
+    def collect(self, task_ids: np.ndarray, n_steps: int, use_posterior: bool, add_to_enc: bool) -> None:
+        """oyster ``collect_data`` for several tasks at once.
+
+        Collects ``ceil(n_steps / horizon)`` trajectories per task. z is redrawn before every trajectory; the first
+        comes from the prior; with ``use_posterior`` each later one comes from the posterior inferred from a fresh
+        ``embedding_batch_size`` context sample of the task's encoder buffer.
+        """
+        if n_steps <= 0:
+            return
+        h = self.family.horizon
+        env = self.envs.get(len(task_ids))
+        tasks = self.split.train[task_ids]
+        post = self.agent.prior(len(task_ids))
+        for _ in range(math.ceil(n_steps / h)):
+            z = post.sample(self.rngs.act)
+            eps = rollout(env, self.agent, tasks, z, h, self.act_rng)
+            self.rl_buffer.add(task_ids, eps)
+            if add_to_enc:
+                self.enc_buffer.add(task_ids, eps)
+            self.env_steps += int(eps.valid.sum())
+            if use_posterior:
+                post = self.infer_from_buffer(task_ids)
+
+    @torch.no_grad()
+    def infer_from_buffer(self, task_ids: np.ndarray):
+        ctx = self.enc_buffer.sample_context(
+            task_ids, self.cfg.collect.embedding_batch_size, self.rngs.sample, self.cfg.reward.context
+        ).to_torch(self.device)
+        return self.agent.infer_posterior(context_tensor(ctx, self.cfg.agent.use_next_obs_in_context))
+
+    def collect_iteration(self) -> None:
+        c = self.cfg.collect
+        n_train = self.split.train.shape[0]
+        if self.iteration == 0 and c.num_initial_steps > 0:
+            everyone = np.arange(n_train)
+            self.collect(everyone, c.num_initial_steps, use_posterior=False, add_to_enc=True)
+        # Deviation: tasks of one iteration are drawn without replacement (collected in parallel; see docs)
+        ids = np.sort(self.rngs.sample.choice(n_train, size=c.num_tasks_sample, replace=False))
+        self.enc_buffer.clear(ids)
+        self.collect(ids, c.num_steps_prior, use_posterior=False, add_to_enc=True)
+        self.collect(ids, c.num_steps_posterior, use_posterior=True, add_to_enc=True)
+        self.collect(ids, c.num_extra_rl_steps_posterior, use_posterior=True, add_to_enc=False)
+
+    # ------------------------------------------------------------------ training
+
+    def train_steps(self, n: int) -> dict[str, float]:
+        c = self.cfg.collect
+        n_train = self.split.train.shape[0]
+        sums: dict[str, torch.Tensor] = {}
+        for _ in range(n):
+            ids = self.rngs.sample.integers(0, n_train, size=c.meta_batch)
+            rl = self.rl_buffer.sample(ids, c.batch_size, self.rngs.sample, self.cfg.reward.rl)
+            ctx = self.enc_buffer.sample_context(ids, c.embedding_batch_size, self.rngs.sample, self.cfg.reward.context)
+            info = self.agent.update(rl.to_torch(self.device), ctx.to_torch(self.device), self.rngs.train)
+            for k, v in info.items():
+                sums[k] = sums[k] + v if k in sums else v.clone()
+            self.grad_steps += 1
+        return {k: float(v) / max(n, 1) for k, v in sums.items()}
+
+    # ------------------------------------------------------------------ evaluation
+
+    def evaluate(self) -> tuple[dict[str, float], dict[str, AdaptationResult]]:
+        e = self.cfg.eval
+        n_train_eval = e.n_train_tasks or self.split.test.shape[0]
+        train_ids = self.rngs.eval.integers(0, self.split.train.shape[0], size=n_train_eval)
+        rng = RolloutRng(self.rngs.eval, self.rngs.eval_torch)
+        results = {}
+        row: dict[str, float] = {}
+        for name, tasks in (("test", self.split.test), ("train", self.split.train[train_ids])):
+            env = self.envs.get(tasks.shape[0] * e.num_evals)
+            res = adapt_online(
+                self.family, env, self.agent, tasks, e, self.cfg.reward.context, self.cfg.reward.eval, rng
+            )
+            results[name] = res
+            row.update(res.summary(f"eval_{name}", f"AverageReturn_all_{name}_tasks"))
+        return row, results
+
+    # ------------------------------------------------------------------ checkpoints
+
+    def state(self, include_buffers: bool = True) -> dict[str, Any]:
+        return {
+            "format": CHECKPOINT_FORMAT,
+            "config_hash": config_hash(self.cfg),
+            "config": to_dict(self.cfg),
+            "iteration": self.iteration,
+            "env_steps": self.env_steps,
+            "grad_steps": self.grad_steps,
+            "timers": dict(self.timers),
+            "agent": self.agent.full_state(),
+            "rngs": self.rngs.state(),
+            "split": {"train": self.split.train, "test": self.split.test},
+            "rl_buffer": self.rl_buffer.state_dict() if include_buffers else None,
+            "enc_buffer": self.enc_buffer.state_dict() if include_buffers else None,
+        }
+
+
+def _eval_keys_nan(row: dict[str, float]) -> dict[str, float]:
+    return {k: float("nan") for k in row}
+
+
+def format_eval_table(results: dict[str, AdaptationResult]) -> str:
+    """A small text table of the final evaluation (the terminal output of ``train`` and ``eval``)."""
+    lines = [
+        f"{'tasks':<6} {'n':>3} {'return ep1':>11} {'return last':>12} {'success last':>13} {'success any':>12}",
+    ]
+    for name, res in results.items():
+        per_traj = res.returns.mean(axis=(0, 1))
+        lines.append(
+            f"{name:<6} {res.returns.shape[0]:>3} {per_traj[0]:>11.3f} {per_traj[-1]:>12.3f} "
+            f"{res.success[..., -1].mean():>13.1%} {res.success.any(-1).mean():>12.1%}"
+        )
+    return "\n".join(lines)
+
+
+def eval_json(results: dict[str, AdaptationResult], row: dict[str, float], cfg: RunConfig) -> dict[str, Any]:
+    return {
+        "protocol": {
+            "num_evals": cfg.eval.num_evals,
+            "num_steps_per_eval": cfg.eval.num_steps_per_eval,
+            "num_exp_traj_eval": cfg.eval.num_exp_traj_eval,
+            "deterministic": cfg.eval.deterministic,
+            "context_reward": cfg.reward.context,
+            "eval_reward": cfg.reward.eval,
+        },
+        "summary": row,
+        "returns": {k: v.returns.tolist() for k, v in results.items()},
+        "success": {k: v.success.tolist() for k, v in results.items()},
+    }
+
+
+@dataclass(frozen=True)
+class TrainResult:
+    """What :func:`train` returns: the run directory and the final evaluation."""
+
+    run_dir: Path
+    final_eval: dict[str, float]
+    results: dict[str, AdaptationResult]
+
+
+def train(
+    cfg: RunConfig,
+    run_dir: Path | str | None = None,
+    overwrite: bool = False,
+    on_iteration: Callable[[int, dict[str, float]], None] | None = None,
+    quiet: bool = False,
+) -> TrainResult:
+    """Meta-train ``cfg`` into ``run_dir`` and evaluate; see the module docstring.
+
+    Args:
+        cfg: the run's config (validated before any work starts).
+        run_dir: output directory; default ``runs/<family>/<algo>/<timestamp>_s<seed>``. Must not exist unless
+            ``overwrite``.
+        overwrite: replace an existing run directory's contents.
+        on_iteration: called with ``(iteration, row)`` after each logged row.
+        quiet: no progress bar and no final table.
+    """
+    cfg = validate(cfg)
+    run_dir = Path(run_dir) if run_dir is not None else default_run_dir(cfg)
+    if run_dir.exists() and any(run_dir.iterdir()) and not overwrite:
+        raise FileExistsError(f"run directory {run_dir} exists; pass --overwrite (or choose another --run-dir)")
+    torch.set_num_threads(cfg.num_threads)
+    tr = Trainer.create(cfg)
+    run_dir.mkdir(parents=True, exist_ok=True)
+    atomic_write_json(run_dir / "config.json", to_dict(cfg))
+    np.savez(run_dir / "tasks.npz", train=tr.split.train, test=tr.split.test)
+    (run_dir / "checkpoints").mkdir(exist_ok=True)
+
+    bar = None
+    if cfg.progress_bar and not quiet:
+        from tqdm import tqdm
+
+        bar = tqdm(total=cfg.collect.num_iterations, desc=f"{cfg.algo} {cfg.env.family}", unit="it")
+    start = time.perf_counter()
+    last_eval: dict[str, float] = {}
+    results: dict[str, AdaptationResult] = {}
+    with RunLogger(run_dir, tensorboard=cfg.tensorboard) as logger:
+        n_it = cfg.collect.num_iterations
+        for it in range(n_it):
+            tr.iteration = it
+            # -- collect -> store
+            t0 = time.perf_counter()
+            tr.collect_iteration()
+            t1 = time.perf_counter()
+            # -- sample -> update
+            losses = tr.train_steps(cfg.collect.num_train_steps_per_itr)
+            t2 = time.perf_counter()
+            # -- evaluate
+            if it % cfg.eval.every == 0 or it == n_it - 1:
+                eval_row, results = tr.evaluate()
+                last_eval = eval_row
+            else:
+                eval_row = _eval_keys_nan(last_eval)
+            t3 = time.perf_counter()
+            tr.timers["collect"] += t1 - t0
+            tr.timers["train"] += t2 - t1
+            tr.timers["eval"] += t3 - t2
+            # -- log
+            row: dict[str, float] = {
+                "Iteration": it,
+                "Number of env steps total": tr.env_steps,
+                "Number of train steps total": tr.grad_steps,
+                **losses,
+                **eval_row,
+                "time/collect_s": t1 - t0,
+                "time/train_s": t2 - t1,
+                "time/eval_s": t3 - t2,
+                "time/total_s": time.perf_counter() - start,
+            }
+            logger.log(row, step=tr.env_steps)
+            if on_iteration is not None:
+                on_iteration(it, row)
+            # -- checkpoint
+            tr.iteration = it + 1
+            if (it + 1) % cfg.checkpoint_every == 0 or it == n_it - 1:
+                atomic_torch_save(tr.state(), run_dir / "checkpoints" / "last.pt")
+            if bar is not None:
+                bar.update(1)
+                bar.set_postfix(
+                    test_return=f"{last_eval.get('AverageReturn_all_test_tasks', float('nan')):.2f}",
+                    success=f"{last_eval.get('eval_test/success_last', float('nan')):.0%}",
+                )
+    if bar is not None:
+        bar.close()
+    atomic_write_json(run_dir / "eval.json", eval_json(results, last_eval, cfg))
+    try:
+        from metarelabel.plot import plot_runs
+
+        plot_runs([run_dir], run_dir / "learning_curve.png", title=f"{cfg.algo} on {cfg.env.family}")
+    except Exception as e:  # a plot must never cost a finished run
+        print(f"warning: learning curve not written: {e}")
+    if not quiet:
+        print(f"\nFinal evaluation ({cfg.reward.eval} return, {run_dir}):")
+        print(format_eval_table(results))
+    return TrainResult(run_dir, last_eval, results)

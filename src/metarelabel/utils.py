@@ -1,0 +1,69 @@
+"""Seeding and device selection, decided once at the entry point and passed down."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import Any
+
+import numpy as np
+import torch
+
+
+def resolve_device(name: str) -> torch.device:
+    """``auto`` -> CUDA when available, else CPU. Raises ValueError for an unavailable CUDA device."""
+    if name == "auto":
+        return torch.device("cuda" if torch.cuda.is_available() else "cpu")
+    dev = torch.device(name)
+    if dev.type == "cuda" and not torch.cuda.is_available():
+        raise ValueError(f"device {name!r} requested but CUDA is not available; use device=cpu or device=auto")
+    return dev
+
+
+@dataclass
+class RunRngs:
+    """Every RNG of a run, each with its own stream derived from the run's seed.
+
+    Attributes:
+        tasks: task split sampling.
+        collect_env: initial states during training collection.
+        sample: replay sampling and task selection during training.
+        eval: evaluation (task draws and initial states).
+        init: network initialisation.
+        act: latents and action noise during training collection.
+        train: latents and action noise inside gradient steps.
+        eval_torch: latents during evaluation.
+    """
+
+    tasks: np.random.Generator
+    collect_env: np.random.Generator
+    sample: np.random.Generator
+    eval: np.random.Generator
+    init: torch.Generator
+    act: torch.Generator
+    train: torch.Generator
+    eval_torch: torch.Generator
+
+    _NP = ("tasks", "collect_env", "sample", "eval")
+    _TORCH = ("init", "act", "train", "eval_torch")
+
+    @classmethod
+    def from_seed(cls, seed: int, device: torch.device) -> RunRngs:
+        children = np.random.SeedSequence(seed).spawn(8)
+        nps = [np.random.default_rng(c) for c in children[:4]]
+        gens = []
+        for c in children[4:]:
+            g = torch.Generator(device=device)
+            g.manual_seed(int(c.generate_state(1, np.uint64)[0] >> np.uint64(1)))
+            gens.append(g)
+        return cls(*nps, *gens)
+
+    def state(self) -> dict[str, Any]:
+        out: dict[str, Any] = {k: getattr(self, k).bit_generator.state for k in self._NP}
+        out.update({k: getattr(self, k).get_state() for k in self._TORCH})
+        return out
+
+    def load_state(self, state: dict[str, Any]) -> None:
+        for k in self._NP:
+            getattr(self, k).bit_generator.state = state[k]
+        for k in self._TORCH:
+            getattr(self, k).set_state(state[k])

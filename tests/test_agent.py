@@ -1,0 +1,205 @@
+"""Oracle tests of PEARL's math: posterior, KL, policy log-probability, ensemble Q, and gradient routing."""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+import torch
+from torch.distributions import Normal, kl_divergence
+
+from metarelabel.agents.networks import MLP, EnsembleMLP, TanhGaussianPolicy
+from metarelabel.agents.pearl import PearlAgent
+from metarelabel.agents.posterior import OnlinePosterior, Posterior, encode_posterior, product_of_gaussians
+from metarelabel.config import AgentConfig
+from metarelabel.data.types import TorchTransitions
+
+
+def test_product_of_two_gaussians_closed_form():
+    # N(1, 1) * N(3, 1) = N(2, 1/2); N(0, 4) * N(2, 1) -> var 4/5, mean (0/4 + 2/1) * 4/5 = 1.6
+    mu = torch.tensor([[[1.0], [3.0]], [[0.0], [2.0]]])
+    var = torch.tensor([[[1.0], [1.0]], [[4.0], [1.0]]])
+    post = product_of_gaussians(mu, var)
+    torch.testing.assert_close(post.mean, torch.tensor([[2.0], [1.6]]))
+    torch.testing.assert_close(post.var, torch.tensor([[0.5], [0.8]]))
+
+
+def test_product_matches_per_task_loop():
+    g = torch.Generator().manual_seed(0)
+    mu = torch.randn(5, 7, 3, generator=g)
+    var = torch.rand(5, 7, 3, generator=g) + 0.1
+    post = product_of_gaussians(mu, var)
+    for t in range(5):  # the reference's per-task Python loop, written independently
+        prec = (1.0 / var[t]).sum(0)
+        torch.testing.assert_close(post.var[t], 1.0 / prec)
+        torch.testing.assert_close(post.mean[t], (mu[t] / var[t]).sum(0) / prec)
+
+
+def test_mask_ignores_factors_and_empty_is_prior():
+    mu = torch.tensor([[[1.0], [100.0]], [[5.0], [5.0]]])
+    var = torch.ones(2, 2, 1)
+    mask = torch.tensor([[True, False], [False, False]])
+    post = product_of_gaussians(mu, var, mask)
+    torch.testing.assert_close(post.mean, torch.tensor([[1.0], [0.0]]))
+    torch.testing.assert_close(post.var, torch.tensor([[1.0], [1.0]]))
+
+
+def test_kl_to_unit_matches_torch_distributions():
+    g = torch.Generator().manual_seed(1)
+    mean, var = torch.randn(4, 5, generator=g), torch.rand(4, 5, generator=g) + 0.05
+    ours = Posterior(mean, var).kl_to_unit()
+    ref = kl_divergence(Normal(mean, var.sqrt()), Normal(torch.zeros(4, 5), torch.ones(4, 5))).sum(-1)
+    torch.testing.assert_close(ours, ref)
+    assert float(Posterior(torch.zeros(1, 3), torch.ones(1, 3)).kl_to_unit()) == 0.0
+
+
+def test_online_posterior_equals_batch_product():
+    g = torch.Generator().manual_seed(2)
+    out = torch.randn(3, 12, 4, generator=g)  # latent 2, IB
+    mask = torch.rand(3, 12, generator=g) > 0.3
+    full = product_of_gaussians(out[..., :2], torch.nn.functional.softplus(out[..., 2:]), mask)
+    online = OnlinePosterior(3, 2, True, torch.device("cpu"))
+    online.add(out[:, :5], mask[:, :5])
+    online.add(out[:, 5:], mask[:, 5:])
+    torch.testing.assert_close(online.posterior().mean, full.mean)
+    torch.testing.assert_close(online.posterior().var, full.var)
+
+
+def test_no_bottleneck_is_mean_embedding():
+    out = torch.arange(12.0).reshape(1, 4, 3)
+    post = encode_posterior(out, 3, information_bottleneck=False)
+    torch.testing.assert_close(post.mean, out.mean(1))
+    torch.testing.assert_close(post.sample(), out.mean(1))
+
+
+def test_tanh_gaussian_log_prob_matches_change_of_variables():
+    g = torch.Generator().manual_seed(3)
+    pol = TanhGaussianPolicy(4, 2, [16, 16], g)
+    x = torch.randn(64, 4, generator=g)
+    out = pol(x, generator=g)
+    base = Normal(out.mean, out.log_std.exp())
+    ref = (base.log_prob(out.pre_tanh) - torch.log(1 - torch.tanh(out.pre_tanh) ** 2 + 1e-6)).sum(-1)
+    torch.testing.assert_close(out.log_prob, ref, rtol=1e-5, atol=1e-5)
+    assert out.action.abs().max() < 1.0
+    det = pol(x, deterministic=True)
+    torch.testing.assert_close(det.action, torch.tanh(det.mean))
+
+
+def test_ensemble_equals_independent_mlps():
+    g = torch.Generator().manual_seed(4)
+    ens = EnsembleMLP(2, 6, 1, [8, 8], g)
+    x = torch.randn(10, 6, generator=g)
+    y = ens(x)
+    for m in range(2):
+        h = x
+        for i in range(3):
+            h = h @ ens.weights[i][m] + ens.biases[i][m]
+            if i < 2:
+                h = torch.relu(h)
+        torch.testing.assert_close(y[m], h)
+    # rlkit init: hidden biases 0.1, output layer within +-3e-3
+    assert torch.all(ens.biases[0] == 0.1)
+    assert ens.weights[-1].abs().max() <= 3e-3
+
+
+def test_mlp_init_bounds():
+    m = MLP(10, 3, [20], torch.Generator().manual_seed(0))
+    assert m.hidden[0].weight.abs().max() <= 1 / math.sqrt(10)
+    assert torch.all(m.hidden[0].bias == 0.1)
+    assert m.out.weight.abs().max() <= 3e-3
+
+
+def _batch(t: int, b: int, obs_dim: int, act_dim: int, seed: int) -> TorchTransitions:
+    g = torch.Generator().manual_seed(seed)
+    return TorchTransitions(
+        obs=torch.randn(t, b, obs_dim, generator=g),
+        action=torch.rand(t, b, act_dim, generator=g) * 2 - 1,
+        reward=torch.randn(t, b, generator=g),
+        next_obs=torch.randn(t, b, obs_dim, generator=g),
+        terminated=torch.zeros(t, b),
+        truncated=torch.zeros(t, b),
+        log_prob=torch.zeros(t, b),
+    )
+
+
+def _small_agent(**kw) -> PearlAgent:
+    cfg = AgentConfig(latent_dim=3, net_size=16, n_layers=2, encoder_hidden=(16,), **kw)
+    return PearlAgent(2, 2, cfg, torch.device("cpu"), torch.Generator().manual_seed(0))
+
+
+def test_encoder_gradients_come_from_critic_and_kl_only(monkeypatch):
+    """Zero the critic and KL losses: the encoder must then receive exactly zero gradient."""
+    import metarelabel.agents.pearl as pearl_mod
+
+    agent = _small_agent()
+    rl, ctx = _batch(4, 8, 2, 2, 0), _batch(4, 8, 2, 2, 1)
+    enc_before = [p.detach().clone() for p in agent.encoder.parameters()]
+    grads: dict[str, list[torch.Tensor | None]] = {}
+    orig_step = agent.context_optim.step
+
+    def record_step(*a, **k):
+        grads["enc"] = [None if p.grad is None else p.grad.clone() for p in agent.encoder.parameters()]
+        return orig_step(*a, **k)
+
+    monkeypatch.setattr(agent.context_optim, "step", record_step)
+    real_critic, real_kl = pearl_mod.critic_loss, pearl_mod.kl_loss
+    monkeypatch.setattr(pearl_mod, "critic_loss", lambda *a: (real_critic(*a)[0] * 0.0, real_critic(*a)[1]))
+    monkeypatch.setattr(pearl_mod, "kl_loss", lambda *a: (real_kl(*a)[0] * 0.0, real_kl(*a)[1]))
+    agent.update(rl, ctx, torch.Generator().manual_seed(0))
+    assert all(g is not None and torch.count_nonzero(g) == 0 for g in grads["enc"])
+    # the actor/value losses ran and changed the policy, yet the encoder did not move
+    for p, q in zip(agent.encoder.parameters(), enc_before, strict=True):
+        torch.testing.assert_close(p.detach(), q)
+
+    # with the real losses the encoder gets non-zero gradients
+    monkeypatch.setattr(pearl_mod, "critic_loss", real_critic)
+    monkeypatch.setattr(pearl_mod, "kl_loss", real_kl)
+    agent.update(rl, ctx, torch.Generator().manual_seed(0))
+    assert any(torch.count_nonzero(g) > 0 for g in grads["enc"] if g is not None)
+
+
+def test_actor_loss_leaves_no_q_gradient():
+    agent = _small_agent()
+    rl, ctx = _batch(2, 8, 2, 2, 0), _batch(2, 8, 2, 2, 1)
+    agent.update(rl, ctx, torch.Generator().manual_seed(0))
+    # after update() the last backward was the actor/value one: Q grads are those of the critic step, unchanged
+    q_grads = [p.grad.clone() for p in agent.qf.parameters()]
+    from metarelabel.agents.losses import actor_value_loss, flatten
+
+    z = torch.zeros(2, 3)
+    fb = flatten(rl, z)
+    out = agent.policy(torch.cat([fb.obs, fb.z], -1))
+    loss, _ = actor_value_loss(out, agent.qf, agent.vf, fb.obs, fb.z, agent.cfg)
+    loss.backward()
+    for p, g in zip(agent.qf.parameters(), q_grads, strict=True):
+        torch.testing.assert_close(p.grad, g)
+    assert any(p.grad is not None and p.grad.abs().sum() > 0 for p in agent.policy.parameters())
+
+
+def test_critic_target_closed_form():
+    """y = reward_scale * r + (1 - d) * gamma * V_target(s'): check against a hand-built target."""
+    from metarelabel.agents.losses import critic_loss, flatten
+
+    agent = _small_agent(reward_scale=7.0, discount=0.5)
+    rl = _batch(1, 4, 2, 2, 5)
+    rl = TorchTransitions(**{**rl.__dict__, "terminated": torch.tensor([[0.0, 1.0, 0.0, 1.0]])})
+    z = torch.zeros(1, 3)
+    fb = flatten(rl, z)
+    loss, _ = critic_loss(agent.qf, agent.target_vf, fb, agent.cfg)
+    v_next = agent.target_vf(torch.cat([fb.next_obs, fb.z], -1)).squeeze(-1).detach()
+    y = 7.0 * fb.reward + (1 - fb.terminated) * 0.5 * v_next
+    q = agent.qf(torch.cat([fb.obs, fb.action, fb.z], -1)).squeeze(-1).detach()
+    expected = ((q[0] - y) ** 2).mean() + ((q[1] - y) ** 2).mean()
+    torch.testing.assert_close(loss.detach(), expected)
+
+
+@pytest.mark.parametrize("ib", [True, False])
+def test_update_runs_and_target_moves(ib):
+    agent = _small_agent(use_information_bottleneck=ib, soft_target_tau=0.5)
+    before = [p.clone() for p in agent.target_vf.parameters()]
+    info = agent.update(_batch(3, 8, 2, 2, 0), _batch(3, 16, 2, 2, 1), torch.Generator().manual_seed(0))
+    assert all(np.isfinite(float(v)) for v in info.values())
+    assert ("train/kl_div" in info) == ib
+    for p, q, v in zip(agent.target_vf.parameters(), before, agent.vf.parameters(), strict=True):
+        torch.testing.assert_close(p, 0.5 * q + 0.5 * v.detach())

@@ -1,0 +1,200 @@
+"""Config parsing and validation, CLI entry points end to end on tiny budgets, run-directory contents, seeding."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from metarelabel import load_run, make_config, train
+from metarelabel.cli import main
+from metarelabel.config import (
+    ConfigError,
+    RunConfig,
+    apply_overrides,
+    config_help,
+    from_dict,
+    to_dict,
+    validate,
+)
+from metarelabel.logger import read_progress
+
+TINY = {
+    "collect.num_iterations": "2",
+    "collect.num_initial_steps": "40",
+    "collect.num_tasks_sample": "2",
+    "collect.num_steps_prior": "20",
+    "collect.num_steps_posterior": "20",
+    "collect.num_extra_rl_steps_posterior": "20",
+    "collect.num_train_steps_per_itr": "3",
+    "collect.meta_batch": "2",
+    "collect.batch_size": "8",
+    "collect.embedding_batch_size": "8",
+    "env.n_train_tasks": "4",
+    "env.n_test_tasks": "2",
+    "eval.num_steps_per_eval": "60",
+    "eval.num_exp_traj_eval": "1",
+    "eval.every": "1",
+    "agent.net_size": "16",
+    "agent.n_layers": "1",
+    "agent.encoder_hidden": "(16,)",
+    "progress_bar": "false",
+}
+
+
+def tiny_config(**extra: str) -> RunConfig:
+    return apply_overrides(make_config("point-robot", preset="fast"), {**TINY, **extra})
+
+
+def test_paper_preset_matches_reference_sparse_point_robot():
+    cfg = make_config("point-robot", preset="paper")
+    c, a, e = cfg.collect, cfg.agent, cfg.eval
+    assert (cfg.env.n_train_tasks, cfg.env.n_test_tasks) == (80, 20)
+    assert (c.num_initial_steps, c.num_tasks_sample, c.num_steps_prior, c.num_steps_posterior) == (
+        200,
+        10,
+        100,
+        900,
+    )
+    assert (c.num_extra_rl_steps_posterior, c.num_train_steps_per_itr, c.embedding_batch_size) == (
+        0,
+        1000,
+        1024,
+    )
+    assert (c.meta_batch, c.batch_size, c.num_iterations) == (16, 256, 500)
+    assert (a.discount, a.reward_scale, a.kl_lambda, a.latent_dim, a.net_size, a.n_layers) == (
+        0.9,
+        100,
+        1.0,
+        5,
+        300,
+        3,
+    )
+    assert a.encoder_hidden == (200, 200, 200) and a.soft_target_tau == 0.005
+    assert (e.num_steps_per_eval, e.num_exp_traj_eval, e.num_evals) == (400, 5, 2)
+
+
+def test_overrides_are_typed():
+    cfg = apply_overrides(
+        RunConfig(),
+        {
+            "agent.kl_lambda": "0.5",
+            "agent.encoder_hidden": "(8, 8)",
+            "reward.rl": "sparse",
+            "tensorboard": "false",
+            "env.params.goal_radius": "1.5",
+        },
+    )
+    assert cfg.agent.kl_lambda == 0.5 and cfg.agent.encoder_hidden == (8, 8)
+    assert cfg.reward.rl == "sparse" and cfg.tensorboard is False
+    assert cfg.env.params == {"goal_radius": 1.5}
+
+
+@pytest.mark.parametrize(
+    ("key", "value", "message"),
+    [
+        ("agent.kl_lamda", "1", "did you mean 'agent.kl_lambda'"),
+        ("collect.meta_batch", "x", "expected an integer"),
+        ("collect.meta_batch", "0", "must be > 0"),
+        ("agent.discount", "1.5", "[0, 1]"),
+        ("reward.rl", "shaped", "allowed: dense, sparse"),
+        ("device", "tpu", "allowed: auto, cpu"),
+        ("agent", "3", "is a section"),
+    ],
+)
+def test_bad_overrides_raise_clear_errors(key, value, message):
+    with pytest.raises(ConfigError, match=None) as err:
+        validate(apply_overrides(RunConfig(), {key: value}))
+    assert message in str(err.value)
+
+
+def test_config_round_trip_and_help():
+    cfg = tiny_config(seed="7")
+    again = from_dict(json.loads(json.dumps(to_dict(cfg))))
+    assert again == cfg
+    keys = [k for k, _, _ in config_help()]
+    assert "agent.kl_lambda" in keys and "collect.meta_batch" in keys
+    assert all(doc for _, _, doc in config_help()), "every config field has a docstring"
+
+
+def test_cli_bad_input_exits_2(capsys):
+    assert main(["train", "agent.nope=1"]) == 2
+    err = capsys.readouterr().err
+    assert err.startswith("metarelabel: error:") and "unknown config key" in err
+    assert main(["train", "--preset", "slow"]) == 2
+    assert "unknown preset 'slow'" in capsys.readouterr().err
+    assert main(["train", "--family", "point-robbot"]) == 2
+    assert "did you mean 'point-robot'" in capsys.readouterr().err
+
+
+def test_train_eval_plot_list_end_to_end(tmp_path: Path, capsys):
+    run = tmp_path / "run"
+    overrides = [f"{k}={v}" for k, v in TINY.items()]
+    assert main(["train", "--run-dir", str(run), "--seed", "3", *overrides]) == 0
+    out = capsys.readouterr().out
+    assert "Final evaluation" in out and "test" in out
+    for name in (
+        "config.json",
+        "progress.csv",
+        "eval.json",
+        "tasks.npz",
+        "learning_curve.png",
+        "checkpoints/last.pt",
+    ):
+        assert (run / name).exists(), name
+    assert list((run / "tb").iterdir()), "TensorBoard events written"
+    assert json.loads((run / "config.json").read_text())["seed"] == 3
+    prog = read_progress(run / "progress.csv")
+    assert len(prog["Iteration"]) == 2
+    assert "AverageReturn_all_test_tasks" in prog and "eval_test/return_ep03" in prog
+    final = json.loads((run / "eval.json").read_text())
+    assert np.asarray(final["returns"]["test"]).shape == (2, 1, 3)  # tasks x runs (fast: 1) x trajectories
+
+    # an existing run directory is refused without --overwrite
+    assert main(["train", "--run-dir", str(run), *overrides]) == 2
+    assert "exists" in capsys.readouterr().err
+
+    assert main(["eval", str(run), "--json", str(tmp_path / "e.json")]) == 0
+    assert "success last" in capsys.readouterr().out
+    assert main(["plot", str(run), "-o", str(tmp_path / "fig.png")]) == 0
+    assert (tmp_path / "fig.png").stat().st_size > 1000
+    assert main(["list"]) == 0
+    assert "point-robot" in capsys.readouterr().out
+
+
+def test_same_seed_same_progress(tmp_path: Path):
+    def rows(d: Path) -> list[str]:
+        header, *body = (d / "progress.csv").read_text().splitlines()
+        cols = header.split(",")
+        keep = [i for i, c in enumerate(cols) if not c.startswith("time/")]
+        return [",".join(r.split(",")[i] for i in keep) for r in body]
+
+    train(tiny_config(seed="5"), run_dir=tmp_path / "a", quiet=True)
+    train(tiny_config(seed="5"), run_dir=tmp_path / "b", quiet=True)
+    train(tiny_config(seed="6"), run_dir=tmp_path / "c", quiet=True)
+    assert rows(tmp_path / "a") == rows(tmp_path / "b")
+    assert rows(tmp_path / "a") != rows(tmp_path / "c")
+
+
+def test_api_load_adapt_act(tmp_path: Path):
+    from metarelabel.envs import FamilyEnv
+
+    res = train(tiny_config(), run_dir=tmp_path / "r", quiet=True)
+    run = load_run(res.run_dir)
+    env = FamilyEnv(run.family, task=run.split.test[0], reward_kind=run.config.reward.context)
+    adapter = run.adapter()
+    prior_mean = adapter.posterior_mean.copy()
+    for episode in range(2):
+        obs, _ = env.reset(seed=episode)
+        done = False
+        while not done:
+            action = adapter.act(obs)
+            assert action.shape == (2,) and np.all(np.abs(action) <= 1)
+            nxt, reward, terminated, truncated, _ = env.step(action)
+            adapter.observe(obs, action, reward, nxt)
+            obs, done = nxt, terminated or truncated
+        adapter.end_episode()
+    assert adapter.episodes == 2
+    assert not np.allclose(adapter.posterior_mean, prior_mean), "the posterior moved after observing context"
