@@ -136,13 +136,13 @@ def test_encoder_gradients_come_from_critic_and_kl_only(monkeypatch):
     rl, ctx = _batch(4, 8, 2, 2, 0), _batch(4, 8, 2, 2, 1)
     enc_before = [p.detach().clone() for p in agent.encoder.parameters()]
     grads: dict[str, list[torch.Tensor | None]] = {}
-    orig_step = agent.context_optim.step
+    orig_step = agent.critic_optim.step
 
     def record_step(*a, **k):
         grads["enc"] = [None if p.grad is None else p.grad.clone() for p in agent.encoder.parameters()]
         return orig_step(*a, **k)
 
-    monkeypatch.setattr(agent.context_optim, "step", record_step)
+    monkeypatch.setattr(agent.critic_optim, "step", record_step)
     real_critic, real_kl = pearl_mod.critic_loss, pearl_mod.kl_loss
     monkeypatch.setattr(pearl_mod, "critic_loss", lambda *a: (real_critic(*a)[0] * 0.0, real_critic(*a)[1]))
     monkeypatch.setattr(pearl_mod, "kl_loss", lambda *a: (real_kl(*a)[0] * 0.0, real_kl(*a)[1]))

@@ -191,16 +191,26 @@ def _point_robot_paper(cfg: RunConfig) -> RunConfig:
 def _point_robot_fast(cfg: RunConfig) -> RunConfig:
     """A CPU-sized point-robot setting: smaller nets and batches, same protocol (docs/pearl.md)."""
     cfg = _point_robot_paper(cfg)
+    lr = 1e-3  # smaller nets and ~30x fewer gradient steps than the paper: a larger step size compensates
     return replace(
         cfg,
-        agent=replace(cfg.agent, net_size=64, n_layers=2, encoder_hidden=(64, 64)),
+        agent=replace(
+            cfg.agent,
+            net_size=64,
+            n_layers=2,
+            encoder_hidden=(64, 64),
+            policy_lr=lr,
+            qf_lr=lr,
+            vf_lr=lr,
+            context_lr=lr,
+        ),
         collect=replace(
             cfg.collect,
             num_iterations=40,
             num_tasks_sample=10,
             num_steps_prior=40,
             num_steps_posterior=100,
-            num_train_steps_per_itr=150,
+            num_train_steps_per_itr=400,
             meta_batch=8,
             batch_size=128,
             embedding_batch_size=128,

@@ -50,10 +50,14 @@ class PearlAgent(nn.Module):
         self.target_vf.requires_grad_(False)
         self.to(device)
         self.device = device
-        self.context_optim = torch.optim.Adam(self.encoder.parameters(), lr=cfg.context_lr)
-        self.policy_optim = torch.optim.Adam(self.policy.parameters(), lr=cfg.policy_lr)
-        self.qf_optim = torch.optim.Adam(self.qf.parameters(), lr=cfg.qf_lr)
-        self.vf_optim = torch.optim.Adam(self.vf.parameters(), lr=cfg.vf_lr)
+        # Two Adam optimizers, one per backward pass, each with a parameter group (and learning rate) per network.
+        # Per-parameter Adam makes this identical to oyster's four optimizers; the fused kernel is one call.
+        self.critic_optim = _adam(
+            [(self.encoder, cfg.context_lr), (self.qf, cfg.qf_lr)], fused=device.type in ("cpu", "cuda")
+        )
+        self.actor_optim = _adam(
+            [(self.policy, cfg.policy_lr), (self.vf, cfg.vf_lr)], fused=device.type in ("cpu", "cuda")
+        )
 
     # ------------------------------------------------------------------ inference
 
@@ -120,20 +124,16 @@ class PearlAgent(nn.Module):
             k_loss, k_info = kl_loss(posterior, cfg)
             info.update(k_info)
             q_loss = q_loss + k_loss
-        self.context_optim.zero_grad(set_to_none=True)
-        self.qf_optim.zero_grad(set_to_none=True)
+        self.critic_optim.zero_grad(set_to_none=True)
         q_loss.backward()
-        self.qf_optim.step()
-        self.context_optim.step()
+        self.critic_optim.step()
 
         # V and policy, against the freshly updated Q (as the reference)
         av_loss, av_info = actor_value_loss(policy_out, self.qf, self.vf, fb.obs, z_det, cfg)
         info.update(av_info)
-        self.vf_optim.zero_grad(set_to_none=True)
-        self.policy_optim.zero_grad(set_to_none=True)
+        self.actor_optim.zero_grad(set_to_none=True)
         av_loss.backward()
-        self.vf_optim.step()
-        self.policy_optim.step()
+        self.actor_optim.step()
 
         with torch.no_grad():
             torch._foreach_lerp_(list(self.target_vf.parameters()), list(self.vf.parameters()), cfg.soft_target_tau)
@@ -147,13 +147,15 @@ class PearlAgent(nn.Module):
         """Networks and optimizers, for checkpoints."""
         return {
             "modules": self.state_dict(),
-            "context_optim": self.context_optim.state_dict(),
-            "policy_optim": self.policy_optim.state_dict(),
-            "qf_optim": self.qf_optim.state_dict(),
-            "vf_optim": self.vf_optim.state_dict(),
+            "critic_optim": self.critic_optim.state_dict(),
+            "actor_optim": self.actor_optim.state_dict(),
         }
 
     def load_full_state(self, state: dict) -> None:
         self.load_state_dict(state["modules"])
-        for name in ("context_optim", "policy_optim", "qf_optim", "vf_optim"):
+        for name in ("critic_optim", "actor_optim"):
             getattr(self, name).load_state_dict(state[name])
+
+
+def _adam(groups: list[tuple[nn.Module, float]], fused: bool) -> torch.optim.Adam:
+    return torch.optim.Adam([{"params": list(m.parameters()), "lr": lr} for m, lr in groups], fused=fused)
