@@ -20,7 +20,7 @@ def test_pearl_dense_point_robot_learns(tmp_path):
     cfg = apply_overrides(
         cfg,
         {
-            "collect.num_iterations": "24",
+            "collect.num_iterations": "32",
             "eval.every": "100",
             "eval.num_evals": "2",
             "progress_bar": "false",

@@ -87,7 +87,11 @@ def atomic_write_bytes(path: str | os.PathLike[str], data: bytes) -> None:
         data: Bytes to write.
     """
     view = memoryview(data)
-    _atomic_write(path, lambda f: f.write(view))
+
+    def write(f: IO[bytes]) -> None:
+        f.write(view)
+
+    _atomic_write(path, write)
 
 
 def atomic_write_text(path: str | os.PathLike[str], text: str, encoding: str = "utf-8") -> None:

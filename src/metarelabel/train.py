@@ -198,6 +198,21 @@ class Trainer:
         }
 
 
+RUN_ARTIFACTS = ("config.json", "tasks.npz", "progress.csv", "eval.json", "learning_curve.png", "tb", "checkpoints")
+
+
+def _remove_run_artifacts(run_dir: Path) -> None:
+    """Delete what a previous run wrote into ``run_dir`` (and nothing else), for ``overwrite``."""
+    import shutil
+
+    for name in RUN_ARTIFACTS:
+        p = run_dir / name
+        if p.is_dir():
+            shutil.rmtree(p)
+        elif p.exists():
+            p.unlink()
+
+
 def _eval_keys_nan(row: dict[str, float]) -> dict[str, float]:
     return {k: float("nan") for k in row}
 
@@ -264,6 +279,8 @@ def train(
         raise FileExistsError(f"run directory {run_dir} exists; pass --overwrite (or choose another --run-dir)")
     torch.set_num_threads(cfg.num_threads)
     tr = Trainer.create(cfg)
+    if overwrite:
+        _remove_run_artifacts(run_dir)
     run_dir.mkdir(parents=True, exist_ok=True)
     atomic_write_json(run_dir / "config.json", to_dict(cfg))
     np.savez(run_dir / "tasks.npz", train=tr.split.train, test=tr.split.test)

@@ -55,7 +55,7 @@ class RunRngs:
             g = torch.Generator(device=device)
             g.manual_seed(int(c.generate_state(1, np.uint64)[0] >> np.uint64(1)))
             gens.append(g)
-        return cls(*nps, *gens)
+        return cls(nps[0], nps[1], nps[2], nps[3], gens[0], gens[1], gens[2], gens[3])
 
     def state(self) -> dict[str, Any]:
         out: dict[str, Any] = {k: getattr(self, k).bit_generator.state for k in self._NP}
