@@ -9,6 +9,7 @@ import argparse
 import json
 import sys
 from pathlib import Path
+from typing import NoReturn
 
 from metarelabel.config import (
     ALGOS,
@@ -23,8 +24,13 @@ from metarelabel.config import (
 )
 
 
+def _one_line(msg: str) -> str:
+    """Escape control characters (a value may hold a newline) so that the error stays on one line."""
+    return "".join(c if c.isprintable() else repr(c)[1:-1] for c in msg)
+
+
 def _fail(msg: str) -> int:
-    print(f"metarelabel: error: {msg}", file=sys.stderr)
+    print(f"metarelabel: error: {_one_line(msg)}", file=sys.stderr)
     return 2
 
 
@@ -51,15 +57,26 @@ def cmd_train(args: argparse.Namespace) -> int:
         for key, tp, doc in config_help():
             print(f"{key:<42} {tp:<22} {doc}")
         return 0
-    from metarelabel.train import train
+    from metarelabel.train import CheckpointError, NonFiniteError, TrainingInterrupted, train
 
     try:
+        if args.resume:
+            if args.overrides or args.config or args.run_dir or args.seed is not None or args.overwrite:
+                raise ConfigError("--resume RUN takes no config, overrides, --seed, --run-dir or --overwrite")
+            train(None, run_dir=args.resume, resume=True, quiet=args.quiet)
+            return 0
         cfg = _build_config(args)
         if args.progress is False:
             cfg = apply_overrides(cfg, {"progress_bar": "false"})
         train(cfg, run_dir=args.run_dir, overwrite=args.overwrite, quiet=args.quiet)
-    except (ConfigError, FileExistsError) as e:
+    except (ConfigError, FileExistsError, CheckpointError) as e:
         return _fail(str(e))
+    except TrainingInterrupted as e:
+        print(f"metarelabel: {e}", file=sys.stderr)
+        return 128 + e.signum
+    except NonFiniteError as e:
+        print(f"metarelabel: error: {e}", file=sys.stderr)
+        return 1
     return 0
 
 
@@ -127,8 +144,16 @@ def cmd_bench(args: argparse.Namespace) -> int:
     return 0
 
 
+class _Parser(argparse.ArgumentParser):
+    """argparse with the library's one-line error format (and exit status 2)."""
+
+    def error(self, message: str) -> NoReturn:
+        print(f"metarelabel: error: {_one_line(message)} (see {self.prog} --help)", file=sys.stderr)
+        raise SystemExit(2)
+
+
 def build_parser() -> argparse.ArgumentParser:
-    p = argparse.ArgumentParser(prog="metarelabel", description=__doc__.splitlines()[0])
+    p = _Parser(prog="metarelabel", description=__doc__.splitlines()[0])
     sub = p.add_subparsers(dest="command", required=True)
 
     t = sub.add_parser("train", help="meta-train a run (default: PEARL, dense point robot, fast preset)")
@@ -140,6 +165,7 @@ def build_parser() -> argparse.ArgumentParser:
     t.add_argument("--config", help="a config.json to start from (e.g. a previous run's)")
     t.add_argument("--run-dir", help="output directory (default runs/<family>/<algo>/<time>_s<seed>)")
     t.add_argument("--overwrite", action="store_true", help="replace an existing run directory")
+    t.add_argument("--resume", metavar="RUN", help="continue the run in RUN from its last checkpoint, exactly")
     t.add_argument("--quiet", action="store_true", help="no progress bar and no final table")
     t.add_argument("--no-progress", dest="progress", action="store_false", default=None)
     t.add_argument("--help-config", action="store_true", help="list every config key with its type and meaning")
@@ -175,7 +201,10 @@ def build_parser() -> argparse.ArgumentParser:
 
 
 def main(argv: list[str] | None = None) -> int:
-    args = build_parser().parse_args(argv)
+    try:
+        args = build_parser().parse_args(argv)
+    except SystemExit as e:  # --help (0) or a usage error (2, already reported on one line)
+        return int(e.code or 0)
     return int(args.func(args))
 
 

@@ -475,11 +475,31 @@ def validate(cfg: RunConfig) -> RunConfig:
     positive("checkpoint_every", cfg.checkpoint_every)
     if not (cfg.device in ("auto", "cpu", "cuda") or cfg.device.startswith("cuda:")):
         raise ConfigError(f"device: {cfg.device!r} is not allowed; allowed: auto, cpu, cuda, cuda:N")
+    if c.embedding_batch_size > c.replay_buffer_size:
+        raise ConfigError(
+            f"collect.embedding_batch_size ({c.embedding_batch_size}) exceeds what a task's buffer can hold "
+            f"(collect.replay_buffer_size = {c.replay_buffer_size})"
+        )
+    _check_family(cfg.env)
     if c.num_tasks_sample > (cfg.env.n_train_tasks or 10**9):
         raise ConfigError(
             f"collect.num_tasks_sample ({c.num_tasks_sample}) exceeds env.n_train_tasks ({cfg.env.n_train_tasks})"
         )
     return cfg
+
+
+def _check_family(env: EnvConfig) -> None:
+    """The family exists and accepts ``env.params`` (building it is cheap: no simulator is started)."""
+    from metarelabel.envs.registry import family_names, make_family
+
+    if env.family not in family_names():
+        raise ConfigError(_unknown("family", env.family, family_names()))
+    try:
+        make_family(env.family, **env.params)
+    except TypeError as e:
+        raise ConfigError(f"env.params: {e}") from e
+    except ValueError as e:
+        raise ConfigError(f"env.params: {e}") from e
 
 
 # --------------------------------------------------------------------------------------------- (de)serialisation

@@ -10,6 +10,8 @@ from __future__ import annotations
 import hashlib
 import json
 import math
+import signal
+import threading
 import time
 from collections.abc import Callable
 from dataclasses import dataclass, field
@@ -21,7 +23,7 @@ import torch
 
 from metarelabel.agents.pearl import PearlAgent
 from metarelabel.collect import RolloutRng, rollout
-from metarelabel.config import RunConfig, to_dict, validate
+from metarelabel.config import ConfigError, RunConfig, from_dict, to_dict, validate
 from metarelabel.data.replay import TaskReplay
 from metarelabel.data.types import context_tensor
 from metarelabel.envs.base import BatchedEnv, TaskFamily, TaskSplit
@@ -71,9 +73,19 @@ class Trainer:
     device: torch.device
     envs: EnvPool
     iteration: int = 0
+    """Index of the iteration in progress (== number of completed iterations at an iteration boundary)."""
+    phase: str = "collect"
+    """Where the current iteration stands: ``collect`` (not started) or ``train`` (collected, training)."""
+    train_done: int = 0
+    """Gradient steps already taken in the current iteration."""
     env_steps: int = 0
     grad_steps: int = 0
-    timers: dict[str, float] = field(default_factory=lambda: {"collect": 0.0, "train": 0.0, "eval": 0.0})
+    log_rows: int = 0
+    """Rows of ``progress.csv`` that belong to completed iterations."""
+    loss_sums: dict[str, torch.Tensor] = field(default_factory=dict)
+    """Running sums of this iteration's loss diagnostics (averaged into its row)."""
+    iter_times: dict[str, float] = field(default_factory=lambda: {"collect": 0.0, "train": 0.0})
+    last_eval: dict[str, float] = field(default_factory=dict)
 
     @classmethod
     def create(cls, cfg: RunConfig, device: torch.device | None = None) -> Trainer:
@@ -147,19 +159,37 @@ class Trainer:
 
     # ------------------------------------------------------------------ training
 
-    def train_steps(self, n: int) -> dict[str, float]:
+    def train_step(self) -> None:
+        """One gradient step on a fresh meta-batch; its diagnostics are added to :attr:`loss_sums`."""
         c = self.cfg.collect
-        n_train = self.split.train.shape[0]
-        sums: dict[str, torch.Tensor] = {}
+        ids = self.rngs.sample.integers(0, self.split.train.shape[0], size=c.meta_batch)
+        rl = self.rl_buffer.sample(ids, c.batch_size, self.rngs.sample, self.cfg.reward.rl)
+        ctx = self.enc_buffer.sample_context(ids, c.embedding_batch_size, self.rngs.sample, self.cfg.reward.context)
+        info = self.agent.update(rl.to_torch(self.device), ctx.to_torch(self.device), self.rngs.train)
+        for k, v in info.items():
+            self.loss_sums[k] = self.loss_sums[k] + v if k in self.loss_sums else v.clone()
+        self.grad_steps += 1
+        self.train_done += 1
+
+    def train_steps(self, n: int) -> dict[str, float]:
+        """``n`` gradient steps; returns the mean diagnostics of those steps."""
+        self.loss_sums = {}
         for _ in range(n):
-            ids = self.rngs.sample.integers(0, n_train, size=c.meta_batch)
-            rl = self.rl_buffer.sample(ids, c.batch_size, self.rngs.sample, self.cfg.reward.rl)
-            ctx = self.enc_buffer.sample_context(ids, c.embedding_batch_size, self.rngs.sample, self.cfg.reward.context)
-            info = self.agent.update(rl.to_torch(self.device), ctx.to_torch(self.device), self.rngs.train)
-            for k, v in info.items():
-                sums[k] = sums[k] + v if k in sums else v.clone()
-            self.grad_steps += 1
-        return {k: float(v) / max(n, 1) for k, v in sums.items()}
+            self.train_step()
+        return self.loss_means(n)
+
+    def loss_means(self, n: int) -> dict[str, float]:
+        return {k: float(v) / max(n, 1) for k, v in self.loss_sums.items()}
+
+    def non_finite(self) -> str | None:
+        """Name of the first non-finite loss diagnostic or parameter tensor, else None."""
+        for k, v in self.loss_sums.items():
+            if not torch.isfinite(v).all():
+                return f"loss {k}"
+        for name, p in self.agent.named_parameters():
+            if not torch.isfinite(p).all():
+                return f"parameter {name}"
+        return None
 
     # ------------------------------------------------------------------ evaluation
 
@@ -182,20 +212,98 @@ class Trainer:
     # ------------------------------------------------------------------ checkpoints
 
     def state(self, include_buffers: bool = True) -> dict[str, Any]:
+        """Everything needed to continue the run exactly (see ``docs/reliability.md``)."""
         return {
             "format": CHECKPOINT_FORMAT,
             "config_hash": config_hash(self.cfg),
             "config": to_dict(self.cfg),
             "iteration": self.iteration,
+            "phase": self.phase,
+            "train_done": self.train_done,
             "env_steps": self.env_steps,
             "grad_steps": self.grad_steps,
-            "timers": dict(self.timers),
+            "log_rows": self.log_rows,
+            "loss_sums": dict(self.loss_sums),
+            "iter_times": dict(self.iter_times),
+            "last_eval": dict(self.last_eval),
             "agent": self.agent.full_state(),
             "rngs": self.rngs.state(),
             "split": {"train": self.split.train, "test": self.split.test},
             "rl_buffer": self.rl_buffer.state_dict() if include_buffers else None,
             "enc_buffer": self.enc_buffer.state_dict() if include_buffers else None,
         }
+
+    def restore(self, state: dict[str, Any]) -> None:
+        """Load a :meth:`state` (of the same config) into this freshly created trainer."""
+        if state["rl_buffer"] is None:
+            raise CheckpointError("checkpoint has no replay buffers; it cannot be resumed exactly")
+        for k in ("iteration", "phase", "train_done", "env_steps", "grad_steps", "log_rows"):
+            setattr(self, k, state[k])
+        self.loss_sums = dict(state["loss_sums"])
+        self.iter_times = dict(state["iter_times"])
+        self.last_eval = dict(state["last_eval"])
+        self.agent.load_full_state(state["agent"])
+        self.rngs.load_state(state["rngs"])
+        self.split = TaskSplit(np.asarray(state["split"]["train"]), np.asarray(state["split"]["test"]))
+        self.rl_buffer.load_state_dict(state["rl_buffer"])
+        self.enc_buffer.load_state_dict(state["enc_buffer"])
+
+
+class CheckpointError(ValueError):
+    """A checkpoint cannot be used: truncated, corrupted, from another config or format version."""
+
+
+class NonFiniteError(RuntimeError):
+    """A loss or a parameter became NaN or infinite."""
+
+
+class TrainingInterrupted(RuntimeError):
+    """SIGINT or SIGTERM arrived; a checkpoint was written and the run can be resumed."""
+
+    def __init__(self, signum: int, run_dir: Path) -> None:
+        self.signum = signum
+        super().__init__(
+            f"interrupted by {signal.Signals(signum).name}; checkpoint written; "
+            f"resume with: metarelabel train --resume {run_dir}"
+        )
+
+
+def load_checkpoint(path: Path, cfg: RunConfig) -> dict[str, Any]:
+    """Read and check a checkpoint: readable, current format, made with ``cfg``. Raises CheckpointError."""
+    try:
+        state = torch.load(path, map_location="cpu", weights_only=False)
+    except Exception as e:  # torch raises many types for a damaged file
+        raise CheckpointError(f"checkpoint {path} is truncated or corrupted ({type(e).__name__}: {e})") from e
+    if not isinstance(state, dict) or "format" not in state:
+        raise CheckpointError(f"{path} is not a metarelabel checkpoint")
+    if state["format"] != CHECKPOINT_FORMAT:
+        raise CheckpointError(
+            f"checkpoint {path} has format version {state['format']}, this version reads {CHECKPOINT_FORMAT}"
+        )
+    if state.get("config_hash") != config_hash(cfg):
+        raise CheckpointError(f"checkpoint {path} was made with another config than {path.parent.parent}/config.json")
+    return state
+
+
+class _StopRequest:
+    """SIGINT/SIGTERM set a flag; the loop checkpoints and stops at its next safe point (within one step)."""
+
+    def __init__(self) -> None:
+        self.signum: int | None = None
+        self._old: dict[int, Any] = {}
+
+    def __enter__(self) -> _StopRequest:
+        if threading.current_thread() is threading.main_thread():
+            for sig in (signal.SIGINT, signal.SIGTERM):
+                self._old[sig] = signal.signal(sig, self._handle)
+        return self
+
+    def _handle(self, signum: int, frame: Any) -> None:
+        self.signum = signum
+
+    def __exit__(self, *exc: object) -> None:
+        for sig, old in self._old.items():
+            signal.signal(sig, old)
 
 
 RUN_ARTIFACTS = ("config.json", "tasks.npz", "progress.csv", "eval.json", "learning_curve.png", "tb", "checkpoints")
@@ -257,92 +365,151 @@ class TrainResult:
 
 
 def train(
-    cfg: RunConfig,
+    cfg: RunConfig | None = None,
     run_dir: Path | str | None = None,
     overwrite: bool = False,
+    resume: bool = False,
     on_iteration: Callable[[int, dict[str, float]], None] | None = None,
     quiet: bool = False,
 ) -> TrainResult:
     """Meta-train ``cfg`` into ``run_dir`` and evaluate; see the module docstring.
 
     Args:
-        cfg: the run's config (validated before any work starts).
+        cfg: the run's config (validated before any work starts). With ``resume`` it must be None or equal to
+            the run's ``config.json``.
         run_dir: output directory; default ``runs/<family>/<algo>/<timestamp>_s<seed>``. Must not exist unless
-            ``overwrite``.
+            ``overwrite`` or ``resume``.
         overwrite: replace an existing run directory's contents.
+        resume: continue the run in ``run_dir`` from its last checkpoint, exactly (``docs/reliability.md``).
         on_iteration: called with ``(iteration, row)`` after each logged row.
         quiet: no progress bar and no final table.
+
+    Raises:
+        ConfigError, CheckpointError, FileExistsError: bad input, before any work starts.
+        TrainingInterrupted: SIGINT/SIGTERM arrived; a checkpoint was written first.
+        NonFiniteError: a loss or parameter became NaN/inf; a diagnostic checkpoint was written.
     """
-    cfg = validate(cfg)
-    run_dir = Path(run_dir) if run_dir is not None else default_run_dir(cfg)
-    if run_dir.exists() and any(run_dir.iterdir()) and not overwrite:
-        raise FileExistsError(f"run directory {run_dir} exists; pass --overwrite (or choose another --run-dir)")
+    state = None
+    if resume:
+        if run_dir is None:
+            raise ConfigError("resume needs the run directory")
+        run_dir = Path(run_dir)
+        cfg_path = run_dir / "config.json"
+        if not cfg_path.exists():
+            raise ConfigError(f"cannot resume {run_dir}: no config.json (not a run directory)")
+        saved = validate(from_dict(json.loads(cfg_path.read_text())))
+        if cfg is not None and validate(cfg) != saved:
+            raise ConfigError(f"cannot resume {run_dir} with a different config (drop the overrides)")
+        cfg = saved
+        ckpt = run_dir / "checkpoints" / "last.pt"
+        state = load_checkpoint(ckpt, cfg) if ckpt.exists() else None
+    else:
+        if cfg is None:
+            raise ConfigError("train() needs a config")
+        cfg = validate(cfg)
+        run_dir = Path(run_dir) if run_dir is not None else default_run_dir(cfg)
+        if run_dir.exists() and any(run_dir.iterdir()) and not overwrite:
+            raise FileExistsError(
+                f"run directory {run_dir} exists; pass --resume to continue it or --overwrite to replace it"
+            )
     torch.set_num_threads(cfg.num_threads)
     tr = Trainer.create(cfg)
-    if overwrite:
-        _remove_run_artifacts(run_dir)
-    run_dir.mkdir(parents=True, exist_ok=True)
-    atomic_write_json(run_dir / "config.json", to_dict(cfg))
-    np.savez(run_dir / "tasks.npz", train=tr.split.train, test=tr.split.test)
+    if state is not None:
+        tr.restore(state)
+    if not resume:
+        if overwrite:
+            _remove_run_artifacts(run_dir)
+        run_dir.mkdir(parents=True, exist_ok=True)
+        atomic_write_json(run_dir / "config.json", to_dict(cfg))
+        np.savez(run_dir / "tasks.npz", train=tr.split.train, test=tr.split.test)
     (run_dir / "checkpoints").mkdir(exist_ok=True)
+    ckpt_path = run_dir / "checkpoints" / "last.pt"
 
+    n_it = cfg.collect.num_iterations
+    n_steps = cfg.collect.num_train_steps_per_itr
     bar = None
     if cfg.progress_bar and not quiet:
         from tqdm import tqdm
 
-        bar = tqdm(total=cfg.collect.num_iterations, desc=f"{cfg.algo} {cfg.env.family}", unit="it")
-    start = time.perf_counter()
-    last_eval: dict[str, float] = {}
+        bar = tqdm(total=n_it, initial=tr.iteration, desc=f"{cfg.algo} {cfg.env.family}", unit="it")
+    start = time.perf_counter() - tr.iter_times.get("elapsed", 0.0)
     results: dict[str, AdaptationResult] = {}
-    with RunLogger(run_dir, tensorboard=cfg.tensorboard) as logger:
-        n_it = cfg.collect.num_iterations
-        for it in range(n_it):
-            tr.iteration = it
+
+    def checkpoint(path: Path = ckpt_path) -> None:
+        tr.iter_times["elapsed"] = time.perf_counter() - start
+        atomic_torch_save(tr.state(), path)
+
+    with RunLogger(run_dir, tensorboard=cfg.tensorboard, resume=resume) as logger, _StopRequest() as stop:
+        if resume:
+            logger.truncate_after(tr.log_rows)  # rows written after the checkpoint are redone
+
+        def stop_if_requested() -> None:
+            if stop.signum is not None:
+                checkpoint()
+                raise TrainingInterrupted(stop.signum, run_dir)
+
+        while tr.iteration < n_it:
+            it = tr.iteration
             # -- collect -> store
-            t0 = time.perf_counter()
-            tr.collect_iteration()
-            t1 = time.perf_counter()
-            # -- sample -> update
-            losses = tr.train_steps(cfg.collect.num_train_steps_per_itr)
-            t2 = time.perf_counter()
+            if tr.phase == "collect":
+                t0 = time.perf_counter()
+                tr.collect_iteration()
+                tr.iter_times["collect"] = time.perf_counter() - t0
+                tr.iter_times["train"] = 0.0
+                tr.phase, tr.train_done, tr.loss_sums = "train", 0, {}
+            # -- sample -> update (interruptible between gradient steps)
+            while tr.train_done < n_steps:
+                stop_if_requested()
+                t0 = time.perf_counter()
+                tr.train_step()
+                tr.iter_times["train"] += time.perf_counter() - t0
+            bad = tr.non_finite()
+            if bad is not None:
+                diag = run_dir / "checkpoints" / f"diagnostic_it{it}.pt"
+                checkpoint(diag)
+                raise NonFiniteError(
+                    f"non-finite {bad} at iteration {it}; last good checkpoint {ckpt_path}, diagnostic {diag}"
+                )
             # -- evaluate
+            t0 = time.perf_counter()
             if it % cfg.eval.every == 0 or it == n_it - 1:
                 eval_row, results = tr.evaluate()
-                last_eval = eval_row
+                tr.last_eval = eval_row
             else:
-                eval_row = _eval_keys_nan(last_eval)
-            t3 = time.perf_counter()
-            tr.timers["collect"] += t1 - t0
-            tr.timers["train"] += t2 - t1
-            tr.timers["eval"] += t3 - t2
+                eval_row = _eval_keys_nan(tr.last_eval)
+            eval_s = time.perf_counter() - t0
             # -- log
             row: dict[str, float] = {
                 "Iteration": it,
                 "Number of env steps total": tr.env_steps,
                 "Number of train steps total": tr.grad_steps,
-                **losses,
+                **tr.loss_means(n_steps),
                 **eval_row,
-                "time/collect_s": t1 - t0,
-                "time/train_s": t2 - t1,
-                "time/eval_s": t3 - t2,
+                "time/collect_s": tr.iter_times["collect"],
+                "time/train_s": tr.iter_times["train"],
+                "time/eval_s": eval_s,
                 "time/total_s": time.perf_counter() - start,
             }
             logger.log(row, step=tr.env_steps)
+            tr.log_rows += 1
             if on_iteration is not None:
                 on_iteration(it, row)
             # -- checkpoint
-            tr.iteration = it + 1
-            if (it + 1) % cfg.checkpoint_every == 0 or it == n_it - 1:
-                atomic_torch_save(tr.state(), run_dir / "checkpoints" / "last.pt")
+            tr.iteration, tr.phase, tr.train_done, tr.loss_sums = it + 1, "collect", 0, {}
+            if tr.iteration % cfg.checkpoint_every == 0 or tr.iteration == n_it:
+                checkpoint()
             if bar is not None:
                 bar.update(1)
                 bar.set_postfix(
-                    test_return=f"{last_eval.get('AverageReturn_all_test_tasks', float('nan')):.2f}",
-                    success=f"{last_eval.get('eval_test/success_last', float('nan')):.0%}",
+                    test_return=f"{tr.last_eval.get('AverageReturn_all_test_tasks', float('nan')):.2f}",
+                    success=f"{tr.last_eval.get('eval_test/success_last', float('nan')):.0%}",
                 )
+            stop_if_requested()
     if bar is not None:
         bar.close()
-    atomic_write_json(run_dir / "eval.json", eval_json(results, last_eval, cfg))
+    if not results:  # resumed a finished run: evaluate the final agent again
+        _, results = tr.evaluate()
+    atomic_write_json(run_dir / "eval.json", eval_json(results, tr.last_eval, cfg))
     try:
         from metarelabel.plot import plot_runs
 
@@ -352,4 +519,4 @@ def train(
     if not quiet:
         print(f"\nFinal evaluation ({cfg.reward.eval} return, {run_dir}):")
         print(format_eval_table(results))
-    return TrainResult(run_dir, last_eval, results)
+    return TrainResult(run_dir, tr.last_eval, results)
