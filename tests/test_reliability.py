@@ -213,3 +213,12 @@ def test_fuzzed_config_input_exits_2_without_traceback(key, value, monkeypatch, 
         assert code == 2, err
         assert err.startswith("metarelabel: error:") and "Traceback" not in err
         assert len(err.strip().splitlines()) == 1
+
+
+def test_checkpoint_without_buffers_is_smaller_and_not_resumable(tmp_path):
+    full, light = tmp_path / "full", tmp_path / "light"
+    train(tiny_config(), run_dir=full, quiet=True)
+    train(tiny_config(checkpoint_buffers="false"), run_dir=light, quiet=True)
+    assert (light / "checkpoints/last.pt").stat().st_size < (full / "checkpoints/last.pt").stat().st_size
+    with pytest.raises(CheckpointError, match="no replay buffers"):
+        train(None, run_dir=light, resume=True, quiet=True)

@@ -156,6 +156,8 @@ class RunConfig:
     """torch intra-op threads on CPU (1 is the steadiest on small shared machines)."""
     checkpoint_every: int = 10
     """Write a checkpoint every this many iterations (and after the last one)."""
+    checkpoint_buffers: bool = True
+    """Store the replay buffers in checkpoints; without them a run cannot be resumed exactly (--resume refuses)."""
     tensorboard: bool = True
     """Also write TensorBoard event files."""
     progress_bar: bool = True
@@ -510,13 +512,13 @@ def to_dict(cfg: Any) -> dict[str, Any]:
     return dataclasses.asdict(cfg)
 
 
-def from_dict(d: Mapping[str, Any], cls: type = RunConfig) -> Any:
-    """Rebuild a config from :func:`to_dict` output, with the same type checks as overrides."""
+def from_dict(d: Mapping[str, Any]) -> RunConfig:
+    """Rebuild a :class:`RunConfig` from :func:`to_dict` output (or a JSON file), with the override type checks."""
     if not isinstance(d, Mapping):
-        raise ConfigError(f"expected a mapping for {cls.__name__}, got {type(d).__name__}")
-    cfg = cls()
+        raise ConfigError(f"a config must be a JSON object, got {type(d).__name__}")
+    cfg = RunConfig()
     for k, v in d.items():
-        cfg = _set(cfg, [k], v, k) if cls is RunConfig else cfg
+        cfg = _set(cfg, [k], v, k)
     return cfg
 
 

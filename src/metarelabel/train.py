@@ -236,7 +236,9 @@ class Trainer:
     def restore(self, state: dict[str, Any]) -> None:
         """Load a :meth:`state` (of the same config) into this freshly created trainer."""
         if state["rl_buffer"] is None:
-            raise CheckpointError("checkpoint has no replay buffers; it cannot be resumed exactly")
+            raise CheckpointError(
+                "checkpoint has no replay buffers (checkpoint_buffers=false); it cannot be resumed exactly"
+            )
         for k in ("iteration", "phase", "train_done", "env_steps", "grad_steps", "log_rows"):
             setattr(self, k, state[k])
         self.loss_sums = dict(state["loss_sums"])
@@ -437,7 +439,7 @@ def train(
 
     def checkpoint(path: Path = ckpt_path) -> None:
         tr.iter_times["elapsed"] = time.perf_counter() - start
-        atomic_torch_save(tr.state(), path)
+        atomic_torch_save(tr.state(include_buffers=cfg.checkpoint_buffers), path)
 
     with RunLogger(run_dir, tensorboard=cfg.tensorboard, resume=resume) as logger, _StopRequest() as stop:
         if resume:
