@@ -118,9 +118,16 @@ def cmd_list(args: argparse.Namespace) -> int:
     for name in family_names():
         presets = ", ".join(PRESETS.get(name, {})) or "-"
         print(f"  {name:<20} presets: {presets}")
-    print("algorithms:")
-    for a in ALGOS:
-        print(f"  {a}")
+    from metarelabel.relabel import ALIASES, STRATEGIES
+
+    print("algorithms (and the relabel strategy each means):")
+    for a, strategy in ALGOS.items():
+        print(f"  {a:<20} relabel.strategy={strategy}")
+    print("relabel strategies:")
+    for name, cls in STRATEGIES.items():
+        aliases = ", ".join(k for k, v in ALIASES.items() if v == name)
+        doc = (cls.__doc__ or sys.modules[cls.__module__].__doc__ or "").strip().splitlines()[0]
+        print(f"  {name:<20} {doc}" + (f" (aliases: {aliases})" if aliases else ""))
     print("gymnasium ids:")
     for gid in GYM_ENVS:
         print(f"  {gid}")

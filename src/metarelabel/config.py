@@ -90,6 +90,30 @@ class RewardConfig:
 
 
 @dataclass(frozen=True)
+class RelabelConfig:
+    """Relabeling strategy of the meta-batch (``relabel/``). ``none`` is PEARL."""
+
+    strategy: str = "none"
+    """Strategy name: none, htr-ser (Single Episode Relabeling), htr-ec (Episode Clustering); aliases ser, ec."""
+    k: float = 0.8
+    """Relabeling probability K per task slot of a meta-batch (HTR §5.3: 0.5-0.8 work)."""
+    k_anneal_iterations: int = 0
+    """Anneal K linearly to 0 over this many iterations (0 = constant K; HTR §4.4)."""
+    hindsight_state: Literal["final", "future"] = "final"
+    """SER: hindsight task from the episode's last transition (final) or a uniformly random one (future)."""
+    only_unrewarded: bool = False
+    """SER: relabel only tasks whose collected data never held a non-zero true reward (HTR §4.4)."""
+    ec_cell_size: float = 0.2
+    """EC: side of the grid cells that discretise the task space into hindsight tasks."""
+    ec_max_cells: int = 1024
+    """EC: most hindsight buffers kept; episodes of further cells are dropped (counted)."""
+    ec_buffer_size: int = 20_000
+    """EC: capacity of each hindsight buffer (a ring: the most recent transitions)."""
+    ec_exploration_ratio: float = 1.0
+    """EC: other episodes added (relabelled) per episode that reached a cell, to keep exploratory data."""
+
+
+@dataclass(frozen=True)
 class CollectConfig:
     """Meta-training schedule and data collection (oyster ``algo_params``)."""
 
@@ -148,6 +172,7 @@ class RunConfig:
     env: EnvConfig = field(default_factory=EnvConfig)
     agent: AgentConfig = field(default_factory=AgentConfig)
     reward: RewardConfig = field(default_factory=RewardConfig)
+    relabel: RelabelConfig = field(default_factory=RelabelConfig)
     collect: CollectConfig = field(default_factory=CollectConfig)
     eval: EvalConfig = field(default_factory=EvalConfig)
     device: str = "auto"
@@ -166,7 +191,8 @@ class RunConfig:
 
 # --------------------------------------------------------------------------------------------- presets
 
-ALGOS: tuple[str, ...] = ("pearl",)
+ALGOS: dict[str, str] = {"pearl": "none", "htr-ser": "htr-ser", "htr-ec": "htr-ec"}
+"""Algorithm name -> the relabel strategy it means (HTR = PEARL + hindsight task relabeling)."""
 PRESET_NAMES: tuple[str, ...] = ("paper", "fast")
 
 
@@ -223,9 +249,19 @@ def _point_robot_fast(cfg: RunConfig) -> RunConfig:
     )
 
 
+def _sparse(preset: Callable[[RunConfig], RunConfig]) -> Callable[[RunConfig], RunConfig]:
+    """The same preset, trained and evaluated on the sparse reward only (HTR's setting)."""
+
+    def apply(cfg: RunConfig) -> RunConfig:
+        return replace(preset(cfg), reward=RewardConfig(rl="sparse", context="sparse", eval="sparse"))
+
+    apply.__doc__ = f"{preset.__doc__} Sparse reward everywhere."
+    return apply
+
+
 PRESETS: dict[str, dict[str, Callable[[RunConfig], RunConfig]]] = {
     "point-robot": {"paper": _point_robot_paper, "fast": _point_robot_fast},
-    "point-robot-far": {"paper": _point_robot_paper, "fast": _point_robot_fast},
+    "point-robot-far": {"paper": _sparse(_point_robot_paper), "fast": _sparse(_point_robot_fast)},
 }
 
 
@@ -239,6 +275,7 @@ def make_config(family: str = "point-robot", preset: str = "fast", algo: str = "
         raise ConfigError(_unknown("algo", algo, list(ALGOS)))
     cfg = RunConfig(algo=algo, preset=preset, env=EnvConfig(family=family))
     cfg = PRESETS[family][preset](cfg)
+    cfg = replace(cfg, relabel=replace(cfg.relabel, strategy=ALGOS[algo]))
     if top:
         cfg = apply_overrides(cfg, {k: v for k, v in top.items()})
     return cfg
@@ -424,6 +461,7 @@ def validate(cfg: RunConfig) -> RunConfig:
 
     if cfg.algo not in ALGOS:
         raise ConfigError(_unknown("algo", cfg.algo, list(ALGOS)))
+    _check_relabel(cfg)
     for name in (
         "latent_dim",
         "net_size",
@@ -488,6 +526,32 @@ def validate(cfg: RunConfig) -> RunConfig:
             f"collect.num_tasks_sample ({c.num_tasks_sample}) exceeds env.n_train_tasks ({cfg.env.n_train_tasks})"
         )
     return cfg
+
+
+def _check_relabel(cfg: RunConfig) -> None:
+    from metarelabel.relabel.registry import canonical
+
+    r = cfg.relabel
+    try:
+        strategy = canonical(r.strategy)
+    except ValueError as e:
+        raise ConfigError(f"relabel.strategy: {e}") from e
+    if strategy != ALGOS[cfg.algo]:
+        raise ConfigError(
+            f"relabel.strategy={r.strategy!r} contradicts algo={cfg.algo!r} (which means {ALGOS[cfg.algo]!r}); "
+            f"choose the algorithm with --algo ({', '.join(ALGOS)})"
+        )
+    if not 0.0 <= r.k <= 1.0:
+        raise ConfigError(f"relabel.k: must be in [0, 1], got {r.k!r}")
+    if r.k_anneal_iterations < 0:
+        raise ConfigError(f"relabel.k_anneal_iterations: must be >= 0, got {r.k_anneal_iterations!r}")
+    if not r.ec_cell_size > 0:
+        raise ConfigError(f"relabel.ec_cell_size: must be > 0, got {r.ec_cell_size!r}")
+    for name in ("ec_max_cells", "ec_buffer_size"):
+        if getattr(r, name) < 1:
+            raise ConfigError(f"relabel.{name}: must be > 0, got {getattr(r, name)!r}")
+    if not r.ec_exploration_ratio >= 0:
+        raise ConfigError(f"relabel.ec_exploration_ratio: must be >= 0, got {r.ec_exploration_ratio!r}")
 
 
 def _check_family(env: EnvConfig) -> None:

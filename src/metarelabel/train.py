@@ -31,6 +31,7 @@ from metarelabel.envs.registry import make_family
 from metarelabel.evaluate import AdaptationResult, adapt_online
 from metarelabel.io import atomic_torch_save, atomic_write_json
 from metarelabel.logger import RunLogger
+from metarelabel.relabel import Relabeler, ReplayView, make_relabeler
 from metarelabel.utils import RunRngs, resolve_device
 
 CHECKPOINT_FORMAT = 1
@@ -72,6 +73,7 @@ class Trainer:
     rngs: RunRngs
     device: torch.device
     envs: EnvPool
+    relabeler: Relabeler
     iteration: int = 0
     """Index of the iteration in progress (== number of completed iterations at an iteration boundary)."""
     phase: str = "collect"
@@ -84,6 +86,8 @@ class Trainer:
     """Rows of ``progress.csv`` that belong to completed iterations."""
     loss_sums: dict[str, torch.Tensor] = field(default_factory=dict)
     """Running sums of this iteration's loss diagnostics (averaged into its row)."""
+    diag_sums: dict[str, list[float]] = field(default_factory=dict)
+    """Relabeling diagnostics of this iteration: key -> [sum, count] over the steps where the value was defined."""
     iter_times: dict[str, float] = field(default_factory=lambda: {"collect": 0.0, "train": 0.0})
     last_eval: dict[str, float] = field(default_factory=dict)
 
@@ -106,7 +110,11 @@ class Trainer:
         c = cfg.collect
         rl = TaskReplay(n_train, c.replay_buffer_size, family.obs_dim, family.action_dim, family.reward_kinds)
         enc = TaskReplay(n_train, c.replay_buffer_size, family.obs_dim, family.action_dim, family.reward_kinds)
-        return cls(cfg, family, split, agent, rl, enc, rngs, device, EnvPool(family))
+        view = ReplayView(
+            family, split.train, rl, enc, c.batch_size, c.embedding_batch_size, cfg.reward.rl, cfg.reward.context
+        )
+        relabeler = make_relabeler(cfg.relabel, view, rngs.relabel)
+        return cls(cfg, family, split, agent, rl, enc, rngs, device, EnvPool(family), relabeler)
 
     @property
     def act_rng(self) -> RolloutRng:
@@ -133,6 +141,7 @@ class Trainer:
             self.rl_buffer.add(task_ids, eps)
             if add_to_enc:
                 self.enc_buffer.add(task_ids, eps)
+            self.relabeler.observe(task_ids, eps)
             self.env_steps += int(eps.valid.sum())
             if use_posterior:
                 post = self.infer_from_buffer(task_ids)
@@ -163,23 +172,30 @@ class Trainer:
         """One gradient step on a fresh meta-batch; its diagnostics are added to :attr:`loss_sums`."""
         c = self.cfg.collect
         ids = self.rngs.sample.integers(0, self.split.train.shape[0], size=c.meta_batch)
-        rl = self.rl_buffer.sample(ids, c.batch_size, self.rngs.sample, self.cfg.reward.rl)
-        ctx = self.enc_buffer.sample_context(ids, c.embedding_batch_size, self.rngs.sample, self.cfg.reward.context)
-        info = self.agent.update(rl.to_torch(self.device), ctx.to_torch(self.device), self.rngs.train)
+        batch, diag = self.relabeler.sample(ids, self.rngs.sample, self.iteration)
+        info = self.agent.update(batch.rl.to_torch(self.device), batch.context.to_torch(self.device), self.rngs.train)
         for k, v in info.items():
             self.loss_sums[k] = self.loss_sums[k] + v if k in self.loss_sums else v.clone()
+        for k, x in diag.items():
+            acc = self.diag_sums.setdefault(k, [0.0, 0])
+            if math.isfinite(x):
+                acc[0] += x
+                acc[1] += 1
         self.grad_steps += 1
         self.train_done += 1
 
     def train_steps(self, n: int) -> dict[str, float]:
         """``n`` gradient steps; returns the mean diagnostics of those steps."""
-        self.loss_sums = {}
+        self.loss_sums, self.diag_sums = {}, {}
         for _ in range(n):
             self.train_step()
         return self.loss_means(n)
 
     def loss_means(self, n: int) -> dict[str, float]:
-        return {k: float(v) / max(n, 1) for k, v in self.loss_sums.items()}
+        """Per-step means of this iteration's loss and relabeling diagnostics."""
+        out = {k: float(v) / max(n, 1) for k, v in self.loss_sums.items()}
+        out.update({k: s / c if c else float("nan") for k, (s, c) in self.diag_sums.items()})
+        return out
 
     def non_finite(self) -> str | None:
         """Name of the first non-finite loss diagnostic or parameter tensor, else None."""
@@ -224,6 +240,8 @@ class Trainer:
             "grad_steps": self.grad_steps,
             "log_rows": self.log_rows,
             "loss_sums": dict(self.loss_sums),
+            "diag_sums": {k: list(v) for k, v in self.diag_sums.items()},
+            "relabeler": self.relabeler.state_dict(),
             "iter_times": dict(self.iter_times),
             "last_eval": dict(self.last_eval),
             "agent": self.agent.full_state(),
@@ -242,6 +260,8 @@ class Trainer:
         for k in ("iteration", "phase", "train_done", "env_steps", "grad_steps", "log_rows"):
             setattr(self, k, state[k])
         self.loss_sums = dict(state["loss_sums"])
+        self.diag_sums = {k: list(v) for k, v in state["diag_sums"].items()}
+        self.relabeler.load_state_dict(state["relabeler"])
         self.iter_times = dict(state["iter_times"])
         self.last_eval = dict(state["last_eval"])
         self.agent.load_full_state(state["agent"])
@@ -458,7 +478,7 @@ def train(
                 tr.collect_iteration()
                 tr.iter_times["collect"] = time.perf_counter() - t0
                 tr.iter_times["train"] = 0.0
-                tr.phase, tr.train_done, tr.loss_sums = "train", 0, {}
+                tr.phase, tr.train_done, tr.loss_sums, tr.diag_sums = "train", 0, {}, {}
             # -- sample -> update (interruptible between gradient steps)
             while tr.train_done < n_steps:
                 stop_if_requested()
@@ -497,7 +517,7 @@ def train(
             if on_iteration is not None:
                 on_iteration(it, row)
             # -- checkpoint
-            tr.iteration, tr.phase, tr.train_done, tr.loss_sums = it + 1, "collect", 0, {}
+            tr.iteration, tr.phase, tr.train_done, tr.loss_sums, tr.diag_sums = it + 1, "collect", 0, {}, {}
             if tr.iteration % cfg.checkpoint_every == 0 or tr.iteration == n_it:
                 checkpoint()
             if bar is not None:

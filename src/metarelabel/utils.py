@@ -32,6 +32,7 @@ class RunRngs:
         act: latents and action noise during training collection.
         train: latents and action noise inside gradient steps.
         eval_torch: latents during evaluation.
+        relabel: the relabeling strategy's own decisions (so ``none`` and K = 0 consume identical randomness).
     """
 
     tasks: np.random.Generator
@@ -42,20 +43,22 @@ class RunRngs:
     act: torch.Generator
     train: torch.Generator
     eval_torch: torch.Generator
+    relabel: np.random.Generator
 
-    _NP = ("tasks", "collect_env", "sample", "eval")
+    _NP = ("tasks", "collect_env", "sample", "eval", "relabel")
     _TORCH = ("init", "act", "train", "eval_torch")
 
     @classmethod
     def from_seed(cls, seed: int, device: torch.device) -> RunRngs:
-        children = np.random.SeedSequence(seed).spawn(8)
+        children = np.random.SeedSequence(seed).spawn(9)  # child i is the same whatever the count
         nps = [np.random.default_rng(c) for c in children[:4]]
         gens = []
-        for c in children[4:]:
+        for c in children[4:8]:
             g = torch.Generator(device=device)
             g.manual_seed(int(c.generate_state(1, np.uint64)[0] >> np.uint64(1)))
             gens.append(g)
-        return cls(nps[0], nps[1], nps[2], nps[3], gens[0], gens[1], gens[2], gens[3])
+        relabel = np.random.default_rng(children[8])
+        return cls(nps[0], nps[1], nps[2], nps[3], gens[0], gens[1], gens[2], gens[3], relabel)
 
     def state(self) -> dict[str, Any]:
         out: dict[str, Any] = {k: getattr(self, k).bit_generator.state for k in self._NP}

@@ -46,7 +46,7 @@ class Episodes:
 
 @dataclass(frozen=True)
 class Transitions:
-    """A batch of transitions grouped by task: every array is ``[T, B, ...]`` (numpy or torch).
+    """A batch of transitions grouped by task: every array is ``[T, B, ...]`` (numpy; see TorchTransitions).
 
     Attributes:
         obs: ``[T, B, obs_dim]``.
@@ -58,30 +58,29 @@ class Transitions:
         log_prob: ``[T, B]`` behaviour policy log-probability of ``action``.
     """
 
-    obs: np.ndarray | torch.Tensor
-    action: np.ndarray | torch.Tensor
-    reward: np.ndarray | torch.Tensor
-    next_obs: np.ndarray | torch.Tensor
-    terminated: np.ndarray | torch.Tensor
-    truncated: np.ndarray | torch.Tensor
-    log_prob: np.ndarray | torch.Tensor
+    obs: np.ndarray
+    action: np.ndarray
+    reward: np.ndarray
+    next_obs: np.ndarray
+    terminated: np.ndarray
+    truncated: np.ndarray
+    log_prob: np.ndarray
 
     def to_torch(self, device: torch.device) -> TorchTransitions:
         """Convert every field to a float32 tensor on ``device`` (one copy per field)."""
         out = {}
         for f in fields(self):
-            v = getattr(self, f.name)
-            t = v if isinstance(v, torch.Tensor) else torch.from_numpy(np.ascontiguousarray(v, dtype=np.float32))
-            out[f.name] = t.to(device=device, dtype=torch.float32, non_blocking=True)
+            t = torch.from_numpy(np.ascontiguousarray(getattr(self, f.name), dtype=np.float32))
+            out[f.name] = t.to(device=device, non_blocking=True)
         return TorchTransitions(**out)
 
-    def with_reward(self, reward: np.ndarray | torch.Tensor) -> Transitions:
+    def with_reward(self, reward: np.ndarray) -> Transitions:
         return replace(self, reward=reward)
 
 
 @dataclass(frozen=True)
-class TorchTransitions(Transitions):
-    """:class:`Transitions` whose fields are float32 tensors on the training device."""
+class TorchTransitions:
+    """:class:`Transitions` as float32 tensors ``[T, B, ...]`` on the training device (same fields)."""
 
     obs: torch.Tensor
     action: torch.Tensor

@@ -1,0 +1,140 @@
+"""HTR with Episode Clustering (Packer et al. 2021, §4.3, appendix B.3, Algorithm 2).
+
+Relabeling happens at data-generation time. Every collected episode is mapped to a hindsight task, the one its last
+transition achieved. That task is discretised into a grid cell of side ``relabel.ec_cell_size`` in task space. The
+episode, with its rewards recomputed under the cell's task (the cell centre), goes into that cell's *hindsight
+buffer*. At sampling time, each task slot of the meta-batch swaps its real task buffer for a random non-empty
+hindsight buffer with probability K. Its RL batch and its context batch are then both drawn from that buffer, as
+PEARL draws them from a task's buffers.
+
+Balance (the appendix warns that it matters): the real task buffers hold mostly low-reward exploratory
+episodes, while a hindsight buffer built only from episodes that reached its cell would hold only successes. So
+with each episode that reaches a cell, ``relabel.ec_exploration_ratio`` other episodes of the same collection batch
+are added to that cell's buffer as well, relabelled under the cell's task (mostly zero reward). The ratio is an
+expected count: its fractional part is realised at random. A ratio of 1 makes a hindsight buffer about half
+successes.
+
+The hindsight buffers are this strategy's own storage. The real buffers are never written.
+"""
+
+from __future__ import annotations
+
+from typing import Any
+
+import numpy as np
+
+from metarelabel.data.replay import TaskReplay
+from metarelabel.data.types import Episodes
+from metarelabel.relabel.base import MetaBatch, Relabeler, replace_slots, reward_diagnostics, standard_batches
+
+
+class EpisodeClustering(Relabeler):
+    name = "htr-ec"
+
+    def __init__(self, *args: Any, **kwargs: Any) -> None:
+        super().__init__(*args, **kwargs)
+        fam = self.view.family
+        self.buffers = TaskReplay(
+            self.cfg.ec_max_cells,
+            self.cfg.ec_buffer_size,
+            fam.obs_dim,
+            fam.action_dim,
+            fam.reward_kinds,
+            initial_capacity=min(256, self.cfg.ec_buffer_size),
+        )
+        self.cell_keys: dict[tuple[int, ...], int] = {}
+        self.cell_tasks = np.zeros((self.cfg.ec_max_cells, fam.task_dim))
+        self.dropped = 0  # episodes whose cell could not get a buffer (ec_max_cells reached)
+
+    def cell_key(self, tasks: np.ndarray) -> np.ndarray:
+        """``[n, task_dim]`` integer grid cell of each task."""
+        return np.floor(np.asarray(tasks) / self.cfg.ec_cell_size).astype(np.int64)
+
+    def _row(self, key: np.ndarray) -> int:
+        k = tuple(int(x) for x in key)
+        row = self.cell_keys.get(k)
+        if row is None:
+            if len(self.cell_keys) >= self.cfg.ec_max_cells:
+                return -1
+            row = len(self.cell_keys)
+            self.cell_keys[k] = row
+            self.cell_tasks[row] = (np.asarray(key, dtype=np.float64) + 0.5) * self.cfg.ec_cell_size
+        return row
+
+    def observe(self, task_ids: np.ndarray, episodes: Episodes) -> None:
+        fam = self.view.family
+        n = episodes.n
+        rows_n = np.arange(n)
+        last = episodes.lengths - 1
+        hind = fam.hindsight_task(
+            episodes.obs[rows_n, last], episodes.action[rows_n, last], episodes.next_obs[rows_n, last]
+        )
+        cells = np.array([self._row(k) for k in self.cell_key(hind)], dtype=np.int64)
+        # (buffer row, episode index) pairs: each episode into its own cell, plus exploratory episodes
+        dest, src = [cells], [rows_n]
+        ratio = self.cfg.ec_exploration_ratio
+        if n > 1 and ratio > 0:
+            extra = np.floor(ratio).astype(int) + (self.rng.random(n) < ratio - np.floor(ratio))
+            owner = np.repeat(rows_n, extra)
+            other = (owner + 1 + self.rng.integers(0, n - 1, size=owner.size)) % n  # any episode but the owner
+            dest.append(cells[owner])
+            src.append(other)
+        d, s = np.concatenate(dest), np.concatenate(src)
+        keep = d >= 0
+        self.dropped += int((~keep[:n]).sum())
+        d, s = d[keep], s[keep]
+        if d.size == 0:
+            return
+        tasks = self.cell_tasks[d][:, None, :]
+        obs, act, nxt = episodes.obs[s], episodes.action[s], episodes.next_obs[s]
+        valid = episodes.valid[s]
+        rewards = {k: (fam.reward(tasks, obs, act, nxt, k) * valid).astype(np.float32) for k in fam.reward_kinds}
+        succ = fam.success(tasks, obs, act, nxt) & valid
+        relabelled = Episodes(
+            obs=obs,
+            action=act,
+            rewards=rewards,
+            next_obs=nxt,
+            terminated=episodes.terminated[s],
+            truncated=episodes.truncated[s],
+            log_prob=episodes.log_prob[s],
+            success=succ,
+            valid=valid,
+        )
+        self.buffers.add(d, relabelled)
+
+    def sample(
+        self, task_ids: np.ndarray, rng: np.random.Generator, iteration: int
+    ) -> tuple[MetaBatch, dict[str, float]]:
+        v = self.view
+        k = self.k_at(iteration)
+        relabel = self.rng.random(len(task_ids)) < k
+        rl, ctx = standard_batches(v, task_ids, rng)
+        tasks = v.train_tasks[task_ids].copy()
+        filled = np.flatnonzero(self.buffers.sizes > 0)
+        if filled.size == 0:
+            relabel[:] = False
+        if relabel.any():
+            rows = filled[self.rng.integers(0, filled.size, size=int(relabel.sum()))]
+            rl = replace_slots(rl, relabel, self.buffers.sample(rows, v.batch_size, self.rng, v.rl_reward))
+            ctx = replace_slots(ctx, relabel, self.buffers.sample(rows, v.context_size, self.rng, v.context_reward))
+            tasks[relabel] = self.cell_tasks[rows]
+        info = reward_diagnostics(rl, relabel, tasks)
+        info["relabel/k"] = k
+        info["relabel/ec_cells"] = float(filled.size)
+        return MetaBatch(task_ids, tasks, relabel, rl, ctx), info
+
+    def state_dict(self) -> dict[str, Any]:
+        return {
+            "buffers": self.buffers.state_dict(),
+            "cell_keys": [list(k) for k in self.cell_keys],
+            "cell_rows": list(self.cell_keys.values()),
+            "cell_tasks": self.cell_tasks.copy(),
+            "dropped": self.dropped,
+        }
+
+    def load_state_dict(self, state: dict[str, Any]) -> None:
+        self.buffers.load_state_dict(state["buffers"])
+        self.cell_keys = {tuple(k): int(r) for k, r in zip(state["cell_keys"], state["cell_rows"], strict=True)}
+        self.cell_tasks = np.asarray(state["cell_tasks"]).copy()
+        self.dropped = int(state["dropped"])

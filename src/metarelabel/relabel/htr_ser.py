@@ -1,0 +1,86 @@
+"""HTR with Single Episode Relabeling (Packer et al. 2021, §4.2 and appendix B.2).
+
+Per task slot of the meta-batch, with probability K: pick one whole stored episode of the slot's task (from the RL
+buffer), take a hindsight task from a state reached in it, and draw **both** the context batch and the RL batch from
+that one episode, with every reward recomputed under the hindsight task. Otherwise the slot is sampled as in PEARL.
+
+* ``relabel.hindsight_state = "final"``: the task achieved by the episode's last transition;
+  ``"future"``: the task achieved by a uniformly random transition of the episode (HER's "future" strategy seen
+  from the episode's start).
+* ``relabel.only_unrewarded``: relabel only slots whose task has never received a non-zero true reward in the
+  training data collected so far (paper §4.4).
+* ``relabel.k_anneal_iterations``: anneal K linearly to 0 over that many iterations (paper §4.4).
+
+Note: the paper's Algorithm 1 writes the test as ``p_h >= K`` (relabel with probability 1 - K) while its text and
+experiments call K the relabeling probability; we follow the text: K = 1 relabels every slot, K = 0 none.
+"""
+
+from __future__ import annotations
+
+from typing import Any
+
+import numpy as np
+
+from metarelabel.data.types import Episodes
+from metarelabel.relabel.base import (
+    MetaBatch,
+    Relabeler,
+    relabel_rewards,
+    replace_slots,
+    reward_diagnostics,
+    standard_batches,
+)
+
+
+class SingleEpisodeRelabeling(Relabeler):
+    name = "htr-ser"
+
+    def __init__(self, *args: Any, **kwargs: Any) -> None:
+        super().__init__(*args, **kwargs)
+        self.true_rewarded = np.zeros(len(self.view.train_tasks), dtype=bool)
+        """[n_train] the task's collected data contains a non-zero true reward (of the RL reward kind)."""
+
+    def observe(self, task_ids: np.ndarray, episodes: Episodes) -> None:
+        got = ((episodes.rewards[self.view.rl_reward] != 0) & episodes.valid).any(axis=1)
+        np.logical_or.at(self.true_rewarded, task_ids, got)
+
+    def sample(
+        self, task_ids: np.ndarray, rng: np.random.Generator, iteration: int
+    ) -> tuple[MetaBatch, dict[str, float]]:
+        v = self.view
+        k = self.k_at(iteration)
+        relabel = self.rng.random(len(task_ids)) < k
+        if self.cfg.only_unrewarded:
+            relabel &= ~self.true_rewarded[task_ids]
+        rl, ctx = standard_batches(v, task_ids, rng)
+        tasks = v.train_tasks[task_ids].copy()
+        if relabel.any():
+            ids = task_ids[relabel]
+            start, length = v.rl.episode_index(ids, self.rng)
+            # the hindsight task: achieved by the last (or a random) transition of the episode
+            if self.cfg.hindsight_state == "final":
+                step = length - 1
+            else:
+                step = (self.rng.random(len(ids)) * length).astype(np.int64)
+            cap = v.rl.capacity
+            goal_tr = v.rl.gather(ids, ((start + step) % cap)[:, None], v.rl_reward)
+            hind = v.family.hindsight_task(goal_tr.obs[:, 0], goal_tr.action[:, 0], goal_tr.next_obs[:, 0])
+            # RL and context transitions: uniform with replacement within the one episode
+            rl_idx = (self.rng.random((len(ids), v.batch_size)) * length[:, None]).astype(np.int64)
+            ctx_idx = (self.rng.random((len(ids), v.context_size)) * length[:, None]).astype(np.int64)
+            rl_h = relabel_rewards(v, v.rl.gather(ids, (start[:, None] + rl_idx) % cap, v.rl_reward), hind, v.rl_reward)
+            ctx_h = relabel_rewards(
+                v, v.rl.gather(ids, (start[:, None] + ctx_idx) % cap, v.context_reward), hind, v.context_reward
+            )
+            rl = replace_slots(rl, relabel, rl_h)
+            ctx = replace_slots(ctx, relabel, ctx_h)
+            tasks[relabel] = hind
+        info = reward_diagnostics(rl, relabel, tasks)
+        info["relabel/k"] = k
+        return MetaBatch(task_ids, tasks, relabel, rl, ctx), info
+
+    def state_dict(self) -> dict[str, Any]:
+        return {"true_rewarded": self.true_rewarded.copy()}
+
+    def load_state_dict(self, state: dict[str, Any]) -> None:
+        self.true_rewarded = np.asarray(state["true_rewarded"], dtype=bool).copy()

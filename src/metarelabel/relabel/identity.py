@@ -1,0 +1,20 @@
+"""``none``: PEARL's own sampling, nothing relabelled."""
+
+from __future__ import annotations
+
+import numpy as np
+
+from metarelabel.relabel.base import MetaBatch, Relabeler, standard_batches
+
+
+class NoRelabel(Relabeler):
+    """PEARL exactly: RL batch from the task's RL buffer, independent context batch from its encoder buffer."""
+
+    name = "none"
+
+    def sample(
+        self, task_ids: np.ndarray, rng: np.random.Generator, iteration: int
+    ) -> tuple[MetaBatch, dict[str, float]]:
+        rl, ctx = standard_batches(self.view, task_ids, rng)
+        relabeled = np.zeros(len(task_ids), dtype=bool)
+        return MetaBatch(task_ids, self.view.train_tasks[task_ids], relabeled, rl, ctx), {}

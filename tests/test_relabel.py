@@ -1,0 +1,168 @@
+"""Relabeling strategies: hand-computed relabels on tiny episodes, K = 0 / K = 1, EC's discretisation, registry."""
+
+from __future__ import annotations
+
+from dataclasses import replace
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from metarelabel.config import ConfigError, RelabelConfig, apply_overrides, make_config, validate
+from metarelabel.data.replay import TaskReplay
+from metarelabel.data.types import Episodes
+from metarelabel.envs.point_robot import PointRobot
+from metarelabel.relabel import ALIASES, STRATEGIES, ReplayView, canonical, make_relabeler
+from tests.test_config_cli import TINY
+
+FAM = PointRobot(goal_radius=1.0)
+TRAIN_TASKS = np.array([[1.0, 0.0], [0.0, 1.0]])
+
+
+def straight_episodes(ends: np.ndarray, length: int = 4) -> Episodes:
+    """Episodes moving in a straight line from (0, 0) to ``ends`` [n, 2] in ``length`` equal steps."""
+    n = len(ends)
+    frac = np.arange(length + 1) / length
+    pos = (frac[None, :, None] * ends[:, None, :]).astype(np.float32)  # [n, L+1, 2]
+    obs, nxt = pos[:, :-1], pos[:, 1:]
+    act = ((nxt - obs) / FAM.max_action).astype(np.float32)
+    tasks = TRAIN_TASKS[np.arange(n) % 2][:, None, :]
+    rewards = {k: FAM.reward(tasks, obs, act, nxt, k) for k in FAM.reward_kinds}
+    z = np.zeros((n, length), bool)
+    trunc = z.copy()
+    trunc[:, -1] = True
+    return Episodes(obs, act, rewards, nxt, z, trunc, np.zeros((n, length), np.float32), z, ~z)
+
+
+def view(rl: TaskReplay, batch: int = 16, ctx: int = 8, kind: str = "sparse") -> ReplayView:
+    return ReplayView(FAM, TRAIN_TASKS, rl, rl, batch, ctx, kind, kind)
+
+
+def filled_buffer(ends: np.ndarray) -> TaskReplay:
+    rl = TaskReplay(2, 1000, 2, 2, FAM.reward_kinds)
+    rl.add(np.arange(len(ends)) % 2, straight_episodes(ends))
+    return rl
+
+
+def test_ser_k1_relabels_every_slot_under_the_final_state():
+    # task 0 has one episode ending at (0.4, 0), task 1 one ending at (0, -0.8): nowhere near their true goals
+    rl = filled_buffer(np.array([[0.4, 0.0], [0.0, -0.8]]))
+    r = make_relabeler(RelabelConfig(strategy="htr-ser", k=1.0), view(rl), np.random.default_rng(0))
+    ids = np.array([0, 1, 1, 0])
+    batch, info = r.sample(ids, np.random.default_rng(1), iteration=0)
+    assert batch.relabeled.all() and info["relabel/fraction"] == 1.0
+    np.testing.assert_allclose(batch.tasks, [[0.4, 0.0], [0.0, -0.8], [0.0, -0.8], [0.4, 0.0]], atol=1e-6)
+    for part in (batch.rl, batch.context):
+        # every transition comes from the slot's own single episode (points on the segment to its end)
+        ends = batch.tasks[:, None, :]
+        cross = part.next_obs[..., 0] * ends[..., 1] - part.next_obs[..., 1] * ends[..., 0]
+        np.testing.assert_allclose(cross, 0.0, atol=1e-6)
+        # rewards are the family's sparse reward under the hindsight task, computed independently here
+        d = np.linalg.norm(part.next_obs - ends, axis=-1)
+        np.testing.assert_allclose(part.reward, np.where(d <= 0.2, 1 - d, 0.0), atol=1e-6)
+    # the final transition reaches the hindsight goal exactly: some reward 1.0 appears in a batch of 16 of 4 steps
+    assert np.isclose(batch.rl.reward, 1.0).any()
+    assert info["relabel/hindsight_reward_share"] == 1.0
+    np.testing.assert_allclose(info["relabel/task_distance"], np.mean([0.4, 0.8, 0.8, 0.4]), atol=1e-6)
+
+
+def test_ser_future_picks_a_state_of_the_episode():
+    rl = filled_buffer(np.array([[0.4, 0.0], [0.0, -0.8]]))
+    r = make_relabeler(
+        RelabelConfig(strategy="htr-ser", k=1.0, hindsight_state="future"), view(rl), np.random.default_rng(0)
+    )
+    batch, _ = r.sample(np.zeros(50, np.int64), np.random.default_rng(1), iteration=0)
+    assert set(np.round(batch.tasks[:, 0], 4)) <= {0.1, 0.2, 0.3, 0.4} and len(set(batch.tasks[:, 0])) > 1
+
+
+def test_ser_k0_equals_none_and_k_anneals():
+    rl = filled_buffer(np.array([[0.4, 0.0], [0.0, -0.8]]))
+    ids = np.array([0, 1, 0])
+    none = make_relabeler(RelabelConfig(), view(rl), np.random.default_rng(0))
+    ser = make_relabeler(RelabelConfig(strategy="htr-ser", k=0.0), view(rl), np.random.default_rng(0))
+    a, _ = none.sample(ids, np.random.default_rng(3), 0)
+    b, _ = ser.sample(ids, np.random.default_rng(3), 0)
+    for f in ("obs", "action", "reward", "next_obs"):
+        np.testing.assert_array_equal(getattr(a.rl, f), getattr(b.rl, f))
+        np.testing.assert_array_equal(getattr(a.context, f), getattr(b.context, f))
+    annealed = make_relabeler(
+        RelabelConfig(strategy="htr-ser", k=0.8, k_anneal_iterations=10), view(rl), np.random.default_rng(0)
+    )
+    assert [annealed.k_at(i) for i in (0, 5, 10, 20)] == pytest.approx([0.8, 0.4, 0.0, 0.0])
+
+
+def test_ser_only_unrewarded_skips_tasks_with_true_reward():
+    ends = np.array([[1.0, 0.0], [0.0, -0.8]])  # task 0 reaches its true goal (1, 0); task 1 never does
+    rl = filled_buffer(ends)
+    r = make_relabeler(
+        RelabelConfig(strategy="htr-ser", k=1.0, only_unrewarded=True), view(rl), np.random.default_rng(0)
+    )
+    r.observe(np.array([0, 1]), straight_episodes(ends))
+    batch, _ = r.sample(np.array([0, 1, 0, 1]), np.random.default_rng(1), 0)
+    np.testing.assert_array_equal(batch.relabeled, [False, True, False, True])
+    np.testing.assert_allclose(batch.tasks[0], TRAIN_TASKS[0])
+
+
+def test_ec_buffers_receive_what_the_discretisation_says():
+    ends = np.array([[0.45, 0.05], [0.5, 0.1], [-0.3, 0.7]])  # cells (2, 0), (2, 0), (-2, 3) for size 0.2
+    rl = filled_buffer(ends)
+    cfg = RelabelConfig(strategy="htr-ec", k=1.0, ec_cell_size=0.2, ec_exploration_ratio=0.0)
+    ec = make_relabeler(cfg, view(rl), np.random.default_rng(0))
+    ec.observe(np.array([0, 1, 0]), straight_episodes(ends))
+    assert ec.cell_keys == {(2, 0): 0, (-2, 3): 1}
+    np.testing.assert_allclose(ec.cell_tasks[:2], [[0.5, 0.1], [-0.3, 0.7]])
+    assert list(ec.buffers.sizes[:3]) == [8, 4, 0]  # two 4-step episodes in cell (2,0), one in (-2,3)
+    # stored rewards are the family's reward under the cell centre
+    batch, info = ec.sample(np.array([0, 1]), np.random.default_rng(1), 0)
+    assert batch.relabeled.all() and info["relabel/ec_cells"] == 2.0
+    d = np.linalg.norm(batch.rl.next_obs - batch.tasks[:, None, :], axis=-1)
+    np.testing.assert_allclose(batch.rl.reward, np.where(d <= 0.2, 1 - d, 0.0), atol=1e-6)
+    # with exploration ratio 1 every episode brings one other episode into its cell: twice the data
+    ec2 = make_relabeler(replace(cfg, ec_exploration_ratio=1.0), view(rl), np.random.default_rng(0))
+    ec2.observe(np.array([0, 1, 0]), straight_episodes(ends))
+    assert list(ec2.buffers.sizes[:2]) == [16, 8]
+    assert rl.sizes.tolist() == [8, 4], "the real buffers were not written"
+
+
+def test_registry_aliases_and_config_checks():
+    for alias, name in ALIASES.items():
+        assert canonical(alias) == name
+    assert set(STRATEGIES) == {"none", "htr-ser", "htr-ec"}
+    with pytest.raises(ValueError, match="did you mean 'htr-ser'"):
+        canonical("htr-sr")
+    with pytest.raises(ConfigError, match=r"relabel.k: must be in \[0, 1\]"):
+        validate(apply_overrides(make_config("point-robot-far", algo="htr-ser"), {"relabel.k": "1.5"}))
+    with pytest.raises(ConfigError, match="contradicts algo"):
+        validate(apply_overrides(make_config("point-robot"), {"relabel.strategy": "htr-ser"}))
+    cfg = make_config("point-robot-far", algo="htr-ec")
+    assert cfg.relabel.strategy == "htr-ec" and (cfg.reward.rl, cfg.reward.context) == ("sparse", "sparse")
+
+
+def _rows(run: Path, drop_prefix: tuple[str, ...] = ("time/", "relabel/")) -> list[list[str]]:
+    header, *body = (run / "progress.csv").read_text().splitlines()
+    keep = [i for i, c in enumerate(header.split(",")) if not c.startswith(drop_prefix)]
+    return [[r.split(",")[i] for i in keep] for r in body]
+
+
+@pytest.mark.parametrize("algo", ["htr-ser", "htr-ec"])
+def test_k0_runs_are_bit_identical_to_pearl(tmp_path, algo):
+    from metarelabel import train
+
+    base = {**TINY, "reward.rl": "sparse", "reward.context": "sparse", "reward.eval": "sparse"}
+    train(apply_overrides(make_config("point-robot", algo="pearl"), base), run_dir=tmp_path / "p", quiet=True)
+    cfg = apply_overrides(make_config("point-robot", algo=algo), {**base, "relabel.k": "0"})
+    train(cfg, run_dir=tmp_path / "h", quiet=True)
+    assert _rows(tmp_path / "p") == _rows(tmp_path / "h")
+
+
+@pytest.mark.parametrize("name", [*STRATEGIES, *ALIASES])
+def test_cli_smoke_every_strategy_and_alias(tmp_path, name):
+    from metarelabel.cli import main
+    from metarelabel.config import ALGOS
+
+    algo = next(a for a, s in ALGOS.items() if s == canonical(name))
+    overrides = [f"{k}={v}" for k, v in TINY.items()]
+    args = ["train", "--family", "point-robot-far", "--algo", algo, f"relabel.strategy={name}", *overrides]
+    assert main([*args, "--run-dir", str(tmp_path / "r"), "--quiet"]) == 0
+    header = (tmp_path / "r" / "progress.csv").read_text().splitlines()[0]
+    assert ("relabel/k" in header) == (canonical(name) != "none")
