@@ -151,6 +151,34 @@ def cmd_bench(args: argparse.Namespace) -> int:
     return 0
 
 
+def cmd_sweep(args: argparse.Namespace) -> int:
+    from metarelabel.sweep import load_spec, plan_sweep, run_sweep
+
+    try:
+        spec = load_spec(Path(args.spec))
+        if args.dry_run:
+            print(plan_sweep(spec, workers=args.workers, backend=args.backend).format())
+            return 0
+        summary = run_sweep(spec, workers=args.workers, backend=args.backend, address=args.address)
+    except ConfigError as e:
+        return _fail(str(e))
+    print(summary.format())
+    return summary.exit_code
+
+
+def cmd_report(args: argparse.Namespace) -> int:
+    from metarelabel.report import ReportError, write_report
+
+    group_by = [k.strip() for k in args.group_by.split(",") if k.strip()] if args.group_by is not None else None
+    try:
+        res = write_report([Path(r) for r in args.runs], Path(args.output), group_by=group_by)
+    except ReportError as e:
+        return _fail(str(e))
+    print(res.markdown.split("\n## Runs")[0].rstrip())
+    print("\nwrote " + ", ".join(str(f) for f in res.files))
+    return 0
+
+
 class _Parser(argparse.ArgumentParser):
     """argparse with the library's one-line error format (and exit status 2)."""
 
@@ -204,6 +232,20 @@ def build_parser() -> argparse.ArgumentParser:
     b.add_argument("--threads", type=int, default=1)
     b.add_argument("--device", default="cpu")
     b.set_defaults(func=cmd_bench)
+
+    sw = sub.add_parser("sweep", help="run a grid of runs from a spec file (docs/sweeps.md); rerun to resume")
+    sw.add_argument("spec", help="sweep spec, .toml or .json")
+    sw.add_argument("--workers", type=int, default=None, help="parallel runs on the local backend (default: cores)")
+    sw.add_argument("--backend", choices=["local", "ray"], default="local")
+    sw.add_argument("--address", default=None, help="Ray cluster address, or 'local' to start Ray here")
+    sw.add_argument("--dry-run", action="store_true", help="print the points and their run dirs; run nothing")
+    sw.set_defaults(func=cmd_sweep)
+
+    r = sub.add_parser("report", help="table (mean, 95%% bootstrap CI, seeds) and learning curves of run groups")
+    r.add_argument("runs", nargs="+", help="run directories, or directories containing them (e.g. a sweep root)")
+    r.add_argument("-o", "--output", required=True, help="output directory")
+    r.add_argument("--group-by", default=None, help="comma-separated config keys groups may differ in")
+    r.set_defaults(func=cmd_report)
     return p
 
 
