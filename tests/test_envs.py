@@ -353,7 +353,8 @@ def test_family_env_bad_arguments() -> None:
 
 
 def test_make_family_and_names() -> None:
-    assert family_names() == ["point-robot", "point-robot-far"]
+    assert {"point-robot", "point-robot-far"} <= set(family_names())
+    assert family_names() == sorted(family_names())
     assert set(FAMILIES) == set(family_names())
     fam = make_family("point-robot", success_radius=0.3)
     assert isinstance(fam, TaskFamily) and fam.success_radius == 0.3

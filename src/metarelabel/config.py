@@ -265,6 +265,16 @@ PRESETS: dict[str, dict[str, Callable[[RunConfig], RunConfig]]] = {
 }
 
 
+def _add_mujoco_presets() -> None:
+    """Merge the MuJoCo families' presets (``presets_mujoco`` imports neither mujoco nor this module)."""
+    from metarelabel.presets_mujoco import MUJOCO_PRESETS
+
+    PRESETS.update(MUJOCO_PRESETS)
+
+
+_add_mujoco_presets()
+
+
 def make_config(family: str = "point-robot", preset: str = "fast", algo: str = "pearl", **top: Any) -> RunConfig:
     """Build a preset config for a family. Extra keyword arguments set top-level fields (e.g. ``seed=3``)."""
     if family not in PRESETS:

@@ -9,13 +9,25 @@ from typing import Any
 import gymnasium as gym
 import numpy as np
 
+from metarelabel.envs.ant import AntDir, AntGoal, AntGoalSemicircle, AntNegatedJoints
 from metarelabel.envs.base import TaskFamily
+from metarelabel.envs.cheetah import HalfCheetahDir, HalfCheetahNegatedJoints, HalfCheetahVel
 from metarelabel.envs.gym_env import FamilyEnv
+from metarelabel.envs.humanoid import HumanoidDir
 from metarelabel.envs.point_robot import PointRobot
 
 FAMILIES: dict[str, Callable[..., TaskFamily]] = {
     "point-robot": PointRobot,
     "point-robot-far": PointRobot.far_goal,
+    # MuJoCo locomotion on Gymnasium's assets (docs/envs.md)
+    "cheetah-vel": HalfCheetahVel,
+    "cheetah-dir": HalfCheetahDir,
+    "cheetah-negated-joints": HalfCheetahNegatedJoints,
+    "ant-dir": AntDir,
+    "ant-goal": AntGoal,
+    "ant-goal-semicircle": AntGoalSemicircle,
+    "ant-negated-joints": AntNegatedJoints,
+    "humanoid-dir": HumanoidDir,
 }
 """Family name -> constructor taking the family's keyword parameters."""
 
@@ -23,6 +35,16 @@ GYM_ENVS: dict[str, tuple[str, str]] = {
     "metarelabel/PointRobot-v0": ("point-robot", "dense"),
     "metarelabel/SparsePointRobot-v0": ("point-robot", "sparse"),
     "metarelabel/PointRobotFar-v0": ("point-robot-far", "sparse"),
+    "metarelabel/CheetahVel-v0": ("cheetah-vel", "dense"),
+    "metarelabel/SparseCheetahVel-v0": ("cheetah-vel", "sparse"),
+    "metarelabel/CheetahDir-v0": ("cheetah-dir", "dense"),
+    "metarelabel/CheetahNegatedJoints-v0": ("cheetah-negated-joints", "dense"),
+    "metarelabel/AntDir-v0": ("ant-dir", "dense"),
+    "metarelabel/AntGoal-v0": ("ant-goal", "dense"),
+    "metarelabel/AntGoalSemicircle-v0": ("ant-goal-semicircle", "dense"),
+    "metarelabel/SparseAntGoalSemicircle-v0": ("ant-goal-semicircle", "sparse"),
+    "metarelabel/AntNegatedJoints-v0": ("ant-negated-joints", "dense"),
+    "metarelabel/HumanoidDir-v0": ("humanoid-dir", "dense"),
 }
 """Gymnasium id -> (family name, reward kind)."""
 

@@ -1,0 +1,434 @@
+"""Ant task families: direction (PEARL ``ant-dir``, MIER's OOD split), goal in a disk (PEARL ``ant-goal``), goal on
+a semicircle (MAESN/HTR, dense and sparse), and MIER's negated joints. All run on Gymnasium's ``ant.xml`` (gear
+150, RK4, ``timestep = 0.01``) with ``frame_skip=5`` (``dt = 0.05`` s).
+
+**Observation** (113-D, oyster ``ant-goal``): ``qpos`` (15: torso xyz, torso quaternion, 8 joint angles), ``qvel``
+(14), then ``clip(cfrc_ext, -1, 1)`` of all 14 bodies (84, world body included). Every ant family uses this one
+observation so that each reward (torso xy for goals and velocities, the contact cost) is a pure function of
+``(obs, action, next_obs)``; oyster's ``ant-dir`` and MIER's ant used the 27-D ``qpos[2:], qvel`` instead and read
+positions and contact forces from the simulator (see ``docs/envs.md``).
+
+**Action**: 8 joint torques, normalised ``[-1, 1]`` = the model's ``ctrlrange``.
+
+**Initial state**: ``qpos0 + U(-0.1, 0.1)``, ``qvel = 0.1 N(0, 1)``. Horizon 200.
+
+**Health** (oyster/MIER/Gymnasium): the state is finite and the torso height ``z = obs[2]`` is in ``[0.2, 1.0]``.
+Families with ``terminate_when_unhealthy`` end the episode (``terminated``) on the first unhealthy state.
+"""
+
+from __future__ import annotations
+
+import math
+from typing import TYPE_CHECKING, Any, ClassVar
+
+import numpy as np
+
+from metarelabel.envs.base import TaskSplit
+from metarelabel.envs.cheetah import NegatedJointsMixin, negated_joint_masks
+from metarelabel.envs.mujoco_base import MujocoFamily, _check_bool, _check_finite, _check_positive_int, _count
+
+if TYPE_CHECKING:
+    import mujoco
+
+_NQ, _NV = 15, 14
+_CFRC = slice(_NQ + _NV, None)
+
+
+def _wrap_angle(angle: np.ndarray) -> np.ndarray:
+    """Angles in ``[0, 2 pi)``."""
+    return np.mod(angle, 2.0 * np.pi)
+
+
+class _AntFamily(MujocoFamily):
+    """Shared Ant model, observation, velocity, contact cost and health check."""
+
+    xml: ClassVar[str] = "ant.xml"
+    frame_skip: ClassVar[int] = 5
+    timestep: ClassVar[float] = 0.01
+    uses_contact_forces: ClassVar[bool] = True
+    obs_dim: int = 113
+    action_dim: int = 8
+    healthy_z_range: tuple[float, float] = (0.2, 1.0)
+    contact_cost_weight: float = 0.5e-3
+    terminate_when_unhealthy: bool = False
+
+    def observe(self, model: mujoco.MjModel, data: mujoco.MjData, out: np.ndarray) -> None:
+        """``[qpos, qvel, clip(cfrc_ext, -1, 1)]`` (113,)."""
+        out[:_NQ] = data.qpos
+        out[_NQ : _NQ + _NV] = data.qvel
+        out[_CFRC] = np.clip(data.cfrc_ext, -1.0, 1.0).ravel()
+
+    def torso_xy(self, obs: np.ndarray) -> np.ndarray:
+        """``[..., 2]`` float64 torso position in the plane (``qpos[:2]``)."""
+        return self._last_dim(obs, self.obs_dim, "obs")[..., :2].astype(np.float64)
+
+    def torso_velocity(self, obs: np.ndarray, next_obs: np.ndarray) -> np.ndarray:
+        """``[..., 2]`` float64 planar torso velocity ``(xy' - xy) / dt`` (oyster's finite difference)."""
+        return (self.torso_xy(next_obs) - self.torso_xy(obs)) / self.dt
+
+    def contact_cost(self, next_obs: np.ndarray) -> np.ndarray:
+        """``[...]`` float64 ``contact_cost_weight * ||clip(cfrc_ext', -1, 1)||^2``."""
+        next_obs = self._last_dim(next_obs, self.obs_dim, "next_obs").astype(np.float64)
+        return self.contact_cost_weight * np.square(next_obs[..., _CFRC]).sum(-1)
+
+    def healthy(self, next_obs: np.ndarray) -> np.ndarray:
+        """``[...]`` bool: finite state and torso height in :attr:`healthy_z_range`."""
+        next_obs = self._last_dim(next_obs, self.obs_dim, "next_obs")
+        z = next_obs[..., 2]
+        lo, hi = self.healthy_z_range
+        return np.isfinite(next_obs).all(-1) & (z >= lo) & (z <= hi)
+
+    def terminated(self, tasks: np.ndarray, obs: np.ndarray, action: np.ndarray, next_obs: np.ndarray) -> np.ndarray:
+        """``[...]`` bool: unhealthy, if ``terminate_when_unhealthy`` (else never)."""
+        tasks = self._last_dim(tasks, self.task_dim, "tasks")
+        shape = np.broadcast_shapes(tasks.shape[:-1], np.shape(next_obs)[:-1])
+        if not self.terminate_when_unhealthy:
+            return np.zeros(shape, dtype=bool)
+        return np.broadcast_to(~self.healthy(next_obs), shape).copy()
+
+    @staticmethod
+    def _sq(action: np.ndarray) -> np.ndarray:
+        return np.square(np.asarray(action, dtype=np.float64)).sum(-1)
+
+
+# --------------------------------------------------------------------------------------------- direction
+
+ANT_DIR_SPLITS: dict[str, dict[str, Any]] = {
+    "pearl": {"n_train": 2, "n_test": 2},
+    "mier-ood": {"n_train": 100, "n_test": 10},
+}
+"""``pearl``: forward/backward, ``{0, pi}``, both used for train and test (oyster ``ant-dir``). ``mier-ood``: MIER's
+OOD ant-dir, train angles ~ U(0, 1.5 pi), test ``linspace(1.5 pi, 2 pi, n_test)``."""
+
+
+class AntDir(_AntFamily):
+    """Run in a direction ``theta`` (PEARL ``ant-dir``; MIER's OOD split via ``split``).
+
+    Task: ``[theta]``. With ``v`` the planar torso velocity and ``u = (cos theta, sin theta)``, reward (``dense``,
+    oyster): ``v . u - 0.5 ||a||^2 - contact_cost + 1`` (survive bonus). Terminates when unhealthy (oyster).
+    Success: ``v . u > success_speed`` and the angle between ``v`` and ``u`` at most ``angle_tol``. Hindsight task:
+    the direction moved in, ``atan2(v_y, v_x)`` in ``[0, 2 pi)``.
+    """
+
+    name: ClassVar[str] = "ant-dir"
+    task_dim: int = 1
+    reward_kinds: tuple[str, ...] = ("dense",)
+
+    def __init__(
+        self,
+        *,
+        split: str = "pearl",
+        ctrl_cost_weight: float = 0.5,
+        survive_reward: float = 1.0,
+        terminate_when_unhealthy: bool = True,
+        success_speed: float = 0.0,
+        angle_tol: float = math.pi / 6,
+        horizon: int = 200,
+    ) -> None:
+        """Build the family.
+
+        Args:
+            split: ``pearl`` or ``mier-ood`` (see :data:`ANT_DIR_SPLITS`).
+            ctrl_cost_weight: weight of ``||a||^2`` (oyster: 0.5).
+            survive_reward: per-step bonus (oyster: 1.0).
+            terminate_when_unhealthy: end episodes on an unhealthy state (oyster: True).
+            success_speed: speed along the direction above which a step can count as a success.
+            angle_tol: largest angle (radians) between the motion and the direction for a success.
+            horizon: episode length (PEARL: 200).
+        """
+        if split not in ANT_DIR_SPLITS:
+            raise ValueError(f"unknown split {split!r} for ant-dir; allowed: {', '.join(ANT_DIR_SPLITS)}")
+        self.split = split
+        self.default_n_train = ANT_DIR_SPLITS[split]["n_train"]
+        self.default_n_test = ANT_DIR_SPLITS[split]["n_test"]
+        self.ctrl_cost_weight = _check_finite(ctrl_cost_weight, "ctrl_cost_weight", non_negative=True)
+        self.survive_reward = _check_finite(survive_reward, "survive_reward")
+        self.terminate_when_unhealthy = _check_bool(terminate_when_unhealthy, "terminate_when_unhealthy")
+        self.success_speed = _check_finite(success_speed, "success_speed", non_negative=True)
+        self.angle_tol = _check_finite(angle_tol, "angle_tol", positive=True)
+        self.horizon = _check_positive_int(horizon, "horizon")
+
+    def __repr__(self) -> str:
+        return (
+            f"AntDir(split={self.split!r}, ctrl_cost_weight={self.ctrl_cost_weight}, "
+            f"survive_reward={self.survive_reward}, terminate_when_unhealthy={self.terminate_when_unhealthy}, "
+            f"success_speed={self.success_speed}, angle_tol={self.angle_tol}, horizon={self.horizon})"
+        )
+
+    def sample_tasks(
+        self, rng: np.random.Generator, n_train: int | None = None, n_test: int | None = None
+    ) -> TaskSplit:
+        """Directions of the split; ``pearl`` has exactly the 2 tasks ``{0, pi}`` for both train and test."""
+        if self.split == "pearl":
+            for value, what in ((n_train, "n_train"), (n_test, "n_test")):
+                if value is not None and value != 2:
+                    raise ValueError(f"ant-dir split 'pearl' has exactly 2 tasks; {what} must be 2, got {value}")
+            tasks = np.array([[0.0], [np.pi]])
+            return TaskSplit(train=tasks.copy(), test=tasks.copy())
+        n_tr = _count(n_train, self.default_n_train, "n_train")
+        n_te = _count(n_test, self.default_n_test, "n_test")
+        train = rng.uniform(0.0, 1.5 * np.pi, size=n_tr)
+        test = np.linspace(1.5 * np.pi, 2.0 * np.pi, n_te) if n_te > 1 else np.array([1.5 * np.pi])
+        return TaskSplit(train=train[:, None], test=test[:, None].astype(np.float64))
+
+    def _along(self, tasks: np.ndarray, obs: np.ndarray, next_obs: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        tasks = self._last_dim(tasks, 1, "tasks").astype(np.float64)
+        v = self.torso_velocity(obs, next_obs)
+        u = np.stack([np.cos(tasks[..., 0]), np.sin(tasks[..., 0])], axis=-1)
+        return (v * u).sum(-1), np.linalg.norm(v, axis=-1)
+
+    def reward(
+        self, tasks: np.ndarray, obs: np.ndarray, action: np.ndarray, next_obs: np.ndarray, kind: str = "dense"
+    ) -> np.ndarray:
+        """See the class docstring; ``[...]`` float32."""
+        self.check_reward_kind(kind)
+        tasks, obs, action, next_obs = self._check_transition(tasks, obs, action, next_obs)
+        along, _ = self._along(tasks, obs, next_obs)
+        r = along - self.ctrl_cost_weight * self._sq(action) - self.contact_cost(next_obs) + self.survive_reward
+        return r.astype(np.float32)
+
+    def success(self, tasks: np.ndarray, obs: np.ndarray, action: np.ndarray, next_obs: np.ndarray) -> np.ndarray:
+        """``[...]`` bool: moving along the direction faster than ``success_speed``, within ``angle_tol``."""
+        along, speed = self._along(tasks, obs, next_obs)
+        return (along > self.success_speed) & (along >= speed * math.cos(self.angle_tol))
+
+    def hindsight_task(self, obs: np.ndarray, action: np.ndarray, next_obs: np.ndarray) -> np.ndarray:
+        """``[..., 1]`` float64 direction of the torso's motion in ``[0, 2 pi)``."""
+        v = self.torso_velocity(obs, next_obs)
+        return _wrap_angle(np.arctan2(v[..., 1], v[..., 0]))[..., None]
+
+
+# --------------------------------------------------------------------------------------------- goals
+
+
+class _AntGoalBase(_AntFamily):
+    """Goal ``g`` in the plane; the torso xy ``p'`` after the step is what is reached."""
+
+    task_dim: int = 2
+    success_radius: float
+
+    def distance(self, tasks: np.ndarray, next_obs: np.ndarray) -> np.ndarray:
+        """``[...]`` float64 Euclidean distance of the torso to the goal after the step."""
+        tasks = self._last_dim(tasks, 2, "tasks").astype(np.float64)
+        return np.linalg.norm(self.torso_xy(next_obs) - tasks, axis=-1)
+
+    def success(self, tasks: np.ndarray, obs: np.ndarray, action: np.ndarray, next_obs: np.ndarray) -> np.ndarray:
+        """``[...]`` bool ``||p' - g|| <= success_radius``."""
+        return self.distance(tasks, next_obs) <= self.success_radius
+
+    def hindsight_task(self, obs: np.ndarray, action: np.ndarray, next_obs: np.ndarray) -> np.ndarray:
+        """``[..., 2]`` float64: the torso position reached, ``p'``."""
+        return self.torso_xy(next_obs)
+
+
+class AntGoal(_AntGoalBase):
+    """Reach a goal in a disk of radius 3 (PEARL ``ant-goal``, task structure of ProMP's ``AntRandGoal``).
+
+    Task: ``[g_x, g_y]``, angle ~ U(0, 2 pi), radius ``3 sqrt(U)`` (uniform in the disk). Reward (``dense``, oyster):
+    ``-||p' - g||_1 - 0.1 ||a||^2 - contact_cost`` (no survive bonus). Never terminates (oyster). Success:
+    ``||p' - g||_2 <= success_radius``. Hindsight task: ``p'``.
+    """
+
+    name: ClassVar[str] = "ant-goal"
+    reward_kinds: tuple[str, ...] = ("dense",)
+    default_n_train: int = 150
+    default_n_test: int = 30
+
+    def __init__(
+        self,
+        *,
+        goal_radius: float = 3.0,
+        ctrl_cost_weight: float = 0.1,
+        success_radius: float = 0.5,
+        terminate_when_unhealthy: bool = False,
+        horizon: int = 200,
+    ) -> None:
+        """Build the family.
+
+        Args:
+            goal_radius: radius of the goal disk (oyster: 3).
+            ctrl_cost_weight: weight of ``||a||^2`` (oyster: 0.1).
+            success_radius: Euclidean distance to the goal that counts as reached.
+            terminate_when_unhealthy: end episodes on an unhealthy state (oyster: False).
+            horizon: episode length (PEARL: 200).
+        """
+        self.goal_radius = _check_finite(goal_radius, "goal_radius", positive=True)
+        self.ctrl_cost_weight = _check_finite(ctrl_cost_weight, "ctrl_cost_weight", non_negative=True)
+        self.success_radius = _check_finite(success_radius, "success_radius", positive=True)
+        self.terminate_when_unhealthy = _check_bool(terminate_when_unhealthy, "terminate_when_unhealthy")
+        self.horizon = _check_positive_int(horizon, "horizon")
+
+    def __repr__(self) -> str:
+        return (
+            f"AntGoal(goal_radius={self.goal_radius}, ctrl_cost_weight={self.ctrl_cost_weight}, "
+            f"success_radius={self.success_radius}, terminate_when_unhealthy={self.terminate_when_unhealthy}, "
+            f"horizon={self.horizon})"
+        )
+
+    def sample_tasks(
+        self, rng: np.random.Generator, n_train: int | None = None, n_test: int | None = None
+    ) -> TaskSplit:
+        """``n_train + n_test`` goals uniform in the disk (angle first, then radius, as oyster), train first."""
+        n_tr = _count(n_train, self.default_n_train, "n_train")
+        n_te = _count(n_test, self.default_n_test, "n_test")
+        n = n_tr + n_te
+        a = rng.uniform(0.0, 2.0 * np.pi, size=n)
+        r = self.goal_radius * np.sqrt(rng.uniform(0.0, 1.0, size=n))
+        goals = np.stack([r * np.cos(a), r * np.sin(a)], axis=-1)
+        return TaskSplit(train=goals[:n_tr].copy(), test=goals[n_tr:].copy())
+
+    def reward(
+        self, tasks: np.ndarray, obs: np.ndarray, action: np.ndarray, next_obs: np.ndarray, kind: str = "dense"
+    ) -> np.ndarray:
+        """See the class docstring; ``[...]`` float32."""
+        self.check_reward_kind(kind)
+        tasks, obs, action, next_obs = self._check_transition(tasks, obs, action, next_obs)
+        l1 = np.abs(self.torso_xy(next_obs) - tasks).sum(-1)
+        return (-l1 - self.ctrl_cost_weight * self._sq(action) - self.contact_cost(next_obs)).astype(np.float32)
+
+
+class AntGoalSemicircle(_AntGoalBase):
+    """Reach a goal on the upper semicircle of radius 2 (MAESN's ant, as used by HTR, with HTR's sparse reward).
+
+    Task: ``[g_x, g_y] = 2 (cos phi, sin phi)``, ``phi ~ U(0, pi)``. With ``d = ||p' - g||_2`` and the usual terms
+    ``extra = -ctrl_cost_weight ||a||^2 - contact_cost + survive_reward``:
+
+    * ``dense``: ``-d + extra`` (HTR: "negative distance to the goal");
+    * ``sparse`` (HTR's thresholded goal reward, rescaled positive as its point robot): ``1 - d`` if
+      ``d <= success_radius`` else ``0``, plus ``extra``.
+
+    Success: ``d <= success_radius`` (0.8, MAESN's goal region). Hindsight task: ``p'``. Never terminates by
+    default (oyster-based HTR); ``terminate_when_unhealthy=True`` gives MAESN's termination.
+    """
+
+    name: ClassVar[str] = "ant-goal-semicircle"
+    reward_kinds: tuple[str, ...] = ("dense", "sparse")
+    default_n_train: int = 100
+    default_n_test: int = 30
+
+    def __init__(
+        self,
+        *,
+        goal_radius: float = 2.0,
+        success_radius: float = 0.8,
+        ctrl_cost_weight: float = 0.1,
+        survive_reward: float = 0.05,
+        terminate_when_unhealthy: bool = False,
+        horizon: int = 200,
+    ) -> None:
+        """Build the family.
+
+        Args:
+            goal_radius: radius of the goal semicircle (MAESN/HTR/HFR: 2).
+            success_radius: radius of the sparse-reward region around the goal (MAESN: 0.8).
+            ctrl_cost_weight: weight of ``||a||^2`` (oyster's ant-goal value for this gear-150 ant; MAESN's 0.005
+                on the gear-30 rllab ant is 0.125 in torque units).
+            survive_reward: per-step bonus (MAESN: 0.05).
+            terminate_when_unhealthy: end episodes on an unhealthy state (MAESN: True; oyster port: False).
+            horizon: episode length (200).
+        """
+        self.goal_radius = _check_finite(goal_radius, "goal_radius", positive=True)
+        self.success_radius = _check_finite(success_radius, "success_radius", positive=True)
+        self.ctrl_cost_weight = _check_finite(ctrl_cost_weight, "ctrl_cost_weight", non_negative=True)
+        self.survive_reward = _check_finite(survive_reward, "survive_reward")
+        self.terminate_when_unhealthy = _check_bool(terminate_when_unhealthy, "terminate_when_unhealthy")
+        self.horizon = _check_positive_int(horizon, "horizon")
+
+    def __repr__(self) -> str:
+        return (
+            f"AntGoalSemicircle(goal_radius={self.goal_radius}, success_radius={self.success_radius}, "
+            f"ctrl_cost_weight={self.ctrl_cost_weight}, survive_reward={self.survive_reward}, "
+            f"terminate_when_unhealthy={self.terminate_when_unhealthy}, horizon={self.horizon})"
+        )
+
+    def sample_tasks(
+        self, rng: np.random.Generator, n_train: int | None = None, n_test: int | None = None
+    ) -> TaskSplit:
+        """``n_train + n_test`` goals at angles ~ U(0, pi) on the semicircle, train first."""
+        n_tr = _count(n_train, self.default_n_train, "n_train")
+        n_te = _count(n_test, self.default_n_test, "n_test")
+        phi = rng.uniform(0.0, np.pi, size=n_tr + n_te)
+        goals = self.goal_radius * np.stack([np.cos(phi), np.sin(phi)], axis=-1)
+        return TaskSplit(train=goals[:n_tr].copy(), test=goals[n_tr:].copy())
+
+    def reward(
+        self, tasks: np.ndarray, obs: np.ndarray, action: np.ndarray, next_obs: np.ndarray, kind: str = "dense"
+    ) -> np.ndarray:
+        """See the class docstring; ``[...]`` float32."""
+        self.check_reward_kind(kind)
+        tasks, obs, action, next_obs = self._check_transition(tasks, obs, action, next_obs)
+        d = self.distance(tasks, next_obs)
+        goal = -d if kind == "dense" else np.where(d <= self.success_radius, 1.0 - d, 0.0)
+        extra = -self.ctrl_cost_weight * self._sq(action) - self.contact_cost(next_obs) + self.survive_reward
+        return (goal + extra).astype(np.float32)
+
+
+# --------------------------------------------------------------------------------------------- negated joints
+
+
+class AntNegatedJoints(NegatedJointsMixin, _AntFamily):
+    """MIER's ``ant-negated-joints``: run forward (+x) with some joints' controls negated.
+
+    Task: a sign mask ``m`` over the 8 actuators (Gymnasium order hip_4, ankle_4, hip_1, ankle_1, hip_2, ankle_2,
+    hip_3, ankle_3); the simulator receives ``m * a``. Train: 4 of joints 0-6 negated (C(7, 4) = 35 tasks); test:
+    joint 7 plus 3 of joints 0-6, the first 15 of C(7, 3) (MIER's code asserts 50 tasks = 35 + 15; its config's
+    35 validation tasks cannot be built). Reward (``dense``, MIER): ``v_x - 0.5 ||a||^2 - contact_cost + 1``.
+    Terminates when unhealthy (MIER). Success: ``v_x > success_speed`` (default 1 m/s). No hindsight task.
+    """
+
+    name: ClassVar[str] = "ant-negated-joints"
+    task_dim: int = 8
+    reward_kinds: tuple[str, ...] = ("dense",)
+    default_n_train: int = 35
+    default_n_test: int = 15
+
+    def __init__(
+        self,
+        *,
+        ctrl_cost_weight: float = 0.5,
+        survive_reward: float = 1.0,
+        terminate_when_unhealthy: bool = True,
+        success_speed: float = 1.0,
+        horizon: int = 200,
+    ) -> None:
+        """Build the family.
+
+        Args:
+            ctrl_cost_weight: weight of ``||a||^2`` (MIER: 0.5).
+            survive_reward: per-step bonus (MIER: 1.0).
+            terminate_when_unhealthy: end episodes on an unhealthy state (MIER: True).
+            success_speed: forward speed above which a step counts as a success.
+            horizon: episode length (200).
+        """
+        self.ctrl_cost_weight = _check_finite(ctrl_cost_weight, "ctrl_cost_weight", non_negative=True)
+        self.survive_reward = _check_finite(survive_reward, "survive_reward")
+        self.terminate_when_unhealthy = _check_bool(terminate_when_unhealthy, "terminate_when_unhealthy")
+        self.success_speed = _check_finite(success_speed, "success_speed")
+        self.horizon = _check_positive_int(horizon, "horizon")
+        self._train_masks, self._test_masks = negated_joint_masks(8, 4, 3, n_test=15)
+
+    def __repr__(self) -> str:
+        return (
+            f"AntNegatedJoints(ctrl_cost_weight={self.ctrl_cost_weight}, survive_reward={self.survive_reward}, "
+            f"terminate_when_unhealthy={self.terminate_when_unhealthy}, success_speed={self.success_speed}, "
+            f"horizon={self.horizon})"
+        )
+
+    def reward(
+        self, tasks: np.ndarray, obs: np.ndarray, action: np.ndarray, next_obs: np.ndarray, kind: str = "dense"
+    ) -> np.ndarray:
+        """See the class docstring; ``[...]`` float32 (the mask does not change ``||a||^2``)."""
+        self.check_reward_kind(kind)
+        tasks, obs, action, next_obs = self._check_transition(tasks, obs, action, next_obs)
+        vx = self.torso_velocity(obs, next_obs)[..., 0]
+        r = vx - self.ctrl_cost_weight * self._sq(action) - self.contact_cost(next_obs) + self.survive_reward
+        return np.broadcast_to(r, np.broadcast_shapes(r.shape, tasks.shape[:-1])).astype(np.float32)
+
+    def success(self, tasks: np.ndarray, obs: np.ndarray, action: np.ndarray, next_obs: np.ndarray) -> np.ndarray:
+        """``[...]`` bool ``v_x > success_speed``."""
+        tasks = self._last_dim(tasks, self.task_dim, "tasks")
+        ok = self.torso_velocity(obs, next_obs)[..., 0] > self.success_speed
+        return np.broadcast_to(ok, np.broadcast_shapes(ok.shape, tasks.shape[:-1])).copy()
+
+
+__all__ = ["ANT_DIR_SPLITS", "AntDir", "AntGoal", "AntGoalSemicircle", "AntNegatedJoints"]

@@ -1,0 +1,219 @@
+"""``paper`` and ``fast`` presets of the MuJoCo locomotion families (merged into ``config.PRESETS``).
+
+``paper`` applies oyster's per-env JSON deltas (REFERENCE Part A §2b) to the defaults; families oyster has no config
+for (negated joints, the semicircle ant) take the deltas of the closest oyster env. Task counts are left to the
+family (``None`` = the paper's counts for the chosen ``split``). Deviations, all documented in ``docs/envs.md``:
+
+* two-task families (``cheetah-dir``, ``ant-dir``): oyster draws its 5 tasks per iteration *with* replacement from
+  the 2 tasks; our trainer draws without replacement, so ``num_tasks_sample = 2`` with 2.5x the steps per task
+  (the same data per iteration);
+* families whose task changes the dynamics (negated joints) put ``s'`` into the context
+  (``use_next_obs_in_context``), as oyster does for its rand-params envs.
+
+``fast`` keeps each family's protocol on a CPU-sized budget: 128x2 networks, ``meta_batch`` 8, batch 128, fewer
+gradient steps per iteration and fewer iterations. ``cheetah-vel`` ``fast`` is sized to show learning in about
+20-30 minutes on 2 cores (``docs/envs.md``).
+
+This module does not import :mod:`metarelabel.config` at run time (so ``config`` can import it at its end).
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+from dataclasses import replace
+from typing import TYPE_CHECKING, Any
+
+if TYPE_CHECKING:
+    from metarelabel.config import RunConfig
+
+Preset = Callable[["RunConfig"], "RunConfig"]
+
+
+def _set(cfg: RunConfig, **sections: dict[str, Any]) -> RunConfig:
+    """``replace`` several sections: ``_set(cfg, collect={...}, eval={...})``."""
+    return replace(cfg, **{name: replace(getattr(cfg, name), **values) for name, values in sections.items()})
+
+
+# --------------------------------------------------------------------------------------------- paper
+
+
+def cheetah_vel_paper(cfg: RunConfig) -> RunConfig:
+    """oyster ``cheetah-vel``: 100/30 tasks, 2000 initial, 400 prior / 0 posterior / 600 extra, 1 eval of 600
+    steps with 2 exploration trajectories, embedding batch 100; defaults otherwise (2000 steps, H = 200)."""
+    return _set(
+        cfg,
+        collect={
+            "num_initial_steps": 2000,
+            "num_steps_prior": 400,
+            "num_steps_posterior": 0,
+            "num_extra_rl_steps_posterior": 600,
+            "embedding_batch_size": 100,
+        },
+        eval={"num_evals": 1, "num_steps_per_eval": 600, "num_exp_traj_eval": 2},
+    )
+
+
+def cheetah_dir_paper(cfg: RunConfig) -> RunConfig:
+    """oyster ``cheetah-dir``: 2 tasks, meta-batch 4, 2000 initial, 1000 prior / 1000 extra per draw (5 draws with
+    replacement = 2 tasks x 2500 here), 4 evals of 600 steps, 2 exploration trajectories, embedding batch 256."""
+    return _set(
+        cfg,
+        collect={
+            "meta_batch": 4,
+            "num_initial_steps": 2000,
+            "num_tasks_sample": 2,
+            "num_steps_prior": 2500,
+            "num_steps_posterior": 0,
+            "num_extra_rl_steps_posterior": 2500,
+            "embedding_batch_size": 256,
+        },
+        eval={"num_evals": 4, "num_steps_per_eval": 600, "num_exp_traj_eval": 2},
+    )
+
+
+def ant_dir_paper(cfg: RunConfig) -> RunConfig:
+    """oyster ``ant-dir``: 2 tasks, meta-batch 4, 2000 initial, 400 prior / 600 extra per draw (= 2 tasks x
+    1000 / 1500 here), 4000 gradient steps, 4 evals of 600 steps, 2 exploration trajectories, embedding 256."""
+    return _set(
+        cfg,
+        collect={
+            "meta_batch": 4,
+            "num_initial_steps": 2000,
+            "num_tasks_sample": 2,
+            "num_steps_prior": 1000,
+            "num_steps_posterior": 0,
+            "num_extra_rl_steps_posterior": 1500,
+            "num_train_steps_per_itr": 4000,
+            "embedding_batch_size": 256,
+        },
+        eval={"num_evals": 4, "num_steps_per_eval": 600, "num_exp_traj_eval": 2},
+    )
+
+
+def ant_goal_paper(cfg: RunConfig) -> RunConfig:
+    """oyster ``ant-goal``: 150/30 tasks, meta-batch 10, 2000 initial, 400 prior / 600 extra, 4000 gradient steps,
+    1 eval of 600 steps, 2 exploration trajectories, embedding batch 256, KL weight 1."""
+    return _set(
+        cfg,
+        agent={"kl_lambda": 1.0},
+        collect={
+            "meta_batch": 10,
+            "num_initial_steps": 2000,
+            "num_steps_prior": 400,
+            "num_steps_posterior": 0,
+            "num_extra_rl_steps_posterior": 600,
+            "num_train_steps_per_itr": 4000,
+            "embedding_batch_size": 256,
+        },
+        eval={"num_evals": 1, "num_steps_per_eval": 600, "num_exp_traj_eval": 2},
+    )
+
+
+def ant_goal_semicircle_paper(cfg: RunConfig) -> RunConfig:
+    """HTR's sparse ant (PEARL-sparse baseline): ``ant-goal``'s deltas with HTR's meta-batch 16 (A.2), sparse
+    rewards for RL, context and evaluation. Use ``reward.rl=dense reward.context=dense`` for HTR's dense oracle."""
+    cfg = ant_goal_paper(cfg)
+    return _set(cfg, collect={"meta_batch": 16}, reward={"rl": "sparse", "context": "sparse", "eval": "sparse"})
+
+
+def humanoid_dir_paper(cfg: RunConfig) -> RunConfig:
+    """oyster ``humanoid-dir``: 100/30 tasks, 2000 initial, 400 prior / 600 extra, 4000 gradient steps, 1 eval of
+    600 steps, 2 exploration trajectories, embedding batch 256."""
+    return _set(
+        cfg,
+        collect={
+            "num_initial_steps": 2000,
+            "num_steps_prior": 400,
+            "num_steps_posterior": 0,
+            "num_extra_rl_steps_posterior": 600,
+            "num_train_steps_per_itr": 4000,
+            "embedding_batch_size": 256,
+        },
+        eval={"num_evals": 1, "num_steps_per_eval": 600, "num_exp_traj_eval": 2},
+    )
+
+
+def cheetah_negated_joints_paper(cfg: RunConfig) -> RunConfig:
+    """MIER's PEARL baseline on negated joints (10/10 tasks): ``cheetah-vel``'s deltas, ``s'`` in the context."""
+    cfg = cheetah_vel_paper(cfg)
+    return _set(cfg, agent={"use_next_obs_in_context": True})
+
+
+def ant_negated_joints_paper(cfg: RunConfig) -> RunConfig:
+    """MIER's PEARL baseline on the negated-joint ant (35/15 tasks): ``humanoid-dir``-style ant deltas (4000
+    gradient steps, embedding 256), ``s'`` in the context."""
+    cfg = humanoid_dir_paper(cfg)
+    return _set(cfg, agent={"use_next_obs_in_context": True})
+
+
+# --------------------------------------------------------------------------------------------- fast
+
+
+def _fast(cfg: RunConfig, *, iterations: int, train_steps: int, initial: int) -> RunConfig:
+    """The CPU-sized variant of a paper preset: smaller nets and batches, same collection protocol."""
+    lr = 5e-4
+    c = cfg.collect
+    return _set(
+        cfg,
+        agent={
+            "net_size": 128,
+            "n_layers": 2,
+            "encoder_hidden": (128, 128),
+            "policy_lr": lr,
+            "qf_lr": lr,
+            "vf_lr": lr,
+            "context_lr": lr,
+        },
+        collect={
+            "num_iterations": iterations,
+            "num_initial_steps": initial,
+            "num_train_steps_per_itr": train_steps,
+            "meta_batch": min(c.meta_batch, 8),
+            "batch_size": 128,
+            "embedding_batch_size": min(c.embedding_batch_size, 128),
+            "replay_buffer_size": 100_000,
+        },
+        eval={"every": 5, "num_evals": 1},
+    )
+
+
+def _fast_preset(paper: Preset, *, n_train: int | None, iterations: int, train_steps: int, initial: int) -> Preset:
+    def preset(cfg: RunConfig) -> RunConfig:
+        cfg = _fast(paper(cfg), iterations=iterations, train_steps=train_steps, initial=initial)
+        return _set(cfg, env={"n_train_tasks": n_train}) if n_train is not None else cfg
+
+    preset.__name__ = paper.__name__.replace("_paper", "_fast")
+    preset.__doc__ = (
+        f"CPU-sized ``{paper.__name__}``: 128x2 nets, meta-batch <= 8, batch 128, {iterations} iterations x "
+        f"{train_steps} gradient steps, {initial} initial steps per task"
+        + (f", {n_train} train tasks." if n_train is not None else ".")
+    )
+    return preset
+
+
+cheetah_vel_fast = _fast_preset(cheetah_vel_paper, n_train=40, iterations=80, train_steps=750, initial=1000)
+cheetah_dir_fast = _fast_preset(cheetah_dir_paper, n_train=None, iterations=40, train_steps=500, initial=1000)
+ant_dir_fast = _fast_preset(ant_dir_paper, n_train=None, iterations=40, train_steps=500, initial=1000)
+ant_goal_fast = _fast_preset(ant_goal_paper, n_train=40, iterations=60, train_steps=500, initial=1000)
+ant_goal_semicircle_fast = _fast_preset(
+    ant_goal_semicircle_paper, n_train=40, iterations=60, train_steps=500, initial=1000
+)
+humanoid_dir_fast = _fast_preset(humanoid_dir_paper, n_train=40, iterations=60, train_steps=500, initial=1000)
+cheetah_negated_joints_fast = _fast_preset(
+    cheetah_negated_joints_paper, n_train=None, iterations=60, train_steps=500, initial=1000
+)
+ant_negated_joints_fast = _fast_preset(
+    ant_negated_joints_paper, n_train=None, iterations=60, train_steps=500, initial=1000
+)
+
+MUJOCO_PRESETS: dict[str, dict[str, Preset]] = {
+    "cheetah-vel": {"paper": cheetah_vel_paper, "fast": cheetah_vel_fast},
+    "cheetah-dir": {"paper": cheetah_dir_paper, "fast": cheetah_dir_fast},
+    "cheetah-negated-joints": {"paper": cheetah_negated_joints_paper, "fast": cheetah_negated_joints_fast},
+    "ant-dir": {"paper": ant_dir_paper, "fast": ant_dir_fast},
+    "ant-goal": {"paper": ant_goal_paper, "fast": ant_goal_fast},
+    "ant-goal-semicircle": {"paper": ant_goal_semicircle_paper, "fast": ant_goal_semicircle_fast},
+    "ant-negated-joints": {"paper": ant_negated_joints_paper, "fast": ant_negated_joints_fast},
+    "humanoid-dir": {"paper": humanoid_dir_paper, "fast": humanoid_dir_fast},
+}
+"""Family -> ``{"paper": fn, "fast": fn}``, merged into :data:`metarelabel.config.PRESETS`."""
