@@ -198,3 +198,20 @@ def test_api_load_adapt_act(tmp_path: Path):
         adapter.end_episode()
     assert adapter.episodes == 2
     assert not np.allclose(adapter.posterior_mean, prior_mean), "the posterior moved after observing context"
+
+
+def test_bench_prints_json_with_the_documented_fields(capsys):
+    assert main(["bench", "--presets", "fast", "--steps", "1", "--no-envs"]) == 0
+    out = json.loads(capsys.readouterr().out)
+    (res,) = out["results"]
+    for key in (
+        "grad_steps_per_s",
+        "gflop_per_grad_step",
+        "matmul_gflops",
+        "collect_env_steps_per_s",
+        "eval_s",
+        "peak_rss_mb",
+        "fraction_of_matmul_rate",
+    ):
+        assert res[key] > 0, key
+    assert main(["bench", "--presets", "nope"]) == 2

@@ -133,7 +133,12 @@ def bench_preset(family: str, preset: str, steps: int, threads: int, device_name
 
 
 def run_bench(
-    presets: list[str], family: str = "point-robot", steps: int = 10, threads: int = 1, device: str = "cpu"
+    presets: list[str],
+    family: str = "point-robot",
+    steps: int = 10,
+    threads: int = 1,
+    device: str = "cpu",
+    envs: bool = True,
 ) -> dict[str, Any]:
     """Run :func:`bench_preset` for each preset in its own subprocess and collect the results."""
     for p in presets:
@@ -150,7 +155,16 @@ def run_bench(
         if proc.returncode != 0:
             raise RuntimeError(f"benchmark of preset {p!r} failed:\n{proc.stderr[-2000:]}")
         results.append(json.loads(proc.stdout.strip().splitlines()[-1]))
+    env_rates = None
+    if envs:  # env steps/s with random actions, B = 1 and B = 16, every MuJoCo family (metarelabel.bench_envs)
+        proc = subprocess.run(
+            [sys.executable, "-m", "metarelabel.bench_envs"], capture_output=True, text=True, check=False
+        )
+        if proc.returncode != 0:
+            raise RuntimeError(f"env throughput benchmark failed:\n{proc.stderr[-2000:]}")
+        env_rates = json.loads(proc.stdout)
     return {
+        "env_steps_per_s": env_rates,
         "machine": {
             "python": platform.python_version(),
             "torch": torch.__version__,

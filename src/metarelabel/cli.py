@@ -144,6 +144,7 @@ def cmd_bench(args: argparse.Namespace) -> int:
             steps=args.steps,
             threads=args.threads,
             device=args.device,
+            envs=not args.no_envs,
         )
     except ConfigError as e:
         return _fail(str(e))
@@ -231,6 +232,7 @@ def build_parser() -> argparse.ArgumentParser:
     b.add_argument("--steps", type=int, default=10, help="timed gradient steps per preset")
     b.add_argument("--threads", type=int, default=1)
     b.add_argument("--device", default="cpu")
+    b.add_argument("--no-envs", action="store_true", help="skip the MuJoCo env throughput section")
     b.set_defaults(func=cmd_bench)
 
     sw = sub.add_parser("sweep", help="run a grid of runs from a spec file (docs/sweeps.md); rerun to resume")
