@@ -1,0 +1,30 @@
+#!/usr/bin/env bash
+# Regenerates docs/results/htr-point-robot.md's numbers and figures (about 30-40 min on 2 cores).
+# Rerunning resumes: finished runs are skipped, interrupted ones continue from their checkpoints.
+set -euo pipefail
+cd "$(dirname "$0")/.."
+MR=.venv/bin/metarelabel
+OUT=docs/results/htr-point-robot
+mkdir -p "$OUT"
+for spec in htr_point_robot htr_point_robot_oracle htr_point_robot_k; do
+  /usr/bin/time -f "$spec: %e s wall" $MR sweep "examples/sweeps/$spec.toml" --workers 2
+done
+# final test return/success table and learning curves: PEARL-sparse, oracle, HTR-SER, HTR-EC
+$MR report runs/htr-point-robot/main runs/htr-point-robot/oracle -o "$OUT/main" --group-by algo,relabel.strategy,reward.rl,reward.context
+# K sweep
+$MR report runs/htr-point-robot/k-sweep -o "$OUT/k-sweep" --group-by relabel.k
+# exploration: 300 pre-adaptation trajectories with z from the prior (paper Fig. 6), seed 0 of each method
+.venv/bin/python - <<'PY'
+from pathlib import Path
+from metarelabel.exploration import plot_exploration
+root = Path("runs/htr-point-robot")
+plot_exploration(
+    {
+        "PEARL dense (oracle)": root / "oracle/pearl/s0",
+        "PEARL sparse": root / "main/pearl/s0",
+        "HTR-SER": root / "main/htr-ser/s0",
+        "HTR-EC": root / "main/htr-ec/s0",
+    },
+    Path("docs/results/htr-point-robot/exploration.png"),
+)
+PY
