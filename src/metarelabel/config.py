@@ -581,6 +581,23 @@ def _check_family(env: EnvConfig) -> None:
 # --------------------------------------------------------------------------------------------- (de)serialisation
 
 
+def flatten_dict(d: Any, prefix: str = "") -> dict[str, Any]:
+    """``{"agent": {"kl_lambda": 1}}`` -> ``{"agent.kl_lambda": 1}``; non-empty mappings are descended into.
+
+    A non-mapping ``d`` gives ``{prefix: d}``. Keys already dotted stay as they are.
+    """
+    if not isinstance(d, Mapping):
+        return {prefix: d}
+    out: dict[str, Any] = {}
+    for k, v in d.items():
+        key = f"{prefix}.{k}" if prefix else str(k)
+        if isinstance(v, Mapping) and v:
+            out.update(flatten_dict(v, key))
+        else:
+            out[key] = v
+    return out
+
+
 def to_dict(cfg: Any) -> dict[str, Any]:
     """Plain JSON-ready dict of a config dataclass (tuples become lists)."""
     return dataclasses.asdict(cfg)

@@ -13,6 +13,7 @@ from typing import Any
 
 import numpy as np
 
+from metarelabel.config import flatten_dict
 from metarelabel.logger import PROGRESS_FILE, read_progress
 
 __all__ = ["bootstrap_ci", "plot_runs"]
@@ -112,19 +113,6 @@ def _drop_key_path(cfg: dict[str, Any], dotted: str) -> dict[str, Any]:
                 out[head] = _drop_key_path(out[head], tail)
         else:
             del out[head]
-    return out
-
-
-def _flatten(cfg: Any, prefix: str = "") -> dict[str, Any]:
-    if not isinstance(cfg, dict):
-        return {prefix: cfg}
-    out: dict[str, Any] = {}
-    for k, v in cfg.items():
-        key = f"{prefix}.{k}" if prefix else str(k)
-        if isinstance(v, dict) and v:
-            out.update(_flatten(v, key))
-        else:
-            out[key] = v
     return out
 
 
@@ -234,7 +222,7 @@ def plot_runs(
         for label, clash in by_label.items():
             if len(clash) < 2:
                 continue
-            flats = [_flatten(g["cfg"]) if g["cfg"] is not None else {} for g in clash]
+            flats = [flatten_dict(g["cfg"]) if g["cfg"] is not None else {} for g in clash]
             keys = sorted(set().union(*flats))
             differing = [k for k in keys if len({json.dumps(f.get(k), default=str) for f in flats}) > 1]
             for g, flat in zip(clash, flats, strict=True):

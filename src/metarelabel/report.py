@@ -25,6 +25,8 @@ from typing import Any
 
 import numpy as np
 
+from metarelabel.config import flatten_dict
+
 __all__ = [
     "NON_EXPERIMENT_KEYS",
     "METRICS",
@@ -65,20 +67,6 @@ class ReportError(ValueError):
 # --------------------------------------------------------------------------------------------------- config keys
 
 
-def flatten(cfg: Any, prefix: str = "") -> dict[str, Any]:
-    """Nested config dict -> ``{"agent.kl_lambda": 0.1, ...}`` (non-empty dicts are descended into)."""
-    if not isinstance(cfg, Mapping):
-        return {prefix: cfg}
-    out: dict[str, Any] = {}
-    for k, v in cfg.items():
-        key = f"{prefix}.{k}" if prefix else str(k)
-        if isinstance(v, Mapping) and v:
-            out.update(flatten(v, key))
-        else:
-            out[key] = v
-    return out
-
-
 def _canon(v: Any) -> str:
     return json.dumps(v, sort_keys=True, default=str)
 
@@ -88,7 +76,7 @@ _MISSING = "<missing>"
 
 def config_differences(a: Mapping[str, Any], b: Mapping[str, Any], ignore: Iterable[str] = ()) -> list[str]:
     """Dotted keys in which two (nested) config dicts differ, ignoring the given top-level or dotted keys."""
-    fa, fb = flatten(a), flatten(b)
+    fa, fb = flatten_dict(a), flatten_dict(b)
     skip = set(ignore)
     keys = sorted(set(fa) | set(fb))
     return [k for k in keys if k not in skip and _canon(fa.get(k, _MISSING)) != _canon(fb.get(k, _MISSING))]
@@ -189,7 +177,7 @@ def load_record(run_dir: Path) -> RunRecord:
         if key not in ev["summary"]:
             raise ReportError(f"{run_dir}/eval.json: summary has no {key!r}")
         final[short] = float(ev["summary"][key])
-    flat = flatten(raw)
+    flat = flatten_dict(raw)
     cfg = {k: v for k, v in flat.items() if k != "seed" and k.split(".", 1)[0] not in NON_EXPERIMENT_KEYS}
     return RunRecord(run_dir, cfg, raw, raw.get("seed"), final)
 

@@ -39,6 +39,7 @@ from metarelabel.config import (
     ConfigError,
     RunConfig,
     apply_overrides,
+    flatten_dict,
     from_dict,
     make_config,
     to_dict,
@@ -113,18 +114,6 @@ class SweepSpec:
     """Where the spec came from (for error messages)."""
 
 
-def _flatten(table: Mapping[str, Any], prefix: str = "") -> dict[str, Any]:
-    """``{"agent": {"kl_lambda": 1}}`` and ``{"agent.kl_lambda": 1}`` both become ``{"agent.kl_lambda": 1}``."""
-    out: dict[str, Any] = {}
-    for k, v in table.items():
-        key = f"{prefix}{k}"
-        if isinstance(v, Mapping) and v:
-            out.update(_flatten(v, key + "."))
-        else:
-            out[key] = v
-    return out
-
-
 def _canon(v: Any) -> str:
     return json.dumps(v, sort_keys=True, default=str)
 
@@ -190,7 +179,7 @@ def parse_spec(data: Mapping[str, Any], source: str = "<spec>") -> SweepSpec:
     if not isinstance(axes_raw, Mapping):
         raise err(f"axes must be a table of key = [values], got {axes_raw!r}")
     axes: list[tuple[str, tuple[Any, ...]]] = []
-    for key, values in _flatten(axes_raw).items():
+    for key, values in flatten_dict(axes_raw).items():
         if key in RESERVED_AXES:
             raise err(f"axes.{key}: not an axis; {RESERVED_AXES[key]}")
         if key in NON_EXPERIMENT_KEYS:
@@ -204,7 +193,7 @@ def parse_spec(data: Mapping[str, Any], source: str = "<spec>") -> SweepSpec:
     overrides_raw = data.get("overrides", {})
     if not isinstance(overrides_raw, Mapping):
         raise err(f"overrides must be a table of key = value, got {overrides_raw!r}")
-    overrides = _flatten(overrides_raw)
+    overrides = flatten_dict(overrides_raw)
     for key in overrides:
         if key in RESERVED_AXES:
             raise err(f"overrides.{key}: {RESERVED_AXES[key]}")

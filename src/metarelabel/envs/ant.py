@@ -25,7 +25,14 @@ import numpy as np
 
 from metarelabel.envs.base import TaskSplit
 from metarelabel.envs.cheetah import NegatedJointsMixin, negated_joint_masks
-from metarelabel.envs.mujoco_base import MujocoFamily, _check_bool, _check_finite, _check_positive_int, _count
+from metarelabel.envs.mujoco_base import (
+    HealthyTerminationMixin,
+    MujocoFamily,
+    _check_bool,
+    _check_finite,
+    _check_positive_int,
+    _count,
+)
 
 if TYPE_CHECKING:
     import mujoco
@@ -39,7 +46,7 @@ def _wrap_angle(angle: np.ndarray) -> np.ndarray:
     return np.mod(angle, 2.0 * np.pi)
 
 
-class _AntFamily(MujocoFamily):
+class _AntFamily(HealthyTerminationMixin, MujocoFamily):
     """Shared Ant model, observation, velocity, contact cost and health check."""
 
     xml: ClassVar[str] = "ant.xml"
@@ -48,6 +55,7 @@ class _AntFamily(MujocoFamily):
     uses_contact_forces: ClassVar[bool] = True
     obs_dim: int = 113
     action_dim: int = 8
+    healthy_z_index = 2  # torso z in qpos
     healthy_z_range: tuple[float, float] = (0.2, 1.0)
     contact_cost_weight: float = 0.5e-3
     terminate_when_unhealthy: bool = False
@@ -70,21 +78,6 @@ class _AntFamily(MujocoFamily):
         """``[...]`` float64 ``contact_cost_weight * ||clip(cfrc_ext', -1, 1)||^2``."""
         next_obs = self._last_dim(next_obs, self.obs_dim, "next_obs").astype(np.float64)
         return self.contact_cost_weight * np.square(next_obs[..., _CFRC]).sum(-1)
-
-    def healthy(self, next_obs: np.ndarray) -> np.ndarray:
-        """``[...]`` bool: finite state and torso height in :attr:`healthy_z_range`."""
-        next_obs = self._last_dim(next_obs, self.obs_dim, "next_obs")
-        z = next_obs[..., 2]
-        lo, hi = self.healthy_z_range
-        return np.isfinite(next_obs).all(-1) & (z >= lo) & (z <= hi)
-
-    def terminated(self, tasks: np.ndarray, obs: np.ndarray, action: np.ndarray, next_obs: np.ndarray) -> np.ndarray:
-        """``[...]`` bool: unhealthy, if ``terminate_when_unhealthy`` (else never)."""
-        tasks = self._last_dim(tasks, self.task_dim, "tasks")
-        shape = np.broadcast_shapes(tasks.shape[:-1], np.shape(next_obs)[:-1])
-        if not self.terminate_when_unhealthy:
-            return np.zeros(shape, dtype=bool)
-        return np.broadcast_to(~self.healthy(next_obs), shape).copy()
 
     @staticmethod
     def _sq(action: np.ndarray) -> np.ndarray:

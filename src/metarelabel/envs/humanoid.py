@@ -18,7 +18,14 @@ from typing import TYPE_CHECKING, ClassVar, Literal
 import numpy as np
 
 from metarelabel.envs.base import TaskSplit
-from metarelabel.envs.mujoco_base import MujocoFamily, _check_bool, _check_finite, _check_positive_int, _count
+from metarelabel.envs.mujoco_base import (
+    HealthyTerminationMixin,
+    MujocoFamily,
+    _check_bool,
+    _check_finite,
+    _check_positive_int,
+    _count,
+)
 
 if TYPE_CHECKING:
     import mujoco
@@ -29,7 +36,7 @@ CTRL_SCALE = 0.4
 """Half-width of the humanoid's ``ctrlrange`` (``ctrl = CTRL_SCALE * a``)."""
 
 
-class HumanoidDir(MujocoFamily):
+class HumanoidDir(HealthyTerminationMixin, MujocoFamily):
     """Run in a direction ``theta`` (PEARL/MIER ``humanoid-dir``).
 
     Task: ``[theta]``, ~ U(0, 2 pi). With ``c`` the centre of mass, ``u = (cos theta, sin theta)`` and
@@ -40,6 +47,8 @@ class HumanoidDir(MujocoFamily):
     Success: speed along ``u`` above ``success_speed`` within ``angle_tol`` of ``u``. Hindsight task: the direction
     of the centre of mass's motion, in ``[0, 2 pi)``.
     """
+
+    healthy_z_index = 0  # torso height qpos[2] (oyster drops the root xy from the observation)
 
     name: ClassVar[str] = "humanoid-dir"
     xml: ClassVar[str] = "humanoid.xml"
@@ -154,21 +163,6 @@ class HumanoidDir(MujocoFamily):
         ctrl = self.ctrl_cost_weight * np.square(CTRL_SCALE * action).sum(-1)
         impact = np.minimum(self.impact_cost_weight * np.square(next_obs[..., _CFRC]).sum(-1), self.impact_cost_max)
         return (lin_vel - ctrl - impact + self.alive_bonus).astype(np.float32)
-
-    def healthy(self, next_obs: np.ndarray) -> np.ndarray:
-        """``[...]`` bool: finite state and torso height in ``healthy_z_range``."""
-        next_obs = self._last_dim(next_obs, self.obs_dim, "next_obs")
-        z = next_obs[..., 0]
-        lo, hi = self.healthy_z_range
-        return np.isfinite(next_obs).all(-1) & (z >= lo) & (z <= hi)
-
-    def terminated(self, tasks: np.ndarray, obs: np.ndarray, action: np.ndarray, next_obs: np.ndarray) -> np.ndarray:
-        """``[...]`` bool: unhealthy, if ``terminate_when_unhealthy`` (else never)."""
-        tasks = self._last_dim(tasks, self.task_dim, "tasks")
-        shape = np.broadcast_shapes(tasks.shape[:-1], np.shape(next_obs)[:-1])
-        if not self.terminate_when_unhealthy:
-            return np.zeros(shape, dtype=bool)
-        return np.broadcast_to(~self.healthy(next_obs), shape).copy()
 
     def success(self, tasks: np.ndarray, obs: np.ndarray, action: np.ndarray, next_obs: np.ndarray) -> np.ndarray:
         """``[...]`` bool: moving along the direction faster than ``success_speed``, within ``angle_tol``."""

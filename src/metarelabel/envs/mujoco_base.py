@@ -495,3 +495,32 @@ class MujocoBatchedEnv(BatchedEnv):
 def copy_model(model: mujoco.MjModel) -> mujoco.MjModel:
     """An independent copy of ``model`` whose fields can be changed (for :meth:`MujocoFamily.build_model`)."""
     return copy.copy(model)
+
+
+class HealthyTerminationMixin:
+    """Gymnasium-style health check: a finite state whose torso height lies in ``healthy_z_range``.
+
+    A family using it sets ``healthy_z_index`` (where the torso height is in the observation), ``healthy_z_range``
+    and ``terminate_when_unhealthy``; episodes then terminate on the first unhealthy state (if enabled).
+    """
+
+    healthy_z_index: int
+    healthy_z_range: tuple[float, float]
+    terminate_when_unhealthy: bool
+    obs_dim: int
+    task_dim: int
+
+    def healthy(self, next_obs: np.ndarray) -> np.ndarray:
+        """``[...]`` bool: finite state and torso height in :attr:`healthy_z_range`."""
+        next_obs = self._last_dim(next_obs, self.obs_dim, "next_obs")  # type: ignore[attr-defined]
+        z = next_obs[..., self.healthy_z_index]
+        lo, hi = self.healthy_z_range
+        return np.isfinite(next_obs).all(-1) & (z >= lo) & (z <= hi)
+
+    def terminated(self, tasks: np.ndarray, obs: np.ndarray, action: np.ndarray, next_obs: np.ndarray) -> np.ndarray:
+        """``[...]`` bool: unhealthy, if ``terminate_when_unhealthy`` (else never)."""
+        tasks = self._last_dim(tasks, self.task_dim, "tasks")  # type: ignore[attr-defined]
+        shape = np.broadcast_shapes(tasks.shape[:-1], np.shape(next_obs)[:-1])
+        if not self.terminate_when_unhealthy:
+            return np.zeros(shape, dtype=bool)
+        return np.broadcast_to(~self.healthy(next_obs), shape).copy()
