@@ -19,7 +19,7 @@ from typing import Any
 
 import torch
 
-from metarelabel.config import ConfigError, apply_overrides, make_config
+from metarelabel.config import ConfigError, apply_overrides, make_config, validate
 
 
 def matmul_gflops(threads: int, device: torch.device, repeats: int = 50) -> float:
@@ -44,14 +44,16 @@ def _sync(device: torch.device) -> None:
         torch.cuda.synchronize(device)
 
 
-def bench_preset(family: str, preset: str, steps: int, threads: int, device_name: str) -> dict[str, Any]:
-    """Measure one preset in this process (see the module docstring)."""
+def bench_preset(
+    family: str, preset: str, steps: int, threads: int, device_name: str, overrides: dict[str, str] | None = None
+) -> dict[str, Any]:
+    """Measure one preset (with optional config overrides) in this process (see the module docstring)."""
     from torch.utils.flop_counter import FlopCounterMode
 
     from metarelabel.train import Trainer
 
     cfg = make_config(family, preset=preset)
-    cfg = apply_overrides(cfg, {"num_threads": str(threads), "device": device_name})
+    cfg = validate(apply_overrides(cfg, {**(overrides or {}), "num_threads": str(threads), "device": device_name}))
     torch.set_num_threads(threads)
     tr = Trainer.create(cfg)
     dev = tr.device
@@ -105,6 +107,7 @@ def bench_preset(family: str, preset: str, steps: int, threads: int, device_name
     return {
         "preset": preset,
         "family": family,
+        "overrides": overrides or {},
         "device": str(dev),
         "threads": threads,
         "meta_batch": c.meta_batch,
@@ -139,17 +142,18 @@ def run_bench(
     threads: int = 1,
     device: str = "cpu",
     envs: bool = True,
+    overrides: dict[str, str] | None = None,
 ) -> dict[str, Any]:
     """Run :func:`bench_preset` for each preset in its own subprocess and collect the results."""
-    for p in presets:
-        make_config(family, preset=p)  # validate names before spawning anything
+    for p in presets:  # validate names and overrides before spawning anything
+        validate(apply_overrides(make_config(family, preset=p), overrides or {}))
     if steps < 1:
         raise ConfigError(f"--steps must be >= 1, got {steps}")
     results = []
     for p in presets:
         code = (
             "import json, sys; from metarelabel.bench import bench_preset; "
-            f"print(json.dumps(bench_preset({family!r}, {p!r}, {steps}, {threads}, {device!r})))"
+            f"print(json.dumps(bench_preset({family!r}, {p!r}, {steps}, {threads}, {device!r}, {overrides!r})))"
         )
         proc = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=False)
         if proc.returncode != 0:

@@ -145,6 +145,7 @@ def cmd_bench(args: argparse.Namespace) -> int:
             threads=args.threads,
             device=args.device,
             envs=not args.no_envs,
+            overrides=parse_override_args(args.overrides),
         )
     except ConfigError as e:
         return _fail(str(e))
@@ -233,6 +234,7 @@ def build_parser() -> argparse.ArgumentParser:
     b.add_argument("--threads", type=int, default=1)
     b.add_argument("--device", default="cpu")
     b.add_argument("--no-envs", action="store_true", help="skip the MuJoCo env throughput section")
+    b.add_argument("overrides", nargs="*", help="config overrides key=value applied to every preset (scaling studies)")
     b.set_defaults(func=cmd_bench)
 
     sw = sub.add_parser("sweep", help="run a grid of runs from a spec file (docs/sweeps.md); rerun to resume")
