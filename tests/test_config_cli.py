@@ -158,6 +158,12 @@ def test_train_eval_plot_list_end_to_end(tmp_path: Path, capsys):
 
     assert main(["eval", str(run), "--json", str(tmp_path / "e.json")]) == 0
     assert "success last" in capsys.readouterr().out
+    # another protocol: 40 steps = 2 trajectories per run, none of them with prior z
+    assert (
+        main(["eval", str(run), "--steps-per-eval", "40", "--exp-traj", "0", "--json", str(tmp_path / "e2.json")]) == 0
+    )
+    assert np.asarray(json.loads((tmp_path / "e2.json").read_text())["returns"]["test"]).shape == (2, 1, 2)
+    assert main(["eval", str(run), "--steps-per-eval", "0"]) == 2
     assert main(["plot", str(run), "-o", str(tmp_path / "fig.png")]) == 0
     assert (tmp_path / "fig.png").stat().st_size > 1000
     assert main(["list"]) == 0

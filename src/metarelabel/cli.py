@@ -89,7 +89,16 @@ def cmd_eval(args: argparse.Namespace) -> int:
         run = load_run(args.run, device=args.device)
     except FileNotFoundError as e:
         return _fail(str(e))
-    results = run.evaluate(num_evals=args.num_evals, seed=args.seed)
+    for name in ("num_evals", "steps_per_eval", "exp_traj"):
+        v = getattr(args, name)
+        if v is not None and v < (1 if name != "exp_traj" else 0):
+            return _fail(f"--{name.replace('_', '-')} must be {'>= 0' if name == 'exp_traj' else '> 0'}, got {v}")
+    results = run.evaluate(
+        num_evals=args.num_evals,
+        seed=args.seed,
+        num_steps_per_eval=args.steps_per_eval,
+        num_exp_traj_eval=args.exp_traj,
+    )
     summary: dict[str, float] = {}
     for name, res in results.items():
         summary.update(res.summary(f"eval_{name}", f"AverageReturn_all_{name}_tasks"))
@@ -211,6 +220,8 @@ def build_parser() -> argparse.ArgumentParser:
     e = sub.add_parser("eval", help="re-evaluate a run with the online-adaptation protocol")
     e.add_argument("run")
     e.add_argument("--num-evals", type=int, default=None, help="adaptation runs per task (default: the run's)")
+    e.add_argument("--steps-per-eval", type=int, default=None, help="steps per adaptation run (default: the run's)")
+    e.add_argument("--exp-traj", type=int, default=None, help="exploration trajectories with prior z (default: run's)")
     e.add_argument("--seed", type=int, default=0)
     e.add_argument("--device", default="cpu")
     e.add_argument("--json", help="also write the results to this JSON file")
