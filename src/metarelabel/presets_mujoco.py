@@ -146,6 +146,47 @@ def ant_negated_joints_paper(cfg: RunConfig) -> RunConfig:
     return _set(cfg, agent={"use_next_obs_in_context": True})
 
 
+def hopper_params_paper(cfg: RunConfig) -> RunConfig:
+    """oyster ``hopper-rand-params``: PEARL's defaults with ``s'`` in the context (40/10 tasks from the family)."""
+    return _set(cfg, agent={"use_next_obs_in_context": True})
+
+
+def walker2d_params_paper(cfg: RunConfig) -> RunConfig:
+    """oyster ``walker-rand-params``: PEARL's defaults with ``s'`` in the context (40/10 tasks from the family)."""
+    return _set(cfg, agent={"use_next_obs_in_context": True})
+
+
+def ant_goal_params_sparse_paper(cfg: RunConfig) -> RunConfig:
+    """DRaT's Ant-Goal-Params-Sparse ("PEARL's hyperparameters"): ``ant-goal-semicircle``'s sparse deltas with
+    ``s'`` in the context (the dynamics vary)."""
+    return _set(ant_goal_semicircle_paper(cfg), agent={"use_next_obs_in_context": True})
+
+
+def point_robot_params_paper(cfg: RunConfig) -> RunConfig:
+    """DRaT's Point-Robot-Params: oyster ``sparse-point-robot`` (the ``point-robot`` paper preset), sparse reward
+    everywhere, ``s'`` in the context."""
+    from metarelabel.config import PRESETS
+
+    cfg = PRESETS["point-robot"]["paper"](cfg)
+    return _set(
+        cfg,
+        agent={"use_next_obs_in_context": True},
+        reward={"rl": "sparse", "context": "sparse", "eval": "sparse"},
+    )
+
+
+def point_robot_params_fast(cfg: RunConfig) -> RunConfig:
+    """The ``point-robot`` fast preset, sparse reward everywhere, ``s'`` in the context."""
+    from metarelabel.config import PRESETS
+
+    cfg = PRESETS["point-robot"]["fast"](cfg)
+    return _set(
+        cfg,
+        agent={"use_next_obs_in_context": True},
+        reward={"rl": "sparse", "context": "sparse", "eval": "sparse"},
+    )
+
+
 # --------------------------------------------------------------------------------------------- fast
 
 
@@ -206,6 +247,12 @@ ant_negated_joints_fast = _fast_preset(
     ant_negated_joints_paper, n_train=None, iterations=60, train_steps=500, initial=1000
 )
 
+hopper_params_fast = _fast_preset(hopper_params_paper, n_train=None, iterations=60, train_steps=500, initial=1000)
+walker2d_params_fast = _fast_preset(walker2d_params_paper, n_train=None, iterations=60, train_steps=500, initial=1000)
+ant_goal_params_sparse_fast = _fast_preset(
+    ant_goal_params_sparse_paper, n_train=40, iterations=60, train_steps=500, initial=1000
+)
+
 MUJOCO_PRESETS: dict[str, dict[str, Preset]] = {
     "cheetah-vel": {"paper": cheetah_vel_paper, "fast": cheetah_vel_fast},
     "cheetah-dir": {"paper": cheetah_dir_paper, "fast": cheetah_dir_fast},
@@ -215,5 +262,9 @@ MUJOCO_PRESETS: dict[str, dict[str, Preset]] = {
     "ant-goal-semicircle": {"paper": ant_goal_semicircle_paper, "fast": ant_goal_semicircle_fast},
     "ant-negated-joints": {"paper": ant_negated_joints_paper, "fast": ant_negated_joints_fast},
     "humanoid-dir": {"paper": humanoid_dir_paper, "fast": humanoid_dir_fast},
+    "hopper-params": {"paper": hopper_params_paper, "fast": hopper_params_fast},
+    "walker2d-params": {"paper": walker2d_params_paper, "fast": walker2d_params_fast},
+    "ant-goal-params-sparse": {"paper": ant_goal_params_sparse_paper, "fast": ant_goal_params_sparse_fast},
+    "point-robot-params": {"paper": point_robot_params_paper, "fast": point_robot_params_fast},
 }
 """Family -> ``{"paper": fn, "fast": fn}``, merged into :data:`metarelabel.config.PRESETS`."""

@@ -15,6 +15,7 @@ from metarelabel.envs.cheetah import HalfCheetahDir, HalfCheetahNegatedJoints, H
 from metarelabel.envs.gym_env import FamilyEnv
 from metarelabel.envs.humanoid import HumanoidDir
 from metarelabel.envs.point_robot import PointRobot
+from metarelabel.envs.rand_params import AntGoalParamsSparse, HopperParams, PointRobotParams, Walker2dParams
 
 FAMILIES: dict[str, Callable[..., TaskFamily]] = {
     "point-robot": PointRobot,
@@ -28,6 +29,11 @@ FAMILIES: dict[str, Callable[..., TaskFamily]] = {
     "ant-goal-semicircle": AntGoalSemicircle,
     "ant-negated-joints": AntNegatedJoints,
     "humanoid-dir": HumanoidDir,
+    # randomised dynamics (rand_param_envs multipliers) and DRaT's goal-and-dynamics families
+    "hopper-params": HopperParams,
+    "walker2d-params": Walker2dParams,
+    "ant-goal-params-sparse": AntGoalParamsSparse,
+    "point-robot-params": PointRobotParams,
 }
 """Family name -> constructor taking the family's keyword parameters."""
 
@@ -45,6 +51,11 @@ GYM_ENVS: dict[str, tuple[str, str]] = {
     "metarelabel/SparseAntGoalSemicircle-v0": ("ant-goal-semicircle", "sparse"),
     "metarelabel/AntNegatedJoints-v0": ("ant-negated-joints", "dense"),
     "metarelabel/HumanoidDir-v0": ("humanoid-dir", "dense"),
+    "metarelabel/HopperParams-v0": ("hopper-params", "dense"),
+    "metarelabel/Walker2dParams-v0": ("walker2d-params", "dense"),
+    "metarelabel/AntGoalParamsSparse-v0": ("ant-goal-params-sparse", "sparse"),
+    "metarelabel/PointRobotParams-v0": ("point-robot-params", "dense"),
+    "metarelabel/SparsePointRobotParams-v0": ("point-robot-params", "sparse"),
 }
 """Gymnasium id -> (family name, reward kind)."""
 
