@@ -23,8 +23,13 @@ MUJOCO_FAMILIES: tuple[str, ...] = (
     "ant-goal-semicircle",
     "ant-negated-joints",
     "humanoid-dir",
+    "hopper-params",
+    "walker2d-params",
+    "ant-goal-params-sparse",
+    "point-robot",
+    "point-robot-params",
 )
-"""The MuJoCo locomotion families on Gymnasium's assets."""
+"""Every task family but the far-goal alias of the point robot (MuJoCo and pure NumPy)."""
 
 
 def env_throughput(family: str, n: int, steps: int, seed: int = 0) -> float:
