@@ -28,6 +28,9 @@ MUJOCO_FAMILIES: tuple[str, ...] = (
     "ant-goal-params-sparse",
     "point-robot",
     "point-robot-params",
+    "wheeled-goal",
+    "reacher3d-goal-params",
+    "humanoid-goal-params-sparse",
 )
 """Every task family but the far-goal alias of the point robot (MuJoCo and pure NumPy)."""
 

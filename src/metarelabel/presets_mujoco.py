@@ -187,6 +187,33 @@ def point_robot_params_fast(cfg: RunConfig) -> RunConfig:
     )
 
 
+def wheeled_goal_paper(cfg: RunConfig) -> RunConfig:
+    """HTR's sparse wheeled robot (PEARL-sparse baseline): oyster has no wheeled config and HTR uses "all other
+    PEARL hyperparameters as in the PEARL baselines", so ``ant-goal-semicircle``'s deltas (ant-goal's, meta-batch
+    16, sparse everywhere). ``reward.rl=dense reward.context=dense`` is HTR's dense oracle."""
+    return ant_goal_semicircle_paper(cfg)
+
+
+def reacher3d_goal_params_paper(cfg: RunConfig) -> RunConfig:
+    """DRaT's 3-D reaching arm ("PEARL's hyperparameters"; oyster has no such env): PEARL's defaults, sparse reward
+    for RL, context and evaluation, ``s'`` in the context (the dynamics vary)."""
+    return _set(
+        cfg,
+        agent={"use_next_obs_in_context": True},
+        reward={"rl": "sparse", "context": "sparse", "eval": "sparse"},
+    )
+
+
+def humanoid_goal_params_sparse_paper(cfg: RunConfig) -> RunConfig:
+    """DRaT's Humanoid-Goal-Params-Sparse ("PEARL's hyperparameters"): oyster ``humanoid-dir``'s deltas, sparse
+    reward for RL, context and evaluation, ``s'`` in the context (the dynamics vary)."""
+    return _set(
+        humanoid_dir_paper(cfg),
+        agent={"use_next_obs_in_context": True},
+        reward={"rl": "sparse", "context": "sparse", "eval": "sparse"},
+    )
+
+
 # --------------------------------------------------------------------------------------------- fast
 
 
@@ -252,6 +279,13 @@ walker2d_params_fast = _fast_preset(walker2d_params_paper, n_train=None, iterati
 ant_goal_params_sparse_fast = _fast_preset(
     ant_goal_params_sparse_paper, n_train=40, iterations=60, train_steps=500, initial=1000
 )
+wheeled_goal_fast = _fast_preset(wheeled_goal_paper, n_train=40, iterations=60, train_steps=500, initial=1000)
+reacher3d_goal_params_fast = _fast_preset(
+    reacher3d_goal_params_paper, n_train=40, iterations=60, train_steps=500, initial=1000
+)
+humanoid_goal_params_sparse_fast = _fast_preset(
+    humanoid_goal_params_sparse_paper, n_train=40, iterations=60, train_steps=500, initial=1000
+)
 
 MUJOCO_PRESETS: dict[str, dict[str, Preset]] = {
     "cheetah-vel": {"paper": cheetah_vel_paper, "fast": cheetah_vel_fast},
@@ -266,5 +300,11 @@ MUJOCO_PRESETS: dict[str, dict[str, Preset]] = {
     "walker2d-params": {"paper": walker2d_params_paper, "fast": walker2d_params_fast},
     "ant-goal-params-sparse": {"paper": ant_goal_params_sparse_paper, "fast": ant_goal_params_sparse_fast},
     "point-robot-params": {"paper": point_robot_params_paper, "fast": point_robot_params_fast},
+    "wheeled-goal": {"paper": wheeled_goal_paper, "fast": wheeled_goal_fast},
+    "reacher3d-goal-params": {"paper": reacher3d_goal_params_paper, "fast": reacher3d_goal_params_fast},
+    "humanoid-goal-params-sparse": {
+        "paper": humanoid_goal_params_sparse_paper,
+        "fast": humanoid_goal_params_sparse_fast,
+    },
 }
 """Family -> ``{"paper": fn, "fast": fn}``, merged into :data:`metarelabel.config.PRESETS`."""

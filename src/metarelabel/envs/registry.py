@@ -14,8 +14,11 @@ from metarelabel.envs.base import TaskFamily
 from metarelabel.envs.cheetah import HalfCheetahDir, HalfCheetahNegatedJoints, HalfCheetahVel
 from metarelabel.envs.gym_env import FamilyEnv
 from metarelabel.envs.humanoid import HumanoidDir
+from metarelabel.envs.humanoid_goal import HumanoidGoalParamsSparse
 from metarelabel.envs.point_robot import PointRobot
 from metarelabel.envs.rand_params import AntGoalParamsSparse, HopperParams, PointRobotParams, Walker2dParams
+from metarelabel.envs.reacher3d import Reacher3DGoalParams
+from metarelabel.envs.wheeled import WheeledGoal
 
 FAMILIES: dict[str, Callable[..., TaskFamily]] = {
     "point-robot": PointRobot,
@@ -34,6 +37,10 @@ FAMILIES: dict[str, Callable[..., TaskFamily]] = {
     "walker2d-params": Walker2dParams,
     "ant-goal-params-sparse": AntGoalParamsSparse,
     "point-robot-params": PointRobotParams,
+    # our own MJCF robots (docs/envs.md)
+    "wheeled-goal": WheeledGoal,
+    "reacher3d-goal-params": Reacher3DGoalParams,
+    "humanoid-goal-params-sparse": HumanoidGoalParamsSparse,
 }
 """Family name -> constructor taking the family's keyword parameters."""
 
@@ -56,6 +63,11 @@ GYM_ENVS: dict[str, tuple[str, str]] = {
     "metarelabel/AntGoalParamsSparse-v0": ("ant-goal-params-sparse", "sparse"),
     "metarelabel/PointRobotParams-v0": ("point-robot-params", "dense"),
     "metarelabel/SparsePointRobotParams-v0": ("point-robot-params", "sparse"),
+    "metarelabel/WheeledGoal-v0": ("wheeled-goal", "dense"),
+    "metarelabel/SparseWheeledGoal-v0": ("wheeled-goal", "sparse"),
+    "metarelabel/Reacher3DGoalParams-v0": ("reacher3d-goal-params", "sparse"),
+    "metarelabel/DenseReacher3DGoalParams-v0": ("reacher3d-goal-params", "dense"),
+    "metarelabel/HumanoidGoalParamsSparse-v0": ("humanoid-goal-params-sparse", "sparse"),
 }
 """Gymnasium id -> (family name, reward kind)."""
 
