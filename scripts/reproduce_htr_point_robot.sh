@@ -6,11 +6,13 @@ cd "$(dirname "$0")/.."
 MR=.venv/bin/metarelabel
 OUT=docs/results/htr-point-robot
 mkdir -p "$OUT"
-for spec in htr_point_robot htr_point_robot_oracle htr_point_robot_k; do
+for spec in htr_point_robot htr_point_robot_oracle htr_point_robot_k htr_point_robot_k02; do
   /usr/bin/time -f "$spec: %e s wall" $MR sweep "examples/sweeps/$spec.toml" --workers 2
 done
 # final test return/success table and learning curves: PEARL-sparse, oracle, HTR-SER, HTR-EC
 $MR report runs/htr-point-robot/main runs/htr-point-robot/oracle -o "$OUT/main" --group-by algo,relabel.strategy,reward.rl,reward.context
+$MR report runs/htr-point-robot/main runs/htr-point-robot/oracle runs/htr-point-robot/k02 -o "$OUT/with-k02" \
+  --group-by algo,relabel.strategy,relabel.k,reward.rl,reward.context
 # K sweep
 $MR report runs/htr-point-robot/k-sweep -o "$OUT/k-sweep" --group-by relabel.k
 # exploration: 300 pre-adaptation trajectories with z from the prior (paper Fig. 6), seed 0 of each method
