@@ -25,6 +25,7 @@ from metarelabel.envs.mujoco_base import (
     _check_finite,
     _check_positive_int,
     _count,
+    along_direction,
 )
 
 if TYPE_CHECKING:
@@ -148,9 +149,7 @@ class HumanoidDir(HealthyTerminationMixin, MujocoFamily):
 
     def _along(self, tasks: np.ndarray, obs: np.ndarray, next_obs: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         tasks = self._last_dim(tasks, 1, "tasks").astype(np.float64)
-        v = self.com_velocity(obs, next_obs)
-        u = np.stack([np.cos(tasks[..., 0]), np.sin(tasks[..., 0])], axis=-1)
-        return (v * u).sum(-1), np.linalg.norm(v, axis=-1)
+        return along_direction(tasks[..., 0], self.com_velocity(obs, next_obs))
 
     def reward(
         self, tasks: np.ndarray, obs: np.ndarray, action: np.ndarray, next_obs: np.ndarray, kind: str = "dense"

@@ -524,3 +524,13 @@ class HealthyTerminationMixin:
         if not self.terminate_when_unhealthy:
             return np.zeros(shape, dtype=bool)
         return np.broadcast_to(~self.healthy(next_obs), shape).copy()
+
+
+def along_direction(theta: np.ndarray, velocity: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Split planar velocities ``[..., 2]`` against directions ``theta`` ``[...]``.
+
+    Returns:
+        ``(speed along (cos theta, sin theta), total speed)``, both ``[...]``.
+    """
+    u = np.stack([np.cos(theta), np.sin(theta)], axis=-1)
+    return (velocity * u).sum(-1), np.linalg.norm(velocity, axis=-1)
