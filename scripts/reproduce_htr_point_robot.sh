@@ -1,18 +1,20 @@
 #!/usr/bin/env bash
-# Regenerates docs/results/htr-point-robot.md's numbers and figures (about 30-40 min on 2 cores).
+# Regenerates docs/results/htr-point-robot.md's numbers and figures (about 50 min on 2 cores).
 # Rerunning resumes: finished runs are skipped, interrupted ones continue from their checkpoints.
 set -euo pipefail
 cd "$(dirname "$0")/.."
 MR=.venv/bin/metarelabel
 OUT=docs/results/htr-point-robot
 mkdir -p "$OUT"
-for spec in htr_point_robot htr_point_robot_oracle htr_point_robot_k htr_point_robot_k02; do
+for spec in htr_point_robot htr_point_robot_oracle htr_point_robot_k htr_point_robot_k02 htr_point_robot_variants; do
   /usr/bin/time -f "$spec: %e s wall" $MR sweep "examples/sweeps/$spec.toml" --workers 2
 done
 # final test return/success table and learning curves: PEARL-sparse, oracle, HTR-SER, HTR-EC
 $MR report runs/htr-point-robot/main runs/htr-point-robot/oracle -o "$OUT/main" --group-by algo,relabel.strategy,reward.rl,reward.context
 $MR report runs/htr-point-robot/main runs/htr-point-robot/oracle runs/htr-point-robot/k02 -o "$OUT/with-k02" \
   --group-by algo,relabel.strategy,relabel.k,reward.rl,reward.context
+# §4.4 variants: K annealing x only-unrewarded
+$MR report runs/htr-point-robot/variants -o "$OUT/variants" --group-by relabel.k_anneal_iterations,relabel.only_unrewarded
 # K sweep
 $MR report runs/htr-point-robot/k-sweep -o "$OUT/k-sweep" --group-by relabel.k
 # exploration: 300 pre-adaptation trajectories with z from the prior (paper Fig. 6), seed 0 of each method
