@@ -142,13 +142,6 @@ class AntDir(_AntFamily):
         self.angle_tol = _check_finite(angle_tol, "angle_tol", positive=True)
         self.horizon = _check_positive_int(horizon, "horizon")
 
-    def __repr__(self) -> str:
-        return (
-            f"AntDir(split={self.split!r}, ctrl_cost_weight={self.ctrl_cost_weight}, "
-            f"survive_reward={self.survive_reward}, terminate_when_unhealthy={self.terminate_when_unhealthy}, "
-            f"success_speed={self.success_speed}, angle_tol={self.angle_tol}, horizon={self.horizon})"
-        )
-
     def sample_tasks(
         self, rng: np.random.Generator, n_train: int | None = None, n_test: int | None = None
     ) -> TaskSplit:
@@ -250,13 +243,6 @@ class AntGoal(_AntGoalBase):
         self.terminate_when_unhealthy = _check_bool(terminate_when_unhealthy, "terminate_when_unhealthy")
         self.horizon = _check_positive_int(horizon, "horizon")
 
-    def __repr__(self) -> str:
-        return (
-            f"AntGoal(goal_radius={self.goal_radius}, ctrl_cost_weight={self.ctrl_cost_weight}, "
-            f"success_radius={self.success_radius}, terminate_when_unhealthy={self.terminate_when_unhealthy}, "
-            f"horizon={self.horizon})"
-        )
-
     def sample_tasks(
         self, rng: np.random.Generator, n_train: int | None = None, n_test: int | None = None
     ) -> TaskSplit:
@@ -326,13 +312,6 @@ class AntGoalSemicircle(_AntGoalBase):
         self.terminate_when_unhealthy = _check_bool(terminate_when_unhealthy, "terminate_when_unhealthy")
         self.horizon = _check_positive_int(horizon, "horizon")
 
-    def __repr__(self) -> str:
-        return (
-            f"AntGoalSemicircle(goal_radius={self.goal_radius}, success_radius={self.success_radius}, "
-            f"ctrl_cost_weight={self.ctrl_cost_weight}, survive_reward={self.survive_reward}, "
-            f"terminate_when_unhealthy={self.terminate_when_unhealthy}, horizon={self.horizon})"
-        )
-
     def sample_tasks(
         self, rng: np.random.Generator, n_train: int | None = None, n_test: int | None = None
     ) -> TaskSplit:
@@ -398,13 +377,6 @@ class AntNegatedJoints(NegatedJointsMixin, _AntFamily):
         self.success_speed = _check_finite(success_speed, "success_speed")
         self.horizon = _check_positive_int(horizon, "horizon")
         self._train_masks, self._test_masks = negated_joint_masks(8, 4, 3, n_test=15)
-
-    def __repr__(self) -> str:
-        return (
-            f"AntNegatedJoints(ctrl_cost_weight={self.ctrl_cost_weight}, survive_reward={self.survive_reward}, "
-            f"terminate_when_unhealthy={self.terminate_when_unhealthy}, success_speed={self.success_speed}, "
-            f"horizon={self.horizon})"
-        )
 
     def reward(
         self, tasks: np.ndarray, obs: np.ndarray, action: np.ndarray, next_obs: np.ndarray, kind: str = "dense"

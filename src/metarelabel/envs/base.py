@@ -17,6 +17,7 @@ always normalised to ``[-1, 1]`` per dimension; the env scales them to its physi
 
 from __future__ import annotations
 
+import inspect
 from abc import ABC, abstractmethod
 from dataclasses import dataclass
 from typing import ClassVar
@@ -140,6 +141,28 @@ class TaskFamily(ABC):
     @abstractmethod
     def hindsight_task(self, obs: np.ndarray, action: np.ndarray, next_obs: np.ndarray) -> np.ndarray:
         """``[..., task_dim]``: the task that each transition achieved (its success region contains ``next_obs``)."""
+
+    def __repr__(self) -> str:
+        """``Name(arg=value, ...)`` for every constructor argument stored under its own name.
+
+        Constructors that forward ``**kwargs`` to a parent contribute the parent's arguments too.
+        """
+        parts: list[str] = []
+        seen: set[str] = set()
+        for cls in type(self).__mro__:
+            init = cls.__dict__.get("__init__")
+            if init is None:
+                continue
+            params = inspect.signature(init).parameters.values()
+            for p in params:
+                if p.name == "self" or p.kind in (p.VAR_POSITIONAL, p.VAR_KEYWORD) or p.name in seen:
+                    continue
+                seen.add(p.name)
+                if hasattr(self, p.name):
+                    parts.append(f"{p.name}={getattr(self, p.name)!r}")
+            if not any(p.kind is p.VAR_KEYWORD for p in params):
+                break
+        return f"{type(self).__name__}({', '.join(parts)})"
 
     def check_reward_kind(self, kind: str) -> None:
         """Raise ``ValueError`` naming the allowed kinds if ``kind`` is not one of them."""

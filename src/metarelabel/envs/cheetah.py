@@ -115,12 +115,6 @@ class HalfCheetahVel(_HalfCheetahFamily):
         self.success_radius = _check_finite(success_radius, "success_radius", positive=True)
         self.horizon = _check_positive_int(horizon, "horizon")
 
-    def __repr__(self) -> str:
-        return (
-            f"HalfCheetahVel(split={self.split!r}, ctrl_cost_weight={self.ctrl_cost_weight}, "
-            f"success_radius={self.success_radius}, horizon={self.horizon})"
-        )
-
     def sample_tasks(
         self, rng: np.random.Generator, n_train: int | None = None, n_test: int | None = None
     ) -> TaskSplit:
@@ -194,12 +188,6 @@ class HalfCheetahDir(_HalfCheetahFamily):
         self.ctrl_cost_weight = _check_finite(ctrl_cost_weight, "ctrl_cost_weight", non_negative=True)
         self.success_speed = _check_finite(success_speed, "success_speed", non_negative=True)
         self.horizon = _check_positive_int(horizon, "horizon")
-
-    def __repr__(self) -> str:
-        return (
-            f"HalfCheetahDir(ctrl_cost_weight={self.ctrl_cost_weight}, success_speed={self.success_speed}, "
-            f"horizon={self.horizon})"
-        )
 
     def sample_tasks(
         self, rng: np.random.Generator, n_train: int | None = None, n_test: int | None = None
@@ -330,12 +318,6 @@ class HalfCheetahNegatedJoints(NegatedJointsMixin, _HalfCheetahFamily):
         self.success_speed = _check_finite(success_speed, "success_speed")
         self.horizon = _check_positive_int(horizon, "horizon")
         self._train_masks, self._test_masks = negated_joint_masks(6, 3, 2)
-
-    def __repr__(self) -> str:
-        return (
-            f"HalfCheetahNegatedJoints(ctrl_cost_weight={self.ctrl_cost_weight}, "
-            f"success_speed={self.success_speed}, horizon={self.horizon})"
-        )
 
     def reward(
         self, tasks: np.ndarray, obs: np.ndarray, action: np.ndarray, next_obs: np.ndarray, kind: str = "dense"

@@ -108,13 +108,6 @@ class HumanoidDir(HealthyTerminationMixin, MujocoFamily):
         self.angle_tol = _check_finite(angle_tol, "angle_tol", positive=True)
         self.horizon = _check_positive_int(horizon, "horizon")
 
-    def __repr__(self) -> str:
-        return (
-            f"HumanoidDir(lin_vel_factor={self.lin_vel_factor}, ctrl_cost_weight={self.ctrl_cost_weight}, "
-            f"alive_bonus={self.alive_bonus}, healthy_z_range={self.healthy_z_range}, "
-            f"terminate_when_unhealthy={self.terminate_when_unhealthy}, horizon={self.horizon})"
-        )
-
     # -------------------------------------------------------------- simulator
 
     def observe(self, model: mujoco.MjModel, data: mujoco.MjData, out: np.ndarray) -> None:

@@ -90,14 +90,6 @@ class HumanoidGoalParamsSparse(RandParamsMixin, HumanoidDir):
         self.success_radius = _check_finite(success_radius, "success_radius", positive=True)
         self.log_scale_limit = _check_finite(log_scale_limit, "log_scale_limit", non_negative=True)
 
-    def __repr__(self) -> str:
-        return (
-            f"HumanoidGoalParamsSparse(goal_radius={self.goal_radius}, success_radius={self.success_radius}, "
-            f"log_scale_limit={self.log_scale_limit}, ctrl_cost_weight={self.ctrl_cost_weight}, "
-            f"alive_bonus={self.alive_bonus}, healthy_z_range={self.healthy_z_range}, "
-            f"terminate_when_unhealthy={self.terminate_when_unhealthy}, horizon={self.horizon})"
-        )
-
     def sample_tasks(
         self, rng: np.random.Generator, n_train: int | None = None, n_test: int | None = None
     ) -> TaskSplit:

@@ -105,12 +105,6 @@ class PointRobot(TaskFamily):
         params.update(overrides)
         return cls(**params)
 
-    def __repr__(self) -> str:
-        return (
-            f"PointRobot(goal_radius={self.goal_radius}, success_radius={self.success_radius}, "
-            f"horizon={self.horizon}, max_action={self.max_action}, dense_start={self.dense_start})"
-        )
-
     # ------------------------------------------------------------------ tasks
 
     def goals(self, n: int) -> np.ndarray:

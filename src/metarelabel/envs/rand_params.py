@@ -292,13 +292,6 @@ class _PlanarParams(RandParamsMixin):
         self.success_speed = _check_finite(success_speed, "success_speed")
         self.horizon = _check_positive_int(horizon, "horizon")
 
-    def __repr__(self) -> str:
-        return (
-            f"{type(self).__name__}(log_scale_limit={self.log_scale_limit}, ctrl_cost_weight={self.ctrl_cost_weight}, "
-            f"alive_bonus={self.alive_bonus}, terminate_when_unhealthy={self.terminate_when_unhealthy}, "
-            f"success_speed={self.success_speed}, horizon={self.horizon})"
-        )
-
     def refresh(self, model: mujoco.MjModel, data: mujoco.MjData) -> None:
         """Nothing: the observation reads ``qpos`` and ``qvel`` only."""
 
@@ -442,9 +435,6 @@ class AntGoalParamsSparse(RandParamsMixin, AntGoalSemicircle):
         super().__init__(**params)
         self.log_scale_limit = _check_finite(log_scale_limit, "log_scale_limit", non_negative=True)
 
-    def __repr__(self) -> str:
-        return f"AntGoalParamsSparse(log_scale_limit={self.log_scale_limit}, {super().__repr__()})"
-
     def distance(self, tasks: np.ndarray, next_obs: np.ndarray) -> np.ndarray:
         """``[...]`` float64 distance of the torso to the task's goal (``tasks[..., :2]``) after the step."""
         tasks = self._last_dim(tasks, self.task_dim, "tasks").astype(np.float64)
@@ -525,13 +515,6 @@ class PointRobotParams(TaskFamily):
         if self.base_damping * _PR_PARAM_BASES[1] ** self.log_scale_limit >= 2.0:
             raise ValueError("base_damping * 1.3 ** log_scale_limit must be < 2 (else the velocity diverges)")
         self.horizon = _check_positive_int(horizon, "horizon")
-
-    def __repr__(self) -> str:
-        return (
-            f"PointRobotParams(goal_radius={self.goal_radius}, success_radius={self.success_radius}, "
-            f"fixed_goal={self.fixed_goal}, base_damping={self.base_damping}, max_action={self.max_action}, "
-            f"log_scale_limit={self.log_scale_limit}, horizon={self.horizon})"
-        )
 
     def _last(self, array: np.ndarray, dim: int, name: str) -> np.ndarray:
         array = np.asarray(array, dtype=np.float64)

@@ -126,12 +126,6 @@ class Reacher3DGoalParams(RandParamsMixin, StringModelMixin, MujocoFamily):
         self.log_scale_limit = _check_finite(log_scale_limit, "log_scale_limit", non_negative=True)
         self.horizon = _check_positive_int(horizon, "horizon")
 
-    def __repr__(self) -> str:
-        return (
-            f"Reacher3DGoalParams(success_radius={self.success_radius}, ctrl_cost_weight={self.ctrl_cost_weight}, "
-            f"log_scale_limit={self.log_scale_limit}, horizon={self.horizon})"
-        )
-
     # -------------------------------------------------------------- simulator
 
     def refresh(self, model: mujoco.MjModel, data: mujoco.MjData) -> None:

@@ -159,12 +159,6 @@ class WheeledGoal(StringModelMixin, MujocoFamily):
         self.survive_reward = _check_finite(survive_reward, "survive_reward")
         self.horizon = _check_positive_int(horizon, "horizon")
 
-    def __repr__(self) -> str:
-        return (
-            f"WheeledGoal(goal_radius={self.goal_radius}, success_radius={self.success_radius}, "
-            f"ctrl_cost_weight={self.ctrl_cost_weight}, survive_reward={self.survive_reward}, horizon={self.horizon})"
-        )
-
     # -------------------------------------------------------------- simulator
 
     def initial_state(self, model: mujoco.MjModel, rng: np.random.Generator, n: int) -> tuple[np.ndarray, np.ndarray]:
