@@ -23,6 +23,7 @@ from metarelabel.envs.rand_params import RAND_PARAM_BASES, RandParamsMixin
 from metarelabel.envs.reacher3d import Reacher3DGoalParams
 from metarelabel.envs.registry import GYM_ENVS
 from metarelabel.envs.wheeled import WheeledGoal
+from tests.mujoco_helpers import contact_states, step_state
 
 torch.set_num_threads(1)
 
@@ -159,40 +160,6 @@ def test_state_save_restore_is_exact(name: str) -> None:
 # ----------------------------------------------------------------------------------------------- parameters
 
 
-def _contact_states(fam: RandParamsMixin, episodes: int, steps: int) -> dict[int, tuple[np.ndarray, np.ndarray]]:
-    """Geom id -> a ``(qpos, qvel)`` of the base model in which that geom is in frictional contact (random rollouts)."""
-    import mujoco
-
-    model = fam.base_model()
-    data = mujoco.MjData(model)
-    rng = np.random.default_rng(0)
-    found: dict[int, tuple[np.ndarray, np.ndarray]] = {}
-    depth: dict[int, float] = {}
-    for _ in range(episodes):
-        mujoco.mj_resetData(model, data)
-        qpos, qvel = fam.initial_state(model, rng, 1)
-        data.qpos[:], data.qvel[:] = qpos[0], qvel[0]
-        for _ in range(steps):
-            data.ctrl[:] = rng.uniform(-1, 1, model.nu)
-            mujoco.mj_step(model, data, nstep=fam.frame_skip)
-            mujoco.mj_forward(model, data)
-            for c in data.contact[: data.ncon]:
-                for g in (int(c.geom1), int(c.geom2)):
-                    if c.dim > 1 and c.dist < depth.get(g, 0.0):  # deepest frictional penetration: carries force
-                        depth[g] = float(c.dist)
-                        found[g] = (data.qpos.copy(), data.qvel.copy())
-    return found
-
-
-def _step(model: object, qpos: np.ndarray, qvel: np.ndarray, ctrl: np.ndarray, nstep: int) -> np.ndarray:
-    import mujoco
-
-    data = mujoco.MjData(model)
-    data.qpos[:], data.qvel[:], data.ctrl[:] = qpos, qvel, ctrl
-    mujoco.mj_step(model, data, nstep=nstep)
-    return np.concatenate([data.qpos, data.qvel])
-
-
 @pytest.mark.parametrize("name", PARAMS)
 def test_every_randomised_parameter_takes_effect(name: str) -> None:
     import mujoco
@@ -203,7 +170,7 @@ def test_every_randomised_parameter_takes_effect(name: str) -> None:
     layout = fam.param_layout()
     assert [b.field for b in layout] == [f for f in RAND_PARAM_BASES if f in fam.rand_fields]
     assert layout[-1].stop == fam.n_params == fam.task_dim - fam.param_offset
-    contacts = _contact_states(fam, 3, 150) if "geom_friction" in fam.rand_fields else {}
+    contacts = contact_states(fam, 3, 150) if "geom_friction" in fam.rand_fields else {}
     rng = np.random.default_rng(1)
     qpos0, qvel0 = fam.initial_state(base, rng, 1)
     qvel0 = qvel0[0] + rng.normal(0.0, 1.0, base.nv)  # moving, so damping acts on every dof
@@ -221,8 +188,8 @@ def test_every_randomised_parameter_takes_effect(name: str) -> None:
             expected[flat] *= block.base**3
             np.testing.assert_allclose(field, expected, rtol=1e-12)  # exactly this element changed
             qpos, qvel = contacts[int(flat) // 3] if block.field == "geom_friction" else (qpos0[0], qvel0)
-            a = _step(base, qpos, qvel, ctrl, fam.frame_skip)
-            b = _step(model, qpos, qvel, ctrl, fam.frame_skip)
+            a = step_state(base, qpos, qvel, ctrl, fam.frame_skip)
+            b = step_state(model, qpos, qvel, ctrl, fam.frame_skip)
             assert not np.array_equal(a, b), f"{block.field}[{flat}] has no effect"
     # the multiplied model recomputed its derived constants; the base model is untouched
     task = nominal.copy()

@@ -25,6 +25,7 @@ from metarelabel.envs.cheetah import CHEETAH_VEL_SPLITS, HalfCheetahNegatedJoint
 from metarelabel.envs.humanoid import CTRL_SCALE, HumanoidDir
 from metarelabel.envs.mujoco_base import MujocoBatchedEnv, MujocoFamily
 from metarelabel.envs.registry import GYM_ENVS
+from tests.test_config_cli import TINY as BASE_TINY
 
 torch.set_num_threads(1)
 
@@ -366,28 +367,8 @@ def test_presets() -> None:
             validate(make_config(name, preset=preset))
 
 
-TINY = {
-    "collect.num_iterations": "2",
-    "collect.num_initial_steps": "40",
-    "collect.num_tasks_sample": "2",
-    "collect.num_steps_prior": "20",
-    "collect.num_steps_posterior": "20",
-    "collect.num_extra_rl_steps_posterior": "20",
-    "collect.num_train_steps_per_itr": "3",
-    "collect.meta_batch": "2",
-    "collect.batch_size": "8",
-    "collect.embedding_batch_size": "8",
-    "env.n_train_tasks": "4",
-    "env.n_test_tasks": "2",
-    "env.params.horizon": "50",
-    "eval.num_steps_per_eval": "100",
-    "eval.num_exp_traj_eval": "1",
-    "eval.every": "1",
-    "agent.net_size": "16",
-    "agent.n_layers": "1",
-    "agent.encoder_hidden": "(16,)",
-    "progress_bar": "false",
-}
+# the CLI tests' tiny budget, with a horizon short enough for MuJoCo
+TINY = {**BASE_TINY, "env.params.horizon": "50", "eval.num_steps_per_eval": "100"}
 
 
 def test_pearl_runs_end_to_end_on_cheetah_vel(tmp_path: Path) -> None:

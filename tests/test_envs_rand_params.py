@@ -24,6 +24,8 @@ from metarelabel.envs.rand_params import (
     RandParamsMixin,
 )
 from metarelabel.envs.registry import GYM_ENVS
+from tests.mujoco_helpers import contact_states, step_state
+from tests.test_config_cli import TINY as BASE_TINY
 
 torch.set_num_threads(1)
 
@@ -38,42 +40,6 @@ def _mj_family(name: str) -> RandParamsMixin:
     return fam
 
 
-def _contact_states(fam: RandParamsMixin) -> dict[int, tuple[np.ndarray, np.ndarray]]:
-    """Geom id -> a ``(qpos, qvel)`` of the base model in which that geom is in frictional contact (random rollouts)."""
-    import mujoco
-
-    model = fam.base_model()
-    data = mujoco.MjData(model)
-    rng = np.random.default_rng(0)
-    found: dict[int, tuple[np.ndarray, np.ndarray]] = {}
-    depth: dict[int, float] = {}
-    for ep in range(8):
-        mujoco.mj_resetData(model, data)
-        qpos, qvel = fam.initial_state(model, rng, 1)
-        if ep >= 6 and hasattr(fam, "nq"):  # planar robots: also fall flat on the back / front
-            qpos[0, 2] = (-1.0) ** ep * 1.5
-        data.qpos[:], data.qvel[:] = qpos[0], qvel[0]
-        for _ in range(300):
-            data.ctrl[:] = rng.uniform(-1, 1, model.nu)
-            mujoco.mj_step(model, data, nstep=fam.frame_skip)
-            mujoco.mj_forward(model, data)
-            for c in data.contact[: data.ncon]:
-                for g in (int(c.geom1), int(c.geom2)):
-                    if c.dim > 1 and c.dist < depth.get(g, 0.0):  # deepest frictional penetration: carries force
-                        depth[g] = float(c.dist)
-                        found[g] = (data.qpos.copy(), data.qvel.copy())
-    return found
-
-
-def _step(model: object, qpos: np.ndarray, qvel: np.ndarray, ctrl: np.ndarray, nstep: int) -> np.ndarray:
-    import mujoco
-
-    data = mujoco.MjData(model)
-    data.qpos[:], data.qvel[:], data.ctrl[:] = qpos, qvel, ctrl
-    mujoco.mj_step(model, data, nstep=nstep)
-    return np.concatenate([data.qpos, data.qvel])
-
-
 # ----------------------------------------------------------------------------------------------- parameters
 
 
@@ -85,7 +51,7 @@ def test_every_randomised_parameter_takes_effect(name: str) -> None:
     base = fam.base_model()
     layout = fam.param_layout()
     assert [b.field for b in layout] == list(RAND_PARAM_BASES) and layout[-1].stop == fam.n_params
-    contacts = _contact_states(fam)
+    contacts = contact_states(fam, fall_flat=True)
     rng = np.random.default_rng(1)
     qpos0, qvel0 = fam.initial_state(base, rng, 1)
     qvel0 = qvel0[0] + rng.normal(0.0, 1.0, base.nv)  # moving, so damping acts on every dof
@@ -106,8 +72,8 @@ def test_every_randomised_parameter_takes_effect(name: str) -> None:
                 qpos, qvel = contacts[int(flat) // 3]  # a state in which this geom is in contact
             else:
                 qpos, qvel = qpos0[0], qvel0
-            a = _step(base, qpos, qvel, ctrl, fam.frame_skip)
-            b = _step(model, qpos, qvel, ctrl, fam.frame_skip)
+            a = step_state(base, qpos, qvel, ctrl, fam.frame_skip)
+            b = step_state(model, qpos, qvel, ctrl, fam.frame_skip)
             assert not np.array_equal(a, b), f"{block.field}[{flat}] has no effect"
     # the multiplied model recomputed its derived constants; the base model is untouched
     task = nominal.copy()
@@ -285,28 +251,12 @@ def test_presets() -> None:
     assert make_config("hopper-params", preset="paper").collect.num_train_steps_per_itr == 2000
 
 
+# the CLI tests' tiny budget, with a horizon short enough for MuJoCo
 TINY = {
-    "collect.num_iterations": "2",
-    "collect.num_initial_steps": "40",
-    "collect.num_tasks_sample": "2",
-    "collect.num_steps_prior": "20",
-    "collect.num_steps_posterior": "20",
-    "collect.num_extra_rl_steps_posterior": "20",
-    "collect.num_train_steps_per_itr": "3",
-    "collect.meta_batch": "2",
-    "collect.batch_size": "8",
-    "collect.embedding_batch_size": "8",
-    "env.n_train_tasks": "4",
-    "env.n_test_tasks": "2",
+    **BASE_TINY,
     "env.params.horizon": "50",
     "eval.num_steps_per_eval": "100",
-    "eval.num_exp_traj_eval": "1",
-    "eval.every": "1",
-    "agent.net_size": "16",
-    "agent.n_layers": "1",
-    "agent.encoder_hidden": "(16,)",
     "agent.use_next_obs_in_context": "true",
-    "progress_bar": "false",
 }
 
 
