@@ -31,7 +31,7 @@ from metarelabel.collect import RolloutRng
 from metarelabel.config import RunConfig, from_dict
 from metarelabel.envs.base import TaskFamily, TaskSplit
 from metarelabel.envs.registry import make_family
-from metarelabel.evaluate import AdaptationResult, adapt_online
+from metarelabel.evaluate import AdaptationResult, evaluate_train_test
 from metarelabel.utils import resolve_device
 
 
@@ -73,25 +73,18 @@ class Run:
         rng = np.random.default_rng(seed)
         gen = torch.Generator(device=self.agent.device)
         gen.manual_seed(seed)
-        n_tr = n_train_tasks or e.n_train_tasks or self.split.test.shape[0]
-        sets = {
-            "test": self.split.test,
-            "train": self.split.train[rng.integers(0, len(self.split.train), n_tr)],
-        }
-        out = {}
-        for name, tasks in sets.items():
-            env = self.family.make_env(tasks.shape[0] * e.num_evals)
-            out[name] = adapt_online(
-                self.family,
-                env,
-                self.agent,
-                tasks,
-                e,
-                self.config.reward.context,
-                self.config.reward.eval,
-                RolloutRng(rng, gen),
-            )
-        return out
+        if n_train_tasks is not None:
+            e = replace(e, n_train_tasks=n_train_tasks)
+        return evaluate_train_test(
+            self.family,
+            self.family.make_env,
+            self.agent,
+            self.split,
+            e,
+            self.config.reward.context,
+            self.config.reward.eval,
+            RolloutRng(rng, gen),
+        )
 
 
 def load_run(run_dir: Path | str, device: str | torch.device = "cpu", checkpoint: str = "last") -> Run:

@@ -82,6 +82,7 @@ def cmd_train(args: argparse.Namespace) -> int:
 
 def cmd_eval(args: argparse.Namespace) -> int:
     from metarelabel.api import load_run
+    from metarelabel.evaluate import summarize
     from metarelabel.io import atomic_write_json
     from metarelabel.train import eval_json, format_eval_table
 
@@ -99,9 +100,7 @@ def cmd_eval(args: argparse.Namespace) -> int:
         num_steps_per_eval=args.steps_per_eval,
         num_exp_traj_eval=args.exp_traj,
     )
-    summary: dict[str, float] = {}
-    for name, res in results.items():
-        summary.update(res.summary(f"eval_{name}", f"AverageReturn_all_{name}_tasks"))
+    summary = summarize(results)
     print(f"Evaluation of {args.run} ({run.config.reward.eval} return):")
     print(format_eval_table(results))
     if args.json:

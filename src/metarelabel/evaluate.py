@@ -19,6 +19,7 @@ reference; reported apart):
 from __future__ import annotations
 
 import math
+from collections.abc import Callable
 from dataclasses import dataclass
 
 import numpy as np
@@ -29,7 +30,7 @@ from metarelabel.agents.posterior import OnlinePosterior
 from metarelabel.collect import RolloutRng, rollout
 from metarelabel.config import EvalConfig
 from metarelabel.data.types import Episodes
-from metarelabel.envs.base import BatchedEnv, TaskFamily
+from metarelabel.envs.base import BatchedEnv, TaskFamily, TaskSplit
 
 
 @dataclass(frozen=True)
@@ -102,3 +103,34 @@ def adapt_online(
         pending.append(eps)
     shape = (n_tasks, cfg.num_evals, n_traj)
     return AdaptationResult(returns.reshape(shape), success.reshape(shape))
+
+
+def evaluate_train_test(
+    family: TaskFamily,
+    make_env: Callable[[int], BatchedEnv],
+    agent: PearlAgent,
+    split: TaskSplit,
+    cfg: EvalConfig,
+    context_reward: str,
+    eval_reward: str,
+    rng: RolloutRng,
+) -> dict[str, AdaptationResult]:
+    """The protocol on the test tasks and on train tasks drawn with replacement (``rng.env``), reported apart.
+
+    ``make_env(n)`` gives a batched env with ``n`` slots. The train tasks are drawn before any rollout.
+    """
+    n_train = cfg.n_train_tasks or split.test.shape[0]
+    train_ids = rng.env.integers(0, split.train.shape[0], size=n_train)
+    results = {}
+    for name, tasks in (("test", split.test), ("train", split.train[train_ids])):
+        env = make_env(tasks.shape[0] * cfg.num_evals)
+        results[name] = adapt_online(family, env, agent, tasks, cfg, context_reward, eval_reward, rng)
+    return results
+
+
+def summarize(results: dict[str, AdaptationResult]) -> dict[str, float]:
+    """The flat scalars of every task set (``AverageReturn_all_<set>_tasks``, ``eval_<set>/...``)."""
+    row: dict[str, float] = {}
+    for name, res in results.items():
+        row.update(res.summary(f"eval_{name}", f"AverageReturn_all_{name}_tasks"))
+    return row

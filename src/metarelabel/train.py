@@ -28,7 +28,7 @@ from metarelabel.data.replay import TaskReplay
 from metarelabel.data.types import context_tensor
 from metarelabel.envs.base import BatchedEnv, TaskFamily, TaskSplit
 from metarelabel.envs.registry import make_family
-from metarelabel.evaluate import AdaptationResult, adapt_online
+from metarelabel.evaluate import AdaptationResult, evaluate_train_test, summarize
 from metarelabel.io import atomic_torch_save, atomic_write_json
 from metarelabel.logger import RunLogger
 from metarelabel.relabel import Relabeler, ReplayView, make_relabeler
@@ -210,20 +210,17 @@ class Trainer:
     # ------------------------------------------------------------------ evaluation
 
     def evaluate(self) -> tuple[dict[str, float], dict[str, AdaptationResult]]:
-        e = self.cfg.eval
-        n_train_eval = e.n_train_tasks or self.split.test.shape[0]
-        train_ids = self.rngs.eval.integers(0, self.split.train.shape[0], size=n_train_eval)
-        rng = RolloutRng(self.rngs.eval, self.rngs.eval_torch)
-        results = {}
-        row: dict[str, float] = {}
-        for name, tasks in (("test", self.split.test), ("train", self.split.train[train_ids])):
-            env = self.envs.get(tasks.shape[0] * e.num_evals)
-            res = adapt_online(
-                self.family, env, self.agent, tasks, e, self.cfg.reward.context, self.cfg.reward.eval, rng
-            )
-            results[name] = res
-            row.update(res.summary(f"eval_{name}", f"AverageReturn_all_{name}_tasks"))
-        return row, results
+        results = evaluate_train_test(
+            self.family,
+            self.envs.get,
+            self.agent,
+            self.split,
+            self.cfg.eval,
+            self.cfg.reward.context,
+            self.cfg.reward.eval,
+            RolloutRng(self.rngs.eval, self.rngs.eval_torch),
+        )
+        return summarize(results), results
 
     # ------------------------------------------------------------------ checkpoints
 
