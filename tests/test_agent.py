@@ -203,3 +203,36 @@ def test_update_runs_and_target_moves(ib):
     assert ("train/kl_div" in info) == ib
     for p, q, v in zip(agent.target_vf.parameters(), before, agent.vf.parameters(), strict=True):
         torch.testing.assert_close(p, 0.5 * q + 0.5 * v.detach())
+
+
+def test_bf16_update_matches_fp32_and_keeps_fp32_state():
+    """bf16 autocast: the matmuls run in bf16 (the losses differ from fp32's, but by bf16 rounding only), while
+    weights, optimizer state and every returned diagnostic stay fp32."""
+    import warnings
+
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")  # this CPU may have no native bf16
+        agents = {p: _small_agent(precision=p) for p in ("fp32", "bf16")}
+    seen: dict[str, set[torch.dtype]] = {p: set() for p in agents}
+    for p, a in agents.items():
+        a.qf.register_forward_hook(lambda m, i, out, p=p: seen[p].add(out.dtype))
+    infos = {}
+    for p, a in agents.items():
+        infos[p] = a.update(_batch(3, 8, 2, 2, 0), _batch(3, 16, 2, 2, 1), torch.Generator().manual_seed(0))
+    assert seen == {"fp32": {torch.float32}, "bf16": {torch.float32}}  # networks hand fp32 to the losses
+    for k, v in infos["fp32"].items():
+        b = infos["bf16"][k]
+        assert b.dtype == torch.float32
+        torch.testing.assert_close(b, v, rtol=0.05, atol=0.05, msg=k)
+    assert any(not torch.equal(infos["bf16"][k], v) for k, v in infos["fp32"].items()), "autocast had no effect"
+    a = agents["bf16"]
+    assert all(p.dtype == torch.float32 for p in a.parameters())
+    assert all(t.dtype == torch.float32 for s in a.critic_optim.state.values() for t in s.values() if t.ndim)
+
+
+def test_bf16_warns_without_native_support(monkeypatch):
+    import metarelabel.agents.pearl as pearl_mod
+
+    monkeypatch.setattr(pearl_mod, "native_bf16", lambda device: False)
+    with pytest.warns(UserWarning, match="emulated"):
+        _small_agent(precision="bf16")

@@ -15,11 +15,15 @@ THRESHOLD = -13.0
 
 
 @pytest.mark.slow
-def test_pearl_dense_point_robot_learns(tmp_path):
+@pytest.mark.filterwarnings("ignore:agent.precision=bf16")  # emulated (slower) where the CPU has no native bf16
+@pytest.mark.parametrize("precision", ["fp32", "bf16"])
+def test_pearl_dense_point_robot_learns(tmp_path, precision):
+    """fp32, and the bf16 autocast mode against the same threshold (docs/performance.md)."""
     cfg = make_config("point-robot", preset="fast", seed=0)
     cfg = apply_overrides(
         cfg,
         {
+            "agent.precision": precision,
             "collect.num_iterations": "32",
             "eval.every": "100",
             "eval.num_evals": "2",

@@ -22,11 +22,11 @@ import torch
 from metarelabel.config import ConfigError, apply_overrides, make_config, validate
 
 
-def matmul_gflops(threads: int, device: torch.device, repeats: int = 50) -> float:
-    """Best-of-5 rate of ``4096x300 @ 300x300`` (fp32) in GFLOP/s."""
+def matmul_gflops(threads: int, device: torch.device, repeats: int = 50, dtype: torch.dtype = torch.float32) -> float:
+    """Best-of-5 rate of ``4096x300 @ 300x300`` (in ``dtype``) in GFLOP/s."""
     torch.set_num_threads(threads)
-    a = torch.randn(4096, 300, device=device)
-    b = torch.randn(300, 300, device=device)
+    a = torch.randn(4096, 300, device=device, dtype=dtype)
+    b = torch.randn(300, 300, device=device, dtype=dtype)
     flops = 2 * 4096 * 300 * 300 * repeats
     best = float("inf")
     for _ in range(5):
@@ -50,6 +50,7 @@ def bench_preset(
     """Measure one preset (with optional config overrides) in this process (see the module docstring)."""
     from torch.utils.flop_counter import FlopCounterMode
 
+    from metarelabel.agents.pearl import native_bf16
     from metarelabel.train import Trainer
 
     cfg = make_config(family, preset=preset)
@@ -102,7 +103,8 @@ def bench_preset(
         * -(-cfg.eval.num_steps_per_eval // tr.family.horizon)
         * tr.family.horizon
     )
-    mm = matmul_gflops(threads, dev)
+    bf16 = cfg.agent.precision == "bf16"
+    mm = matmul_gflops(threads, dev, dtype=torch.bfloat16 if bf16 else torch.float32)
     iteration_s = collect_s + c.num_train_steps_per_itr * step_s + eval_s / cfg.eval.every
     return {
         "preset": preset,
@@ -114,6 +116,8 @@ def bench_preset(
         "batch_size": c.batch_size,
         "embedding_batch_size": c.embedding_batch_size,
         "net": f"{cfg.agent.net_size}x{cfg.agent.n_layers}",
+        "precision": cfg.agent.precision,
+        "native_bf16": native_bf16(dev),
         "grad_step_s_median": step_s,
         "grad_step_s_min": min(per_step),
         "grad_steps_per_s": 1.0 / step_s,
@@ -121,6 +125,7 @@ def bench_preset(
         "gflop_per_grad_step": flops / 1e9,
         "achieved_gflops": flops / 1e9 / step_s,
         "matmul_gflops": mm,
+        "matmul_dtype": "bf16" if bf16 else "fp32",
         "fraction_of_matmul_rate": flops / 1e9 / step_s / mm,
         "collect_env_steps": collect_steps,
         "collect_s": collect_s,

@@ -74,6 +74,8 @@ class AgentConfig:
     """Weight of mean(log sigma^2) in the policy loss."""
     policy_pre_activation_reg: float = 0.0
     """Weight of mean(pre-tanh action^2) summed over action dims in the policy loss."""
+    precision: Literal["fp32", "bf16"] = "fp32"
+    """Gradient-step matmuls in fp32, or bf16 under autocast (weights, losses, optimizer stay fp32; performance.md)."""
 
 
 @dataclass(frozen=True)

@@ -60,7 +60,7 @@ class MLP(nn.Module):
         return x
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
-        return self.out(self.trunk(x))
+        return self.out(self.trunk(x)).float()  # fp32 out under bf16 autocast too (a no-op in fp32)
 
 
 class EnsembleMLP(nn.Module):
@@ -116,7 +116,7 @@ class EnsembleMLP(nn.Module):
             h = torch.baddbmm(b, h, w)
             if i < n_layers - 1:
                 h = F.relu(h)
-        return h
+        return h.float()
 
 
 @dataclass(frozen=True)
@@ -145,8 +145,8 @@ class TanhGaussianPolicy(nn.Module):
         self, x: torch.Tensor, deterministic: bool = False, generator: torch.Generator | None = None
     ) -> PolicyOutput:
         h = self.net.trunk(x)
-        mean = self.net.out(h)
-        log_std = self.log_std_head(h).clamp(LOG_STD_MIN, LOG_STD_MAX)
+        mean = self.net.out(h).float()  # the distribution's arithmetic stays in fp32 under autocast
+        log_std = self.log_std_head(h).float().clamp(LOG_STD_MIN, LOG_STD_MAX)
         std = log_std.exp()
         if deterministic:
             pre_tanh = mean

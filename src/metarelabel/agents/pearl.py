@@ -6,6 +6,8 @@
 
 from __future__ import annotations
 
+import warnings
+
 import torch
 from torch import nn
 
@@ -50,6 +52,12 @@ class PearlAgent(nn.Module):
         self.target_vf.requires_grad_(False)
         self.to(device)
         self.device = device
+        if cfg.precision == "bf16" and not native_bf16(device):
+            warnings.warn(
+                f"agent.precision=bf16: {device.type} has no native bf16 matmul here (no AMX or AVX-512-BF16), "
+                "so bf16 is emulated and slower than fp32",
+                stacklevel=2,
+            )
         # Two Adam optimizers, one per backward pass, each with a parameter group (and learning rate) per network.
         # Per-parameter Adam makes this identical to oyster's four optimizers; the fused kernel is one call.
         self.critic_optim = _adam(
@@ -112,6 +120,13 @@ class PearlAgent(nn.Module):
             Detached scalar diagnostics.
         """
         cfg = self.cfg
+        with torch.autocast(self.device.type, dtype=torch.bfloat16, enabled=cfg.precision == "bf16"):
+            return self._update(rl_batch, ctx_batch, generator)
+
+    def _update(
+        self, rl_batch: TorchTransitions, ctx_batch: TorchTransitions, generator: torch.Generator | None
+    ) -> dict[str, torch.Tensor]:
+        cfg = self.cfg
         posterior = self.infer_posterior(context_tensor(ctx_batch, cfg.use_next_obs_in_context))
         z = posterior.sample(generator)
         fb = flatten(rl_batch, z)
@@ -159,3 +174,12 @@ class PearlAgent(nn.Module):
 
 def _adam(groups: list[tuple[nn.Module, float]], fused: bool) -> torch.optim.Adam:
     return torch.optim.Adam([{"params": list(m.parameters()), "lr": lr} for m, lr in groups], fused=fused)
+
+
+def native_bf16(device: torch.device) -> bool:
+    """Whether bf16 matmuls run natively on ``device`` (CUDA compute capability 8+, or a CPU with AMX/AVX-512-BF16)."""
+    if device.type == "cuda":
+        return torch.cuda.is_bf16_supported(including_emulation=False)
+    if device.type == "cpu":
+        return bool(torch.cpu._is_avx512_bf16_supported() or torch.cpu._is_amx_tile_supported())
+    return False
