@@ -1,4 +1,5 @@
-"""Learning test (runs in CI): PEARL with dense reward on the point robot must learn to adapt within minutes.
+"""Learning tests (run in CI): PEARL with dense reward on the point robot must learn to adapt within minutes (in fp32
+and bf16), and HTR must explore its way to sparse far goals that PEARL-sparse never reaches.
 
 Reference points for the threshold, dense return over a 20-step episode, mean over the 20 test tasks:
 an untrained agent scores about -19; the best task-agnostic policy (no adaptation; found when the latent
@@ -12,6 +13,10 @@ import pytest
 from metarelabel import apply_overrides, make_config, train
 
 THRESHOLD = -13.0
+ITERS_FAR = 16
+# Calibration (16 iterations, share of the 80 train goals reached / test success_any): seed 0 12.5% / 30%,
+# seed 1 13.8% / 10%, seed 2 6.3% / 20%. PEARL-sparse: exactly 0 / 0.
+FOUND_THRESHOLD = 0.025
 
 
 @pytest.mark.slow
@@ -37,3 +42,40 @@ def test_pearl_dense_point_robot_learns(tmp_path, precision):
     assert ret > THRESHOLD, f"test return {ret:.2f} <= {THRESHOLD}"
     # adaptation, not just a better task-agnostic policy: the last trajectory beats the prior-z first one
     assert ret > first + 1.0, f"no adaptation: last {ret:.2f} vs first {first:.2f}"
+
+
+def _far_goal(algo: str, seed: int, iterations: int):
+    """The far-goal sparse point robot (goals at radius 1.5: 20,000 random episodes never reach one), fast preset."""
+    cfg = make_config("point-robot-far", preset="fast", algo=algo, seed=seed)
+    return apply_overrides(
+        cfg,
+        {
+            "collect.num_iterations": str(iterations),
+            "eval.every": "1000",
+            "eval.num_evals": "3",
+            "progress_bar": "false",
+            "tensorboard": "false",
+        },
+    )
+
+
+@pytest.mark.slow
+def test_htr_finds_far_goals_that_pearl_sparse_never_reaches(tmp_path):
+    """Sparse reward only, same budget. PEARL-sparse never sees a reward, so it never leaves the origin: no train
+    goal is ever reached and no test goal is found. HTR learns from hindsight goals to travel, reaches a share of
+    the true train goals during meta-training and finds held-out goals in adaptation."""
+    import csv
+
+    def run(algo: str) -> tuple[dict[str, float], dict[str, str]]:
+        res = train(_far_goal(algo, 0, ITERS_FAR), run_dir=tmp_path / algo, quiet=True)
+        with (res.run_dir / "progress.csv").open() as f:
+            last = list(csv.DictReader(f))[-1]
+        return res.final_eval, last
+
+    pearl_eval, pearl_row = run("pearl")
+    assert float(pearl_row["collect/train_tasks_found"]) == 0.0
+    assert pearl_eval["eval_test/success_any"] == 0.0
+    htr_eval, htr_row = run("htr-ser")
+    found = float(htr_row["collect/train_tasks_found"])
+    assert found >= FOUND_THRESHOLD, f"HTR reached {found:.1%} of the train goals (< {FOUND_THRESHOLD:.0%})"
+    assert htr_eval["eval_test/success_any"] > 0.0, "HTR found no held-out goal in adaptation"

@@ -166,3 +166,24 @@ def test_cli_smoke_every_strategy_and_alias(tmp_path, name):
     assert main([*args, "--run-dir", str(tmp_path / "r"), "--quiet"]) == 0
     header = (tmp_path / "r" / "progress.csv").read_text().splitlines()[0]
     assert ("relabel/k" in header) == (canonical(name) != "none")
+
+
+@pytest.mark.parametrize(("success_radius", "expected"), [(0.5, 1.0), (0.01, 0.0)])
+def test_collect_metrics_count_episodes_that_reach_their_true_goal(success_radius, expected):
+    """Goals at radius 0.1: with a success radius of 0.5 the first step of every episode is inside (|s'| <= 0.15),
+    with 0.01 essentially no episode gets there. Both exploration metrics must say so."""
+    from metarelabel.train import Trainer
+
+    cfg = apply_overrides(
+        make_config("point-robot", preset="fast"),
+        {**TINY, "env.params": f'{{"goal_radius": 0.1, "success_radius": {success_radius}}}'},
+    )
+    tr = Trainer.create(cfg)
+    before = tr.collect_metrics()
+    assert np.isnan(before["collect/success_episodes"]) and before["collect/train_tasks_found"] == 0.0
+    tr.collect_iteration()
+    m = tr.collect_metrics()
+    # 4 tasks x 2 initial episodes, then 2 tasks x 3 episodes
+    assert tr.collect_hits[1] == 4 * 2 + 2 * 3
+    assert m["collect/success_episodes"] == expected
+    assert m["collect/train_tasks_found"] == expected

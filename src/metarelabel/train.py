@@ -34,7 +34,7 @@ from metarelabel.logger import RunLogger
 from metarelabel.relabel import Relabeler, ReplayView, make_relabeler
 from metarelabel.utils import RunRngs, resolve_device
 
-CHECKPOINT_FORMAT = 1
+CHECKPOINT_FORMAT = 2
 
 
 def config_hash(cfg: RunConfig) -> str:
@@ -90,6 +90,10 @@ class Trainer:
     """Relabeling diagnostics of this iteration: key -> [sum, count] over the steps where the value was defined."""
     iter_times: dict[str, float] = field(default_factory=lambda: {"collect": 0.0, "train": 0.0})
     last_eval: dict[str, float] = field(default_factory=dict)
+    collect_hits: list[int] = field(default_factory=lambda: [0, 0])
+    """This iteration's collected episodes: [entered their true task's success region, all]."""
+    found: np.ndarray = field(default_factory=lambda: np.zeros(0, bool))
+    """[n_train] some collected episode of the train task entered its true success region (exploration metric)."""
 
     @classmethod
     def create(cls, cfg: RunConfig, device: torch.device | None = None) -> Trainer:
@@ -114,7 +118,9 @@ class Trainer:
             family, split.train, rl, enc, c.batch_size, c.embedding_batch_size, cfg.reward.rl, cfg.reward.context
         )
         relabeler = make_relabeler(cfg.relabel, view, rngs.relabel)
-        return cls(cfg, family, split, agent, rl, enc, rngs, device, EnvPool(family), relabeler)
+        tr = cls(cfg, family, split, agent, rl, enc, rngs, device, EnvPool(family), relabeler)
+        tr.found = np.zeros(split.train.shape[0], bool)
+        return tr
 
     @property
     def act_rng(self) -> RolloutRng:
@@ -143,6 +149,10 @@ class Trainer:
                 self.enc_buffer.add(task_ids, eps)
             self.relabeler.observe(task_ids, eps)
             self.env_steps += int(eps.valid.sum())
+            hit = (eps.success & eps.valid).any(1)
+            self.collect_hits[0] += int(hit.sum())
+            self.collect_hits[1] += len(task_ids)
+            self.found[task_ids[hit]] = True
             if use_posterior:
                 post = self.infer_from_buffer(task_ids)
 
@@ -156,6 +166,7 @@ class Trainer:
     def collect_iteration(self) -> None:
         c = self.cfg.collect
         n_train = self.split.train.shape[0]
+        self.collect_hits = [0, 0]
         if self.iteration == 0 and c.num_initial_steps > 0:
             everyone = np.arange(n_train)
             self.collect(everyone, c.num_initial_steps, use_posterior=False, add_to_enc=True)
@@ -165,6 +176,16 @@ class Trainer:
         self.collect(ids, c.num_steps_prior, use_posterior=False, add_to_enc=True)
         self.collect(ids, c.num_steps_posterior, use_posterior=True, add_to_enc=True)
         self.collect(ids, c.num_extra_rl_steps_posterior, use_posterior=True, add_to_enc=False)
+
+    def collect_metrics(self) -> dict[str, float]:
+        """Exploration during meta-training: ``collect/success_episodes`` (share of this iteration's collected
+        episodes that entered their true task's success region; the initial pool included) and
+        ``collect/train_tasks_found`` (share of train tasks for which any episode so far did)."""
+        hits, n = self.collect_hits
+        return {
+            "collect/success_episodes": hits / n if n else float("nan"),
+            "collect/train_tasks_found": float(self.found.mean()) if self.found.size else 0.0,
+        }
 
     # ------------------------------------------------------------------ training
 
@@ -241,6 +262,8 @@ class Trainer:
             "relabeler": self.relabeler.state_dict(),
             "iter_times": dict(self.iter_times),
             "last_eval": dict(self.last_eval),
+            "collect_hits": list(self.collect_hits),
+            "found": self.found.copy(),
             "agent": self.agent.full_state(),
             "rngs": self.rngs.state(),
             "split": {"train": self.split.train, "test": self.split.test},
@@ -261,6 +284,8 @@ class Trainer:
         self.relabeler.load_state_dict(state["relabeler"])
         self.iter_times = dict(state["iter_times"])
         self.last_eval = dict(state["last_eval"])
+        self.collect_hits = list(state["collect_hits"])
+        self.found = np.asarray(state["found"], dtype=bool).copy()
         self.agent.load_full_state(state["agent"])
         self.rngs.load_state(state["rngs"])
         self.split = TaskSplit(np.asarray(state["split"]["train"]), np.asarray(state["split"]["test"]))
@@ -503,6 +528,7 @@ def train(
                 "Number of env steps total": tr.env_steps,
                 "Number of train steps total": tr.grad_steps,
                 **tr.loss_means(n_steps),
+                **tr.collect_metrics(),
                 **eval_row,
                 "time/collect_s": tr.iter_times["collect"],
                 "time/train_s": tr.iter_times["train"],
