@@ -158,6 +158,8 @@ def test_train_eval_plot_list_end_to_end(tmp_path: Path, capsys):
 
     assert main(["eval", str(run), "--json", str(tmp_path / "e.json")]) == 0
     assert "success last" in capsys.readouterr().out
+    assert main(["eval", str(run), "--stochastic"]) == 0
+    assert "success last" in capsys.readouterr().out
     # another protocol: 40 steps = 2 trajectories per run, none of them with prior z
     assert (
         main(["eval", str(run), "--steps-per-eval", "40", "--exp-traj", "0", "--json", str(tmp_path / "e2.json")]) == 0

@@ -57,11 +57,13 @@ class Run:
         n_train_tasks: int | None = None,
         num_steps_per_eval: int | None = None,
         num_exp_traj_eval: int | None = None,
+        deterministic: bool | None = None,
     ) -> dict[str, AdaptationResult]:
         """Re-run the online-adaptation evaluation on the run's test tasks and on train tasks.
 
         Arguments left None keep the run's protocol (``config.eval``); the others replace it, e.g. to evaluate a
-        ``fast`` run under the paper's protocol (``num_steps_per_eval=400, num_exp_traj_eval=5``).
+        ``fast`` run under the paper's protocol (``num_steps_per_eval=400, num_exp_traj_eval=5``), or with sampled
+        actions (``deterministic=False``).
         """
         e = self.config.eval
         e = replace(
@@ -69,6 +71,7 @@ class Run:
             num_evals=num_evals or e.num_evals,
             num_steps_per_eval=num_steps_per_eval or e.num_steps_per_eval,
             num_exp_traj_eval=e.num_exp_traj_eval if num_exp_traj_eval is None else num_exp_traj_eval,
+            deterministic=e.deterministic if deterministic is None else deterministic,
         )
         rng = np.random.default_rng(seed)
         gen = torch.Generator(device=self.agent.device)

@@ -34,6 +34,10 @@ def _fail(msg: str) -> int:
     return 2
 
 
+MAIN_JOB = ("point-robot-far", "htr-ser")
+"""What ``metarelabel train`` runs when neither --family nor --algo is given: HTR on the far-goal sparse point robot."""
+
+
 def _build_config(args: argparse.Namespace):
     if args.config:
         path = Path(args.config)
@@ -45,7 +49,10 @@ def _build_config(args: argparse.Namespace):
             raise ConfigError(f"--config {path}: not valid JSON ({e})") from e
         cfg = from_dict(data)
     else:
-        cfg = make_config(args.family, preset=args.preset, algo=args.algo)
+        family, algo = args.family, args.algo
+        if family is None and algo is None:  # the main job
+            family, algo = MAIN_JOB
+        cfg = make_config(family or "point-robot", preset=args.preset, algo=algo or "pearl")
     overrides = parse_override_args(args.overrides)
     if args.seed is not None:
         overrides["seed"] = str(args.seed)
@@ -99,6 +106,7 @@ def cmd_eval(args: argparse.Namespace) -> int:
         seed=args.seed,
         num_steps_per_eval=args.steps_per_eval,
         num_exp_traj_eval=args.exp_traj,
+        deterministic=False if args.stochastic else None,
     )
     summary = summarize(results)
     print(f"Evaluation of {args.run} ({run.config.reward.eval} return):")
@@ -201,11 +209,17 @@ def build_parser() -> argparse.ArgumentParser:
     p = _Parser(prog="metarelabel", description=__doc__.splitlines()[0])
     sub = p.add_subparsers(dest="command", required=True)
 
-    t = sub.add_parser("train", help="meta-train a run (default: PEARL, dense point robot, fast preset)")
+    t = sub.add_parser(
+        "train", help="meta-train a run (default: HTR-SER on the far-goal sparse point robot, fast preset)"
+    )
     t.add_argument("overrides", nargs="*", help="config overrides key=value, e.g. agent.kl_lambda=0.5")
-    t.add_argument("--family", default="point-robot", help="task family (metarelabel list)")
+    t.add_argument(
+        "--family",
+        default=None,
+        help="task family (metarelabel list; default point-robot-far without --algo, else point-robot)",
+    )
     t.add_argument("--preset", default="fast", help="preset: paper or fast")
-    t.add_argument("--algo", default="pearl", help="algorithm")
+    t.add_argument("--algo", default=None, help="algorithm (default htr-ser without --family, else pearl)")
     t.add_argument("--seed", type=int, default=None)
     t.add_argument("--config", help="a config.json to start from (e.g. a previous run's)")
     t.add_argument("--run-dir", help="output directory (default runs/<family>/<algo>/<time>_s<seed>)")
@@ -221,6 +235,7 @@ def build_parser() -> argparse.ArgumentParser:
     e.add_argument("--num-evals", type=int, default=None, help="adaptation runs per task (default: the run's)")
     e.add_argument("--steps-per-eval", type=int, default=None, help="steps per adaptation run (default: the run's)")
     e.add_argument("--exp-traj", type=int, default=None, help="exploration trajectories with prior z (default: run's)")
+    e.add_argument("--stochastic", action="store_true", help="sample actions (default: the run's; PEARL: the mean)")
     e.add_argument("--seed", type=int, default=0)
     e.add_argument("--device", default="cpu")
     e.add_argument("--json", help="also write the results to this JSON file")

@@ -548,6 +548,7 @@ def train(
                 bar.set_postfix(
                     test_return=f"{tr.last_eval.get('AverageReturn_all_test_tasks', float('nan')):.2f}",
                     success=f"{tr.last_eval.get('eval_test/success_last', float('nan')):.0%}",
+                    goals_found=f"{tr.collect_metrics()['collect/train_tasks_found']:.0%}",
                 )
             stop_if_requested()
     if bar is not None:
@@ -562,6 +563,8 @@ def train(
     except Exception as e:  # a plot must never cost a finished run
         print(f"warning: learning curve not written: {e}")
     if not quiet:
-        print(f"\nFinal evaluation ({cfg.reward.eval} return, {run_dir}):")
+        found = tr.collect_metrics()["collect/train_tasks_found"]
+        print(f"\nTrain goals reached by some collected episode during meta-training: {found:.0%}")
+        print(f"Final evaluation ({cfg.reward.eval} return, {run_dir}):")
         print(format_eval_table(results))
     return TrainResult(run_dir, tr.last_eval, results)
