@@ -223,3 +223,18 @@ def test_bench_prints_json_with_the_documented_fields(capsys):
     ):
         assert res[key] > 0, key
     assert main(["bench", "--presets", "nope"]) == 2
+
+
+def test_bare_train_is_the_main_job_and_family_alone_means_pearl():
+    from metarelabel.cli import MAIN_JOB, _build_config, build_parser
+
+    parse = build_parser().parse_args
+    main_job = _build_config(parse(["train"]))
+    assert (main_job.env.family, main_job.algo, main_job.relabel.strategy) == ("point-robot-far", "htr-ec", "htr-ec")
+    assert main_job.relabel.k == float(MAIN_JOB[2]["relabel.k"]) == 0.3
+    assert main_job.reward.rl == main_job.reward.context == main_job.reward.eval == "sparse"
+    assert _build_config(parse(["train", "relabel.k=0.5"])).relabel.k == 0.5  # user overrides win
+    dense = _build_config(parse(["train", "--family", "point-robot"]))
+    assert (dense.algo, dense.relabel.strategy, dense.relabel.k) == ("pearl", "none", 0.8)
+    ser = _build_config(parse(["train", "--algo", "htr-ser"]))
+    assert (ser.env.family, ser.relabel.k) == ("point-robot", 0.8)

@@ -34,8 +34,9 @@ def _fail(msg: str) -> int:
     return 2
 
 
-MAIN_JOB = ("point-robot-far", "htr-ser")
-"""What ``metarelabel train`` runs when neither --family nor --algo is given: HTR on the far-goal sparse point robot."""
+MAIN_JOB: tuple[str, str, dict[str, str]] = ("point-robot-far", "htr-ec", {"relabel.k": "0.3"})
+"""What ``metarelabel train`` runs when neither --family nor --algo is given: HTR with Episode Clustering at K = 0.3
+on the far-goal sparse point robot (the best method and K of docs/results/htr-point-robot.md)."""
 
 
 def _build_config(args: argparse.Namespace):
@@ -49,10 +50,11 @@ def _build_config(args: argparse.Namespace):
             raise ConfigError(f"--config {path}: not valid JSON ({e})") from e
         cfg = from_dict(data)
     else:
-        family, algo = args.family, args.algo
-        if family is None and algo is None:  # the main job
-            family, algo = MAIN_JOB
-        cfg = make_config(family or "point-robot", preset=args.preset, algo=algo or "pearl")
+        if args.family is None and args.algo is None:  # the main job
+            family, algo, main_overrides = MAIN_JOB
+            cfg = apply_overrides(make_config(family, preset=args.preset, algo=algo), main_overrides)
+        else:
+            cfg = make_config(args.family or "point-robot", preset=args.preset, algo=args.algo or "pearl")
     overrides = parse_override_args(args.overrides)
     if args.seed is not None:
         overrides["seed"] = str(args.seed)
@@ -210,7 +212,7 @@ def build_parser() -> argparse.ArgumentParser:
     sub = p.add_subparsers(dest="command", required=True)
 
     t = sub.add_parser(
-        "train", help="meta-train a run (default: HTR-SER on the far-goal sparse point robot, fast preset)"
+        "train", help="meta-train a run (default: HTR-EC, K=0.3, on the far-goal sparse point robot, fast preset)"
     )
     t.add_argument("overrides", nargs="*", help="config overrides key=value, e.g. agent.kl_lambda=0.5")
     t.add_argument(
@@ -219,7 +221,7 @@ def build_parser() -> argparse.ArgumentParser:
         help="task family (metarelabel list; default point-robot-far without --algo, else point-robot)",
     )
     t.add_argument("--preset", default="fast", help="preset: paper or fast")
-    t.add_argument("--algo", default=None, help="algorithm (default htr-ser without --family, else pearl)")
+    t.add_argument("--algo", default=None, help="algorithm (default: htr-ec, K=0.3, without --family; else pearl)")
     t.add_argument("--seed", type=int, default=None)
     t.add_argument("--config", help="a config.json to start from (e.g. a previous run's)")
     t.add_argument("--run-dir", help="output directory (default runs/<family>/<algo>/<time>_s<seed>)")
