@@ -1,8 +1,8 @@
 """Re-evaluate groups of finished runs with more adaptation runs per task, as a Markdown table.
 
-    .venv/bin/python scripts/reevaluate_runs.py --num-evals 10 -o table.md "PEARL-sparse=runs/x/pearl" ...
+    .venv/bin/python scripts/reevaluate_runs.py --num-evals 10 -o table.md -g "PEARL-sparse" runs/x/pearl -g ...
 
-Each ``LABEL=DIR`` names a group; ``DIR`` is a run directory or a directory searched for them (a sweep root). Every
+Each ``-g LABEL DIR`` names a group; ``DIR`` is a run directory or a directory searched for them (a sweep root). Every
 run is evaluated again with its own protocol but ``--num-evals`` runs per test task (``Run.evaluate``, seed 0), which
 shrinks the evaluation noise of a ``fast`` run's single final run per task. The table gives, over the group's seeds,
 the mean and a 95% percentile-bootstrap CI of the last trajectory's sparse return, its success, and the share of
@@ -36,18 +36,13 @@ def fmt(x: float, pct: bool) -> str:
 
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("groups", nargs="+", metavar="LABEL=DIR")
+    ap.add_argument("-g", "--group", nargs=2, action="append", required=True, metavar=("LABEL", "DIR"))
     ap.add_argument("--num-evals", type=int, default=10)
     ap.add_argument("-o", "--output", required=True)
     args = ap.parse_args(argv)
     if args.num_evals < 1:
         ap.error(f"--num-evals must be >= 1, got {args.num_evals}")
-    groups = []
-    for item in args.groups:
-        label, sep, path = item.partition("=")
-        if not sep or not label or not path:
-            ap.error(f"expected LABEL=DIR, got {item!r}")
-        groups.append((label, find_runs([path])))
+    groups = [(label, find_runs([path])) for label, path in args.group]
     lines = [
         f"| group | seeds | {' | '.join(f'{title} | 95% CI' for _, title, _ in COLUMNS)} |",
         "|---|---:|" + "---:|---|" * len(COLUMNS),
