@@ -14,9 +14,10 @@ from metarelabel import apply_overrides, make_config, train
 
 THRESHOLD = -13.0
 ITERS_FAR = 16
-# Calibration (16 iterations, share of the 80 train goals reached / test success_any): seed 0 12.5% / 30%,
-# seed 1 13.8% / 10%, seed 2 6.3% / 20%. PEARL-sparse: exactly 0 / 0.
-FOUND_THRESHOLD = 0.025
+# Calibration, 16 iterations: share of the 80 train goals reached / test success_any, seeds 0, 1, 2.
+# HTR-SER (K = 0.8): 12.5% / 30%, 13.8% / 10%, 6.3% / 20%. HTR-EC (K = 0.3, the main job): 33.8% / 15%,
+# 37.5% / 23%, 23.8% / 6.7%. PEARL-sparse: exactly 0 / 0. The tests run seed 0.
+HTR_CASES = [("htr-ser", {}, 0.025), ("htr-ec", {"relabel.k": "0.3"}, 0.10)]
 
 
 @pytest.mark.slow
@@ -59,23 +60,30 @@ def _far_goal(algo: str, seed: int, iterations: int):
     )
 
 
-@pytest.mark.slow
-def test_htr_finds_far_goals_that_pearl_sparse_never_reaches(tmp_path):
-    """Sparse reward only, same budget. PEARL-sparse never sees a reward, so it never leaves the origin: no train
-    goal is ever reached and no test goal is found. HTR learns from hindsight goals to travel, reaches a share of
-    the true train goals during meta-training and finds held-out goals in adaptation."""
+def _final(algo: str, tmp_path, **overrides: str) -> tuple[dict[str, float], dict[str, str]]:
+    """Train on the far-goal setting; the final evaluation and the last progress.csv row."""
     import csv
 
-    def run(algo: str) -> tuple[dict[str, float], dict[str, str]]:
-        res = train(_far_goal(algo, 0, ITERS_FAR), run_dir=tmp_path / algo, quiet=True)
-        with (res.run_dir / "progress.csv").open() as f:
-            last = list(csv.DictReader(f))[-1]
-        return res.final_eval, last
+    cfg = apply_overrides(_far_goal(algo, 0, ITERS_FAR), overrides)
+    res = train(cfg, run_dir=tmp_path / algo, quiet=True)
+    with (res.run_dir / "progress.csv").open() as f:
+        return res.final_eval, list(csv.DictReader(f))[-1]
 
-    pearl_eval, pearl_row = run("pearl")
-    assert float(pearl_row["collect/train_tasks_found"]) == 0.0
-    assert pearl_eval["eval_test/success_any"] == 0.0
-    htr_eval, htr_row = run("htr-ser")
-    found = float(htr_row["collect/train_tasks_found"])
-    assert found >= FOUND_THRESHOLD, f"HTR reached {found:.1%} of the train goals (< {FOUND_THRESHOLD:.0%})"
-    assert htr_eval["eval_test/success_any"] > 0.0, "HTR found no held-out goal in adaptation"
+
+@pytest.mark.slow
+def test_pearl_sparse_never_reaches_a_far_goal(tmp_path):
+    """Without reward PEARL-sparse has nothing to learn from: no train goal is ever reached, no test goal found."""
+    final, last = _final("pearl", tmp_path)
+    assert float(last["collect/train_tasks_found"]) == 0.0
+    assert final["eval_test/success_any"] == 0.0
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize(("algo", "overrides", "found_threshold"), HTR_CASES)
+def test_htr_finds_far_goals_that_pearl_sparse_never_reaches(tmp_path, algo, overrides, found_threshold):
+    """Same budget as above, sparse reward only. HTR learns from hindsight goals to travel, reaches a share of the
+    true train goals during meta-training, and finds held-out goals in adaptation."""
+    final, last = _final(algo, tmp_path, **overrides)
+    found = float(last["collect/train_tasks_found"])
+    assert found >= found_threshold, f"{algo} reached {found:.1%} of the train goals (< {found_threshold:.0%})"
+    assert final["eval_test/success_any"] > 0.0, f"{algo} found no held-out goal in adaptation"

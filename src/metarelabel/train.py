@@ -564,7 +564,7 @@ def train(
         print(f"warning: learning curve not written: {e}")
     if not quiet:
         found = tr.collect_metrics()["collect/train_tasks_found"]
-        print(f"\nTrain goals reached by some collected episode during meta-training: {found:.0%}")
+        print(f"\nTrain tasks whose success region a collected episode entered during meta-training: {found:.0%}")
         print(f"Final evaluation ({cfg.reward.eval} return, {run_dir}):")
         print(format_eval_table(results))
     return TrainResult(run_dir, tr.last_eval, results)
