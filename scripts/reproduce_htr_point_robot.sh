@@ -7,7 +7,7 @@ MR=.venv/bin/metarelabel
 OUT=docs/results/htr-point-robot
 mkdir -p "$OUT"
 for spec in htr_point_robot htr_point_robot_oracle htr_point_robot_k htr_point_robot_k02 htr_point_robot_variants \
-  htr_point_robot_k03; do
+  htr_point_robot_k03 htr_point_robot_k_ec; do
   /usr/bin/time -f "$spec: %e s wall" $MR sweep "examples/sweeps/$spec.toml" --workers 2
 done
 # final test return/success table and learning curves: PEARL-sparse, oracle, HTR-SER, HTR-EC
@@ -28,6 +28,7 @@ R=runs/htr-point-robot
 $MR report runs/htr-point-robot/variants -o "$OUT/variants" --group-by relabel.k_anneal_iterations,relabel.only_unrewarded
 # K sweep
 $MR report runs/htr-point-robot/k-sweep -o "$OUT/k-sweep" --group-by relabel.k
+$MR report runs/htr-point-robot/k-sweep-ec -o "$OUT/k-sweep-ec" --group-by relabel.k
 # exploration: 300 pre-adaptation trajectories with z from the prior (paper Fig. 6), seed 0 of each method
 .venv/bin/python - <<'PY'
 from pathlib import Path

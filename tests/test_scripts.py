@@ -1,0 +1,62 @@
+"""The reproduction scripts of scripts/ run on a tiny trained run and print what their docs promise."""
+
+from __future__ import annotations
+
+import importlib.util
+import json
+import sys
+from pathlib import Path
+
+import pytest
+
+from metarelabel.train import train
+from tests.test_config_cli import tiny_config
+
+SCRIPTS = Path(__file__).resolve().parents[1] / "scripts"
+
+
+def _script(name: str):
+    spec = importlib.util.spec_from_file_location(name, SCRIPTS / f"{name}.py")
+    assert spec is not None and spec.loader is not None
+    mod = importlib.util.module_from_spec(spec)
+    sys.modules[name] = mod
+    spec.loader.exec_module(mod)
+    return mod
+
+
+@pytest.fixture(scope="module")
+def tiny_runs(tmp_path_factory) -> Path:
+    root = tmp_path_factory.mktemp("runs")
+    for seed in (0, 1):
+        train(tiny_config(seed=str(seed), tensorboard="false"), run_dir=root / f"s{seed}", quiet=True)
+    return root
+
+
+def test_reevaluate_runs_writes_a_table_per_group(tiny_runs, tmp_path, capsys):
+    out = tmp_path / "t.md"
+    assert _script("reevaluate_runs").main(["--num-evals", "2", "-o", str(out), "-g", "tiny", str(tiny_runs)]) == 0
+    header, rule, row = out.read_text().splitlines()
+    assert header.startswith("| group | seeds | test return (last)") and "test success (any trajectory)" in header
+    cells = [c.strip() for c in row.strip("|").split("|")]
+    assert cells[:2] == ["tiny", "2"] and len(cells) == 2 + 2 * 3
+    assert all(c.endswith("%") for c in (cells[4], cells[6]))
+    assert "tiny: " in capsys.readouterr().out  # one line per run
+
+
+def test_probe_goal_reaching_reports_every_radius(tiny_runs, capsys):
+    assert _script("probe_goal_reaching").main([str(tiny_runs / "s0")]) == 0
+    (res,) = json.loads(capsys.readouterr().out)
+    assert set(res["goals"]) == {"R=0.5", "R=1.0", "R=1.5"}
+    for v in res["goals"].values():
+        assert 0.0 <= v["reached"] <= 1.0 and v["closest_distance"] <= v["final_distance"] + 1e-6
+    assert 1 <= res["prior"]["distinct_endpoints"] <= 300
+
+
+def test_profile_step_shares_sum_to_one(capsys):
+    tiny = ["collect.num_initial_steps=40", "collect.meta_batch=2", "collect.batch_size=8"]
+    assert _script("profile_step").main(["--preset", "fast", "--steps", "2", *tiny]) == 0
+    res = json.loads(capsys.readouterr().out)
+    shares = res["share_of_aten_time"]
+    assert set(shares) == {"matmul", "relu_forward", "relu_backward", "copy", "reduction", "optimizer", "other"}
+    assert sum(shares.values()) == pytest.approx(1.0, abs=1e-3) and shares["matmul"] > 0
+    assert res["ms_per_step_in_aten_ops"] > 0
