@@ -29,6 +29,9 @@ $MR report runs/htr-point-robot/variants -o "$OUT/variants" --group-by relabel.k
 # K sweep
 $MR report runs/htr-point-robot/k-sweep -o "$OUT/k-sweep" --group-by relabel.k
 $MR report runs/htr-point-robot/k-sweep-ec -o "$OUT/k-sweep-ec" --group-by relabel.k
+E=runs/htr-point-robot/k-sweep-ec/htr-ec
+.venv/bin/python scripts/reevaluate_runs.py --num-evals 10 -o "$OUT/k-sweep-ec/reeval10.md" \
+  -g "K = 0.1" "$E/k=0.1" -g "K = 0.3" "$E/k=0.3" -g "K = 0.5" "$E/k=0.5" -g "K = 0.8" "$E/k=0.8" -g "K = 1.0" "$E/k=1.0"
 # exploration: 300 pre-adaptation trajectories with z from the prior (paper Fig. 6), seed 0 of each method
 .venv/bin/python - <<'PY'
 from pathlib import Path
