@@ -18,17 +18,8 @@ import numpy as np
 import torch
 
 from metarelabel.api import load_run
-
-
-def rollout(agent, z: torch.Tensor, horizon: int, max_action: float) -> np.ndarray:
-    """``[n, horizon + 1, 2]`` positions from the origin under the deterministic policy."""
-    s = np.zeros((z.shape[0], 2), np.float32)
-    path = [s.copy()]
-    for _ in range(horizon):
-        a, _ = agent.act(torch.from_numpy(s), z, deterministic=True)
-        s = s + max_action * a.numpy()
-        path.append(s.copy())
-    return np.stack(path, 1)
+from metarelabel.collect import RolloutRng, rollout
+from metarelabel.exploration import prior_trajectories
 
 
 def probe(run_dir: str) -> dict:
@@ -48,15 +39,17 @@ def probe(run_dir: str) -> dict:
         r = fam.reward(g[:, None, :], obs, act, nxt, run.config.reward.context)
         ctx = torch.from_numpy(np.concatenate([obs, act, r[..., None]], -1).astype(np.float32))
         with torch.no_grad():
-            path = rollout(agent, agent.infer_posterior(ctx).mean, horizon, max_action)
+            z = agent.infer_posterior(ctx).mean
+        rng = RolloutRng(np.random.default_rng(0), torch.Generator().manual_seed(0))
+        eps = rollout(fam.make_env(len(g)), agent, g, z, horizon, rng, deterministic=True)
+        path = np.concatenate([eps.obs[:, :1], eps.next_obs], axis=1)
         dist = np.linalg.norm(path - g[:, None], axis=-1)
         out["goals"][f"R={radius}"] = {
             "reached": float((dist.min(1) <= success).mean()),
             "closest_distance": float(dist.min(1).mean()),
             "final_distance": float(dist[:, -1].mean()),
         }
-    z = agent.prior(300).sample(torch.Generator().manual_seed(0))
-    end = rollout(agent, z, horizon, max_action)[:, -1]
+    end = prior_trajectories(run, n=300, seed=0)[:, -1]
     out["prior"] = {
         "end_radius_mean": float(np.linalg.norm(end, axis=-1).mean()),
         "distinct_endpoints": int(np.unique(np.round(end * 2) / 2, axis=0).shape[0]),
