@@ -9,7 +9,7 @@ from __future__ import annotations
 
 import sys
 
-from metarelabel.bench import run_bench
+from metarelabel.experiments.bench import run_bench
 
 ROWS: list[tuple[str, dict[str, str]]] = [
     ("paper preset (16 tasks x 256 RL + 1024 ctx, 300x3)", {}),

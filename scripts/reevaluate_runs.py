@@ -19,9 +19,9 @@ import numpy as np
 
 from metarelabel.api import load_run
 from metarelabel.evaluate import summarize
+from metarelabel.experiments.plot import bootstrap_ci
+from metarelabel.experiments.report import find_runs
 from metarelabel.io import atomic_write_text
-from metarelabel.plot import bootstrap_ci
-from metarelabel.report import find_runs
 
 COLUMNS = (
     ("AverageReturn_all_test_tasks", "test return (last)", False),

@@ -14,7 +14,6 @@ import torch
 from gymnasium.utils.env_checker import check_env
 
 from metarelabel import make_config
-from metarelabel.bench_envs import MUJOCO_FAMILIES
 from metarelabel.config import validate
 from metarelabel.envs import make_family
 from metarelabel.envs.humanoid_goal import HumanoidGoalParamsSparse
@@ -23,6 +22,7 @@ from metarelabel.envs.rand_params import RAND_PARAM_BASES, RandParamsMixin
 from metarelabel.envs.reacher3d import Reacher3DGoalParams
 from metarelabel.envs.registry import GYM_ENVS
 from metarelabel.envs.wheeled import WheeledGoal
+from metarelabel.experiments.bench_envs import MUJOCO_FAMILIES
 from tests.mujoco_helpers import contact_states, step_state
 
 torch.set_num_threads(1)

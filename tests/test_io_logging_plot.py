@@ -1,4 +1,4 @@
-"""Tests for metarelabel.io, metarelabel.logger and metarelabel.plot."""
+"""Tests for metarelabel.io, metarelabel.logger and metarelabel.experiments.plot."""
 
 from __future__ import annotations
 
@@ -12,9 +12,9 @@ import pytest
 import torch
 
 from metarelabel import io as mio
+from metarelabel.experiments.plot import bootstrap_ci, plot_runs
 from metarelabel.io import atomic_torch_save, atomic_write_bytes, atomic_write_json, atomic_write_text
 from metarelabel.logger import RunLogger, read_progress
-from metarelabel.plot import bootstrap_ci, plot_runs
 
 
 def _leftovers(directory: Path, keep: set[str]) -> list[str]:
@@ -250,7 +250,7 @@ def test_plot_runs_png_and_errors(tmp_path: Path) -> None:
 
 def test_plot_runs_grouping(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
     """Seeds of one config form one group; groups without config.json use the parent dir name."""
-    import metarelabel.plot as mplot
+    import metarelabel.experiments.plot as mplot
 
     runs = [_make_run(tmp_path, "pearl", s, 5) for s in range(3)]
     for s in range(2):

@@ -17,9 +17,9 @@ import pytest
 
 from metarelabel.cli import main
 from metarelabel.config import ConfigError, to_dict
-from metarelabel.plot import bootstrap_ci
-from metarelabel.report import ReportError, write_report
-from metarelabel.sweep import ERROR_FILE, expand, load_spec, parse_spec, plan_sweep, run_sweep
+from metarelabel.experiments.plot import bootstrap_ci
+from metarelabel.experiments.report import ReportError, write_report
+from metarelabel.experiments.sweep import ERROR_FILE, expand, load_spec, parse_spec, plan_sweep, run_sweep
 from metarelabel.train import TrainingInterrupted, train
 from tests.test_config_cli import TINY, tiny_config
 

@@ -119,7 +119,7 @@ def cmd_eval(args: argparse.Namespace) -> int:
 
 
 def cmd_plot(args: argparse.Namespace) -> int:
-    from metarelabel.plot import plot_runs
+    from metarelabel.experiments.plot import plot_runs
 
     try:
         plot_runs([Path(r) for r in args.runs], Path(args.output), x=args.x, y=args.y, title=args.title)
@@ -153,7 +153,7 @@ def cmd_list(args: argparse.Namespace) -> int:
 
 
 def cmd_bench(args: argparse.Namespace) -> int:
-    from metarelabel.bench import run_bench
+    from metarelabel.experiments.bench import run_bench
 
     try:
         out = run_bench(
@@ -172,7 +172,7 @@ def cmd_bench(args: argparse.Namespace) -> int:
 
 
 def cmd_sweep(args: argparse.Namespace) -> int:
-    from metarelabel.sweep import load_spec, plan_sweep, run_sweep
+    from metarelabel.experiments.sweep import load_spec, plan_sweep, run_sweep
 
     try:
         spec = load_spec(Path(args.spec))
@@ -187,7 +187,7 @@ def cmd_sweep(args: argparse.Namespace) -> int:
 
 
 def cmd_report(args: argparse.Namespace) -> int:
-    from metarelabel.report import ReportError, write_report
+    from metarelabel.experiments.report import ReportError, write_report
 
     group_by = [k.strip() for k in args.group_by.split(",") if k.strip()] if args.group_by is not None else None
     try:

@@ -557,7 +557,7 @@ def train(
         _, results = tr.evaluate()
     atomic_write_json(run_dir / "eval.json", eval_json(results, tr.last_eval, cfg))
     try:
-        from metarelabel.plot import plot_runs
+        from metarelabel.experiments.plot import plot_runs
 
         plot_runs([run_dir], run_dir / "learning_curve.png", title=f"{cfg.algo} on {cfg.env.family}")
     except Exception as e:  # a plot must never cost a finished run

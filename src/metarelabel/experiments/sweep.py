@@ -45,7 +45,7 @@ from metarelabel.config import (
     to_dict,
     validate,
 )
-from metarelabel.report import NON_EXPERIMENT_KEYS, config_differences, dir_token, format_value, short_keys
+from metarelabel.experiments.naming import NON_EXPERIMENT_KEYS, config_differences, dir_token, format_value, short_keys
 
 __all__ = [
     "ERROR_FILE",
@@ -332,7 +332,7 @@ def point_action(point: SweepPoint) -> Action:
 
     Raises:
         ConfigError: the run directory holds a run of another experiment (its ``config.json`` differs from the
-            point's in a key other than :data:`metarelabel.report.NON_EXPERIMENT_KEYS`).
+            point's in a key other than :data:`metarelabel.experiments.naming.NON_EXPERIMENT_KEYS`).
     """
     d = point.run_dir
     cfg_path = d / "config.json"

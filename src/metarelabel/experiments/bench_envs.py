@@ -1,7 +1,7 @@
 """Environment throughput: simulated transitions per second of a family's batched env under random actions.
 
-``python -m metarelabel.bench_envs [family ...]`` prints a JSON table of B = 1 and B = 16 for the given families
-(default: every MuJoCo family of part A).
+``python -m metarelabel.experiments.bench_envs [family ...]`` prints a JSON table of B = 1 and B = 16 for the given
+families (default: every MuJoCo family of part A).
 """
 
 from __future__ import annotations

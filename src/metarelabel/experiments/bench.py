@@ -157,7 +157,7 @@ def run_bench(
     results = []
     for p in presets:
         code = (
-            "import json, sys; from metarelabel.bench import bench_preset; "
+            "import json, sys; from metarelabel.experiments.bench import bench_preset; "
             f"print(json.dumps(bench_preset({family!r}, {p!r}, {steps}, {threads}, {device!r}, {overrides!r})))"
         )
         proc = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=False)
@@ -165,9 +165,9 @@ def run_bench(
             raise RuntimeError(f"benchmark of preset {p!r} failed:\n{proc.stderr[-2000:]}")
         results.append(json.loads(proc.stdout.strip().splitlines()[-1]))
     env_rates = None
-    if envs:  # env steps/s with random actions, B = 1 and B = 16, every MuJoCo family (metarelabel.bench_envs)
+    if envs:  # env steps/s, random actions, B = 1 and B = 16, every MuJoCo family (metarelabel.experiments.bench_envs)
         proc = subprocess.run(
-            [sys.executable, "-m", "metarelabel.bench_envs"], capture_output=True, text=True, check=False
+            [sys.executable, "-m", "metarelabel.experiments.bench_envs"], capture_output=True, text=True, check=False
         )
         if proc.returncode != 0:
             raise RuntimeError(f"env throughput benchmark failed:\n{proc.stderr[-2000:]}")

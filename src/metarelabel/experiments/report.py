@@ -1,10 +1,11 @@
 """Tables and learning curves of groups of runs: ``metarelabel report RUNS... -o OUTDIR``.
 
-Runs are grouped by their ``config.json`` minus ``seed`` and minus :data:`NON_EXPERIMENT_KEYS`; each group is one
-experiment whose seeds are averaged. For each group the report gives the final test return and success (from the
-run's ``eval.json``) with the mean over seeds, a 95% percentile-bootstrap confidence interval of that mean
-(:func:`metarelabel.plot.bootstrap_ci`) and the number of seeds, as ``report.md`` and ``report.csv``, plus one
-learning-curve figure per metric with bootstrap bands (:func:`metarelabel.plot.plot_runs`).
+Runs are grouped by their ``config.json`` minus ``seed`` and minus :data:`NON_EXPERIMENT_KEYS`
+(:mod:`metarelabel.experiments.naming`); each group is one experiment whose seeds are averaged. For each group the
+report gives the final test return and success (from the run's ``eval.json``) with the mean over seeds, a 95%
+percentile-bootstrap confidence interval of that mean (:func:`metarelabel.experiments.plot.bootstrap_ci`) and the
+number of seeds, as ``report.md`` and ``report.csv``, plus one learning-curve figure per metric with bootstrap bands
+(:func:`metarelabel.experiments.plot.plot_runs`).
 
 With ``group_by`` the caller names the config keys in which groups may differ; runs that differ in any other key
 are refused (:class:`ReportError` listing the keys), so that a table never silently averages different experiments.
@@ -17,8 +18,7 @@ import difflib
 import io
 import json
 import math
-import re
-from collections.abc import Iterable, Mapping, Sequence
+from collections.abc import Iterable, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -26,6 +26,7 @@ from typing import Any
 import numpy as np
 
 from metarelabel.config import flatten_dict
+from metarelabel.experiments.naming import MISSING, NON_EXPERIMENT_KEYS, canon, format_value, short_keys
 
 __all__ = [
     "NON_EXPERIMENT_KEYS",
@@ -38,17 +39,6 @@ __all__ = [
     "load_record",
     "write_report",
 ]
-
-NON_EXPERIMENT_KEYS: tuple[str, ...] = (
-    "progress_bar",
-    "tensorboard",
-    "num_threads",
-    "device",
-    "checkpoint_every",
-    "checkpoint_buffers",
-)
-"""Config keys that never define an experiment (how a run is displayed, logged, placed or checkpointed, not what it
-computes): runs that differ only in these (and ``seed``) are seeds of one experiment."""
 
 METRICS: tuple[tuple[str, str, str], ...] = (
     ("return", "AverageReturn_all_test_tasks", "test return"),
@@ -67,51 +57,10 @@ class ReportError(ValueError):
 # --------------------------------------------------------------------------------------------------- config keys
 
 
-def _canon(v: Any) -> str:
-    return json.dumps(v, sort_keys=True, default=str)
-
-
-_MISSING = "<missing>"
-
-
-def config_differences(a: Mapping[str, Any], b: Mapping[str, Any], ignore: Iterable[str] = ()) -> list[str]:
-    """Dotted keys in which two (nested) config dicts differ, ignoring the given top-level or dotted keys."""
-    fa, fb = flatten_dict(a), flatten_dict(b)
-    skip = set(ignore)
-    keys = sorted(set(fa) | set(fb))
-    return [k for k in keys if k not in skip and _canon(fa.get(k, _MISSING)) != _canon(fb.get(k, _MISSING))]
-
-
-def short_keys(keys: Sequence[str]) -> dict[str, str]:
-    """Shortest unambiguous names: the last dotted component where unique among ``keys``, else the full key."""
-    last = [k.rsplit(".", 1)[-1] for k in keys]
-    return {k: (s if last.count(s) == 1 else k) for k, s in zip(keys, last, strict=True)}
-
-
-def format_value(v: Any) -> str:
-    """A config value as a person writes it: ``0.1``, ``1e-05``, ``true``, ``16-16`` for a tuple."""
-    if isinstance(v, bool):
-        return "true" if v else "false"
-    if v is None:
-        return "none"
-    if isinstance(v, float):
-        return repr(v)
-    if isinstance(v, (list, tuple)):
-        return "-".join(format_value(x) for x in v) if v else "empty"
-    if isinstance(v, Mapping):
-        return "+".join(f"{k}-{format_value(x)}" for k, x in sorted(v.items())) if v else "empty"
-    return str(v)
-
-
-def dir_token(v: Any) -> str:
-    """:func:`format_value` made safe as (part of) a directory name."""
-    return re.sub(r"[^A-Za-z0-9._+\-]", "_", format_value(v))
-
-
 def _sort_key(v: Any) -> tuple[int, float, str]:
     if isinstance(v, (int, float)) and not isinstance(v, bool):
         return (0, float(v), "")
-    return (1, 0.0, _canon(v))
+    return (1, 0.0, canon(v))
 
 
 # --------------------------------------------------------------------------------------------------- runs
@@ -229,8 +178,8 @@ def _resolve_group_by(names: Sequence[str], keys: Sequence[str]) -> list[str]:
 def _values_preview(records: Sequence[RunRecord], key: str, limit: int = 4) -> str:
     vals: dict[str, Any] = {}
     for r in records:
-        v = r.config.get(key, _MISSING)
-        vals.setdefault(_canon(v), v)
+        v = r.config.get(key, MISSING)
+        vals.setdefault(canon(v), v)
     items = sorted(vals.values(), key=_sort_key)
     shown = ", ".join(format_value(v) for v in items[:limit])
     return shown + (", ..." if len(items) > limit else "")
@@ -254,7 +203,7 @@ def group_runs(records: Sequence[RunRecord], group_by: Sequence[str] | None = No
     if not records:
         raise ReportError("no runs to report")
     all_keys = sorted(set().union(*(r.config for r in records)))
-    differing = [k for k in all_keys if len({_canon(r.config.get(k, _MISSING)) for r in records}) > 1]
+    differing = [k for k in all_keys if len({canon(r.config.get(k, MISSING)) for r in records}) > 1]
     if group_by is None:
         keys = differing
     else:
@@ -270,8 +219,8 @@ def group_runs(records: Sequence[RunRecord], group_by: Sequence[str] | None = No
     by_values: dict[str, Group] = {}
     names = short_keys(label_keys)
     for r in records:
-        values = {k: r.config.get(k, _MISSING) for k in keys}
-        gkey = _canon([values[k] for k in keys])
+        values = {k: r.config.get(k, MISSING) for k in keys}
+        gkey = canon([values[k] for k in keys])
         if gkey not in by_values:
             label = ", ".join(f"{names[k]}={format_value(values[k])}" for k in label_keys) or _default_label(r)
             by_values[gkey] = Group(label, values)
@@ -280,7 +229,7 @@ def group_runs(records: Sequence[RunRecord], group_by: Sequence[str] | None = No
     for g in groups:
         seen: dict[str, Path] = {}
         for r in g.runs:
-            s = _canon(r.seed)
+            s = canon(r.seed)
             if s in seen:
                 raise ReportError(
                     f"{seen[s]} and {r.run_dir} are the same experiment with the same seed {r.seed}; "
@@ -298,7 +247,7 @@ def _default_label(r: RunRecord) -> str:
 
 def compute_stats(groups: Sequence[Group], n_boot: int = N_BOOT, seed: int = 0) -> None:
     """Fill each group's :attr:`Group.stats`: mean and 95% bootstrap CI over its seeds (deterministic)."""
-    from metarelabel.plot import bootstrap_ci
+    from metarelabel.experiments.plot import bootstrap_ci
 
     for g in groups:
         for short, _, _ in METRICS:
@@ -368,7 +317,7 @@ def _csv(groups: Sequence[Group], label_keys: Sequence[str]) -> str:
     for g in groups:
         row: list[Any] = [
             g.label,
-            *(_canon(g.values[k]) if isinstance(g.values[k], (list, dict)) else g.values[k] for k in label_keys),
+            *(canon(g.values[k]) if isinstance(g.values[k], (list, dict)) else g.values[k] for k in label_keys),
         ]
         row += [len(g.runs), " ".join(str(s) for s in g.seeds)]
         for short, _, _ in METRICS:
@@ -412,7 +361,7 @@ def write_report(
     files: list[Path] = []
     figs: list[tuple[str, str]] = []
     if figures:
-        from metarelabel.plot import plot_runs
+        from metarelabel.experiments.plot import plot_runs
 
         label_of = {str(r.run_dir): g.label for g in groups for r in g.runs}
         dirs = [r.run_dir for g in groups for r in g.runs]
