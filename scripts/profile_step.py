@@ -19,7 +19,8 @@ import time
 import torch
 from torch.profiler import ProfilerActivity, profile
 
-from metarelabel.config import apply_overrides, make_config, parse_override_args, validate
+from metarelabel import apply_overrides, make_config, validate
+from metarelabel.config import parse_override_args
 from metarelabel.train import Trainer
 
 GROUPS = {
@@ -43,7 +44,7 @@ def main(argv: list[str] | None = None) -> int:
     torch.set_num_threads(1)
     over = {**parse_override_args(args.overrides), "device": "cpu", "num_threads": "1", "tensorboard": "false"}
     cfg = validate(apply_overrides(make_config(args.family, preset=args.preset), over))
-    tr = Trainer.create(cfg)
+    tr = Trainer.create(cfg, validated=True)
     tr.collect_iteration()
     tr.iteration = 1
     tr.train_steps(3)

@@ -11,9 +11,9 @@ for spec in htr_point_robot htr_point_robot_oracle htr_point_robot_k htr_point_r
   /usr/bin/time -f "$spec: %e s wall" $MR sweep "examples/sweeps/$spec.toml" --workers 2
 done
 # final test return/success table and learning curves: PEARL-sparse, oracle, HTR-SER, HTR-EC
-$MR report runs/htr-point-robot/main runs/htr-point-robot/oracle -o "$OUT/main" --group-by algo,relabel.strategy,reward.rl,reward.context
+$MR report runs/htr-point-robot/main runs/htr-point-robot/oracle -o "$OUT/main" --group-by algo,reward.rl,reward.context
 $MR report runs/htr-point-robot/main runs/htr-point-robot/oracle runs/htr-point-robot/k02 -o "$OUT/with-k02" \
-  --group-by algo,relabel.strategy,relabel.k,reward.rl,reward.context
+  --group-by algo,relabel.k,reward.rl,reward.context
 # the main table: every group re-evaluated with 10 adaptation runs per test task (the runs' own final
 # evaluation has 1 per task), mean and bootstrap CI of last-trajectory and any-trajectory success
 R=runs/htr-point-robot

@@ -8,17 +8,10 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from metarelabel import load_run, make_config, train
+from metarelabel import apply_overrides, from_dict, load_run, make_config, train, validate
 from metarelabel.cli import main
-from metarelabel.config import (
-    ConfigError,
-    RunConfig,
-    apply_overrides,
-    config_help,
-    from_dict,
-    to_dict,
-    validate,
-)
+from metarelabel.config import ConfigError, RunConfig, to_dict
+from metarelabel.config.presets import help_rows
 from metarelabel.logger import read_progress
 
 TINY = {
@@ -114,9 +107,11 @@ def test_config_round_trip_and_help():
     cfg = tiny_config(seed="7")
     again = from_dict(json.loads(json.dumps(to_dict(cfg))))
     assert again == cfg
-    keys = [k for k, _, _ in config_help()]
+    keys = [k for k, _, _ in help_rows()]
     assert "agent.kl_lambda" in keys and "collect.meta_batch" in keys
-    assert all(doc for _, _, doc in config_help()), "every config field has a docstring"
+    assert {"relabel.k", "relabel.hindsight_state", "relabel.ec_cell_size"} <= set(keys), "every strategy's settings"
+    assert all(doc for _, _, doc in help_rows()), "every config field has a docstring"
+    assert dict((k, d) for k, _, d in help_rows())["relabel.ec_cell_size"].startswith("[htr-ec]")
 
 
 def test_cli_bad_input_exits_2(capsys):
@@ -230,11 +225,15 @@ def test_bare_train_is_the_main_job_and_family_alone_means_pearl():
 
     parse = build_parser().parse_args
     main_job = _build_config(parse(["train"]))
-    assert (main_job.env.family, main_job.algo, main_job.relabel.strategy) == ("point-robot-far", "htr-ec", "htr-ec")
+    assert (main_job.env.family, main_job.algo, type(main_job.relabel).__name__) == (
+        "point-robot-far",
+        "htr-ec",
+        "ECConfig",
+    )
     assert main_job.relabel.k == float(MAIN_JOB[2]["relabel.k"]) == 0.3
     assert main_job.reward.rl == main_job.reward.context == main_job.reward.eval == "sparse"
     assert _build_config(parse(["train", "relabel.k=0.5"])).relabel.k == 0.5  # user overrides win
     dense = _build_config(parse(["train", "--family", "point-robot"]))
-    assert (dense.algo, dense.relabel.strategy, dense.relabel.k) == ("pearl", "none", 0.8)
+    assert (dense.algo, type(dense.relabel).__name__) == ("pearl", "StrategyConfig")
     ser = _build_config(parse(["train", "--algo", "htr-ser"]))
     assert (ser.env.family, ser.relabel.k) == ("point-robot", 0.8)

@@ -1,4 +1,4 @@
-"""Relabeling strategies: hand-computed relabels on tiny episodes, K = 0 / K = 1, EC's discretisation, registry."""
+"""Relabeling strategies: hand-computed relabels on tiny episodes, K = 0 / K = 1, EC's discretisation, settings."""
 
 from __future__ import annotations
 
@@ -8,11 +8,23 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from metarelabel.config import ConfigError, RelabelConfig, apply_overrides, make_config, validate
+import torch
+
+from metarelabel import apply_overrides, make_config, validate
+from metarelabel.algorithms import ALGORITHMS
+from metarelabel.config import ConfigError, StrategyConfig
 from metarelabel.data.replay import TaskReplay
 from metarelabel.data.types import Episodes
 from metarelabel.envs.point_robot import PointRobot
-from metarelabel.relabel import ALIASES, STRATEGIES, ReplayView, canonical, make_relabeler
+from metarelabel.relabel import (
+    ECConfig,
+    EpisodeClustering,
+    NoRelabel,
+    Relabeler,
+    SERConfig,
+    SingleEpisodeRelabeling,
+    StrategyContext,
+)
 from tests.test_config_cli import TINY
 
 FAM = PointRobot(goal_radius=1.0)
@@ -31,11 +43,40 @@ def straight_episodes(ends: np.ndarray, length: int = 4) -> Episodes:
     z = np.zeros((n, length), bool)
     trunc = z.copy()
     trunc[:, -1] = True
-    return Episodes(obs, act, rewards, nxt, z, trunc, np.zeros((n, length), np.float32), z, ~z)
+    zf = np.zeros((n, length), np.float32)
+    return Episodes(
+        obs=obs,
+        action=act,
+        pre_tanh=np.arctanh(np.clip(act, -0.999, 0.999)),
+        rewards=rewards,
+        next_obs=nxt,
+        terminated=z,
+        truncated=trunc,
+        log_prob=zf,
+        success=z,
+        valid=~z,
+    )
 
 
-def view(rl: TaskReplay, batch: int = 16, ctx: int = 8, kind: str = "sparse") -> ReplayView:
-    return ReplayView(FAM, TRAIN_TASKS, rl, rl, batch, ctx, kind, kind)
+def context(rl: TaskReplay, batch: int = 16, ctx: int = 8, kind: str = "sparse", seed: int = 0) -> StrategyContext:
+    return StrategyContext(
+        family=FAM,
+        train_tasks=TRAIN_TASKS,
+        rl=rl,
+        encoder=rl,
+        batch_size=batch,
+        context_size=ctx,
+        rl_reward=kind,
+        context_reward=kind,
+        reward_fn=FAM.reward,
+        device=torch.device("cpu"),
+        rng=np.random.default_rng(seed),
+        torch_rng=torch.Generator().manual_seed(seed),
+    )
+
+
+def make(cls: type[Relabeler], rl: TaskReplay, cfg: StrategyConfig | None = None) -> Relabeler:
+    return cls(cfg if cfg is not None else cls.config_class(), context(rl))
 
 
 def filled_buffer(ends: np.ndarray) -> TaskReplay:
@@ -47,7 +88,7 @@ def filled_buffer(ends: np.ndarray) -> TaskReplay:
 def test_ser_k1_relabels_every_slot_under_the_final_state():
     # task 0 has one episode ending at (0.4, 0), task 1 one ending at (0, -0.8): nowhere near their true goals
     rl = filled_buffer(np.array([[0.4, 0.0], [0.0, -0.8]]))
-    r = make_relabeler(RelabelConfig(strategy="htr-ser", k=1.0), view(rl), np.random.default_rng(0))
+    r = make(SingleEpisodeRelabeling, rl, SERConfig(k=1.0))
     ids = np.array([0, 1, 1, 0])
     batch, info = r.sample(ids, np.random.default_rng(1), iteration=0)
     assert batch.relabeled.all() and info["relabel/fraction"] == 1.0
@@ -68,9 +109,7 @@ def test_ser_k1_relabels_every_slot_under_the_final_state():
 
 def test_ser_future_picks_a_state_of_the_episode():
     rl = filled_buffer(np.array([[0.4, 0.0], [0.0, -0.8]]))
-    r = make_relabeler(
-        RelabelConfig(strategy="htr-ser", k=1.0, hindsight_state="future"), view(rl), np.random.default_rng(0)
-    )
+    r = make(SingleEpisodeRelabeling, rl, SERConfig(k=1.0, hindsight_state="future"))
     batch, _ = r.sample(np.zeros(50, np.int64), np.random.default_rng(1), iteration=0)
     assert set(np.round(batch.tasks[:, 0], 4)) <= {0.1, 0.2, 0.3, 0.4} and len(set(batch.tasks[:, 0])) > 1
 
@@ -78,25 +117,21 @@ def test_ser_future_picks_a_state_of_the_episode():
 def test_ser_k0_equals_none_and_k_anneals():
     rl = filled_buffer(np.array([[0.4, 0.0], [0.0, -0.8]]))
     ids = np.array([0, 1, 0])
-    none = make_relabeler(RelabelConfig(), view(rl), np.random.default_rng(0))
-    ser = make_relabeler(RelabelConfig(strategy="htr-ser", k=0.0), view(rl), np.random.default_rng(0))
+    none = make(NoRelabel, rl)
+    ser = make(SingleEpisodeRelabeling, rl, SERConfig(k=0.0))
     a, _ = none.sample(ids, np.random.default_rng(3), 0)
     b, _ = ser.sample(ids, np.random.default_rng(3), 0)
     for f in ("obs", "action", "reward", "next_obs"):
         np.testing.assert_array_equal(getattr(a.rl, f), getattr(b.rl, f))
         np.testing.assert_array_equal(getattr(a.context, f), getattr(b.context, f))
-    annealed = make_relabeler(
-        RelabelConfig(strategy="htr-ser", k=0.8, k_anneal_iterations=10), view(rl), np.random.default_rng(0)
-    )
+    annealed = SERConfig(k=0.8, k_anneal_iterations=10)
     assert [annealed.k_at(i) for i in (0, 5, 10, 20)] == pytest.approx([0.8, 0.4, 0.0, 0.0])
 
 
 def test_ser_only_unrewarded_skips_tasks_with_true_reward():
     ends = np.array([[1.0, 0.0], [0.0, -0.8]])  # task 0 reaches its true goal (1, 0); task 1 never does
     rl = filled_buffer(ends)
-    r = make_relabeler(
-        RelabelConfig(strategy="htr-ser", k=1.0, only_unrewarded=True), view(rl), np.random.default_rng(0)
-    )
+    r = make(SingleEpisodeRelabeling, rl, SERConfig(k=1.0, only_unrewarded=True))
     r.observe(np.array([0, 1]), straight_episodes(ends))
     batch, _ = r.sample(np.array([0, 1, 0, 1]), np.random.default_rng(1), 0)
     np.testing.assert_array_equal(batch.relabeled, [False, True, False, True])
@@ -106,8 +141,8 @@ def test_ser_only_unrewarded_skips_tasks_with_true_reward():
 def test_ec_buffers_receive_what_the_discretisation_says():
     ends = np.array([[0.45, 0.05], [0.5, 0.1], [-0.3, 0.7]])  # cells (2, 0), (2, 0), (-2, 3) for size 0.2
     rl = filled_buffer(ends)
-    cfg = RelabelConfig(strategy="htr-ec", k=1.0, ec_cell_size=0.2, ec_exploration_ratio=0.0)
-    ec = make_relabeler(cfg, view(rl), np.random.default_rng(0))
+    cfg = ECConfig(k=1.0, ec_cell_size=0.2, ec_exploration_ratio=0.0)
+    ec = make(EpisodeClustering, rl, cfg)
     ec.observe(np.array([0, 1, 0]), straight_episodes(ends))
     assert ec.cell_keys == {(2, 0): 0, (-2, 3): 1}
     np.testing.assert_allclose(ec.cell_tasks[:2], [[0.5, 0.1], [-0.3, 0.7]])
@@ -118,24 +153,32 @@ def test_ec_buffers_receive_what_the_discretisation_says():
     d = np.linalg.norm(batch.rl.next_obs - batch.tasks[:, None, :], axis=-1)
     np.testing.assert_allclose(batch.rl.reward, np.where(d <= 0.2, 1 - d, 0.0), atol=1e-6)
     # with exploration ratio 1 every episode brings one other episode into its cell: twice the data
-    ec2 = make_relabeler(replace(cfg, ec_exploration_ratio=1.0), view(rl), np.random.default_rng(0))
+    ec2 = make(EpisodeClustering, rl, replace(cfg, ec_exploration_ratio=1.0))
     ec2.observe(np.array([0, 1, 0]), straight_episodes(ends))
     assert list(ec2.buffers.sizes[:2]) == [16, 8]
     assert rl.sizes.tolist() == [8, 4], "the real buffers were not written"
 
 
-def test_registry_aliases_and_config_checks():
-    for alias, name in ALIASES.items():
-        assert canonical(alias) == name
-    assert set(STRATEGIES) == {"none", "htr-ser", "htr-ec"}
-    with pytest.raises(ValueError, match="did you mean 'htr-ser'"):
-        canonical("htr-sr")
+def test_strategy_settings_are_their_own_and_checked():
     with pytest.raises(ConfigError, match=r"relabel.k: must be in \[0, 1\]"):
         validate(apply_overrides(make_config("point-robot-far", algo="htr-ser"), {"relabel.k": "1.5"}))
-    with pytest.raises(ConfigError, match="contradicts algo"):
-        validate(apply_overrides(make_config("point-robot"), {"relabel.strategy": "htr-ser"}))
-    cfg = make_config("point-robot-far", algo="htr-ec")
-    assert cfg.relabel.strategy == "htr-ec" and (cfg.reward.rl, cfg.reward.context) == ("sparse", "sparse")
+    with pytest.raises(ConfigError, match=r"relabel.ec_cell_size: must be > 0"):
+        validate(apply_overrides(make_config("point-robot-far", algo="htr-ec"), {"relabel.ec_cell_size": "0"}))
+    # a setting the chosen strategy does not use is an error naming whose setting it is
+    with pytest.raises(ConfigError, match=r"relabel.hindsight_state is not a setting of htr-ec .*htr-ser"):
+        apply_overrides(make_config("point-robot-far", algo="htr-ec"), {"relabel.hindsight_state": "future"})
+    with pytest.raises(ConfigError, match=r"relabel.k is not a setting of pearl .*htr-ser, htr-ec"):
+        apply_overrides(make_config("point-robot-far"), {"relabel.k": "0.5"})
+    with pytest.raises(ConfigError, match="relabel.cell_sise"):
+        apply_overrides(make_config("point-robot-far", algo="htr-ec"), {"relabel.cell_sise": "0.5"})
+    cfg = make_config("point-robot-far", algo="ec")  # aliases resolve to the registered name
+    assert cfg.algo == "htr-ec" and type(cfg.relabel) is ECConfig
+    assert (cfg.reward.rl, cfg.reward.context) == ("sparse", "sparse")
+    # switching the algorithm keeps the settings both strategies share
+    ser = apply_overrides(cfg, {"relabel.hindsight_state": "future", "algo": "htr-ser"})  # algo is applied first
+    assert type(ser.relabel) is SERConfig and ser.relabel.hindsight_state == "future"
+    ser = apply_overrides(apply_overrides(cfg, {"relabel.k": "0.3"}), {"algo": "htr-ser"})
+    assert ser.relabel.k == 0.3
 
 
 def _rows(run: Path, drop_prefix: tuple[str, ...] = ("time/", "relabel/")) -> list[list[str]]:
@@ -155,17 +198,16 @@ def test_k0_runs_are_bit_identical_to_pearl(tmp_path, algo):
     assert _rows(tmp_path / "p") == _rows(tmp_path / "h")
 
 
-@pytest.mark.parametrize("name", [*STRATEGIES, *ALIASES])
-def test_cli_smoke_every_strategy_and_alias(tmp_path, name):
+@pytest.mark.parametrize("name", [n for a in ALGORITHMS.values() for n in (a.name, *a.aliases)])
+def test_cli_smoke_every_algorithm_and_alias(tmp_path, name):
+    from metarelabel.algorithms import get_algorithm
     from metarelabel.cli import main
-    from metarelabel.config import ALGOS
 
-    algo = next(a for a, s in ALGOS.items() if s == canonical(name))
     overrides = [f"{k}={v}" for k, v in TINY.items()]
-    args = ["train", "--family", "point-robot-far", "--algo", algo, f"relabel.strategy={name}", *overrides]
+    args = ["train", "--family", "point-robot-far", "--algo", name, *overrides]
     assert main([*args, "--run-dir", str(tmp_path / "r"), "--quiet"]) == 0
     header = (tmp_path / "r" / "progress.csv").read_text().splitlines()[0]
-    assert ("relabel/k" in header) == (canonical(name) != "none")
+    assert ("relabel/k" in header) == (get_algorithm(name).strategy is not NoRelabel)
 
 
 @pytest.mark.parametrize(("success_radius", "expected"), [(0.5, 1.0), (0.01, 0.0)])

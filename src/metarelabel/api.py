@@ -25,10 +25,12 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from metarelabel.agents.pearl import PearlAgent
-from metarelabel.agents.posterior import OnlinePosterior
+from metarelabel.agents.base import Agent
+from metarelabel.algorithms import get_algorithm
 from metarelabel.collect import RolloutRng
-from metarelabel.config import RunConfig, from_dict
+from metarelabel.config.presets import from_dict
+from metarelabel.config.schema import RunConfig
+from metarelabel.data.types import TorchTransitions
 from metarelabel.envs.base import TaskFamily, TaskSplit
 from metarelabel.envs.registry import make_family
 from metarelabel.evaluate import AdaptationResult, evaluate_train_test
@@ -42,7 +44,7 @@ class Run:
     run_dir: Path
     config: RunConfig
     family: TaskFamily
-    agent: PearlAgent
+    agent: Agent
     split: TaskSplit
 
     def adapter(self, deterministic: bool | None = None, seed: int = 0) -> Adapter:
@@ -103,8 +105,8 @@ def load_run(run_dir: Path | str, device: str | torch.device = "cpu", checkpoint
     dev = resolve_device(device) if isinstance(device, str) else device
     state = torch.load(ckpt_path, map_location=dev, weights_only=False)
     family = make_family(cfg.env.family, **cfg.env.params)
-    agent = PearlAgent(family.obs_dim, family.action_dim, cfg.agent, dev)
-    agent.load_state_dict(state["agent"]["modules"])
+    agent = get_algorithm(cfg.algo).agent.build(family.obs_dim, family.action_dim, cfg.agent, dev)
+    agent.load_weights(state["agent"])
     agent.eval()
     split = TaskSplit(np.asarray(state["split"]["train"]), np.asarray(state["split"]["test"]))
     return Run(run_dir, cfg, family, agent, split)
@@ -113,12 +115,12 @@ def load_run(run_dir: Path | str, device: str | torch.device = "cpu", checkpoint
 class Adapter:
     """Online adaptation to one unknown task, as in PEARL's evaluation protocol.
 
-    Acts with ``z`` drawn from the prior for the first ``num_exp_traj`` episodes, then from the posterior over all
-    the context observed so far; ``z`` is redrawn at every :meth:`end_episode`. The reward passed to
+    Acts with ``z`` drawn from the prior for the first ``num_exp_traj`` episodes, then from the agent's belief
+    given all the context observed so far; ``z`` is redrawn at every :meth:`end_episode`. The reward passed to
     :meth:`observe` must be of the kind the run's context was trained with (``config.reward.context``).
     """
 
-    def __init__(self, agent: PearlAgent, num_exp_traj: int, deterministic: bool = True, seed: int = 0) -> None:
+    def __init__(self, agent: Agent, num_exp_traj: int, deterministic: bool = True, seed: int = 0) -> None:
         self.agent = agent
         self.num_exp_traj = num_exp_traj
         self.deterministic = deterministic
@@ -128,44 +130,54 @@ class Adapter:
 
     def reset(self) -> None:
         """Forget the task: empty context, prior latent."""
-        cfg = self.agent.cfg
-        self._post = OnlinePosterior(1, cfg.latent_dim, cfg.use_information_bottleneck, self.agent.device)
-        self._episode: list[np.ndarray] = []
-        self._pending: list[torch.Tensor] = []  # finished episodes not yet in the posterior
+        self._belief = self.agent.online_belief(1)
+        self._episode: list[tuple[np.ndarray, np.ndarray, float, np.ndarray]] = []
+        self._pending: list[TorchTransitions] = []  # finished episodes not yet in the belief
         self.episodes = 0
         self.z = self.agent.prior(1).sample(self.gen)
 
     def act(self, obs: np.ndarray) -> np.ndarray:
         """Action ``[action_dim]`` in ``[-1, 1]`` for one observation ``[obs_dim]``."""
         o = torch.as_tensor(np.asarray(obs, np.float32), device=self.agent.device).unsqueeze(0)
-        a, _ = self.agent.act(o, self.z, self.deterministic, self.gen)
-        return a[0].cpu().numpy()
+        return self.agent.act(o, self.z, self.deterministic, self.gen).action[0].cpu().numpy()
 
     def observe(self, obs: np.ndarray, action: np.ndarray, reward: float, next_obs: np.ndarray) -> None:
         """Add one transition to the context of the current episode."""
-        parts = [np.asarray(obs, np.float32), np.asarray(action, np.float32), np.array([reward], np.float32)]
-        if self.agent.cfg.use_next_obs_in_context:
-            parts.append(np.asarray(next_obs, np.float32))
-        self._episode.append(np.concatenate(parts))
+        self._episode.append((np.asarray(obs), np.asarray(action), float(reward), np.asarray(next_obs)))
+
+    def _episode_context(self) -> TorchTransitions:
+        def t(rows: list) -> torch.Tensor:
+            return torch.as_tensor(np.asarray(rows, np.float32), device=self.agent.device).unsqueeze(0)
+
+        obs, action, reward, next_obs = (list(x) for x in zip(*self._episode, strict=True))
+        zeros = t([0.0] * len(reward))
+        return TorchTransitions(
+            obs=t(obs),
+            action=t(action),
+            reward=t(reward),
+            next_obs=t(next_obs),
+            terminated=zeros,
+            truncated=zeros,
+            log_prob=zeros,
+            pre_tanh=torch.zeros_like(t(action)),
+        )
 
     @torch.no_grad()
     def end_episode(self) -> None:
-        """Close the episode: fold its transitions into the posterior (after the exploration episodes), redraw z."""
+        """Close the episode: fold its transitions into the belief (after the exploration episodes), redraw z."""
         if self._episode:
-            ctx = torch.from_numpy(np.stack(self._episode)).to(self.agent.device).unsqueeze(0)
-            self._pending.append(ctx)
+            self._pending.append(self._episode_context())
         self._episode = []
         self.episodes += 1
         if self.episodes >= self.num_exp_traj:
             for ctx in self._pending:
-                mask = torch.ones(ctx.shape[:2], dtype=torch.bool, device=ctx.device)
-                self._post.add(self.agent.encoder(ctx), mask)
+                self._belief.observe(ctx, torch.ones(ctx.reward.shape, dtype=torch.bool, device=self.agent.device))
             self._pending = []
-            self.z = self._post.posterior().sample(self.gen)
+            self.z = self._belief.current().sample(self.gen)
         else:
             self.z = self.agent.prior(1).sample(self.gen)
 
     @property
     def posterior_mean(self) -> np.ndarray:
-        """``[latent]`` mean of the current posterior."""
-        return self._post.posterior().mean[0].cpu().numpy()
+        """``[latent]`` mean of the current belief (PEARL: the posterior mean of z)."""
+        return self._belief.current().mean[0].cpu().numpy()  # type: ignore[attr-defined]

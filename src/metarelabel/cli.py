@@ -11,17 +11,9 @@ import sys
 from pathlib import Path
 from typing import NoReturn
 
-from metarelabel.config import (
-    ALGOS,
-    PRESETS,
-    ConfigError,
-    apply_overrides,
-    config_help,
-    from_dict,
-    make_config,
-    parse_override_args,
-    validate,
-)
+from metarelabel.config.overrides import parse_override_args
+from metarelabel.config.presets import PRESETS, apply_overrides, from_dict, help_rows, make_config
+from metarelabel.config.schema import ConfigError, RunConfig
 
 
 def _one_line(msg: str) -> str:
@@ -39,7 +31,8 @@ MAIN_JOB: tuple[str, str, dict[str, str]] = ("point-robot-far", "htr-ec", {"rela
 on the far-goal sparse point robot (the best method and K of docs/results/htr-point-robot.md)."""
 
 
-def _build_config(args: argparse.Namespace):
+def _build_config(args: argparse.Namespace) -> RunConfig:
+    """The config the command line describes (validated later, once, by ``train``)."""
     if args.config:
         path = Path(args.config)
         if not path.exists():
@@ -58,12 +51,12 @@ def _build_config(args: argparse.Namespace):
     overrides = parse_override_args(args.overrides)
     if args.seed is not None:
         overrides["seed"] = str(args.seed)
-    return validate(apply_overrides(cfg, overrides))
+    return apply_overrides(cfg, overrides)
 
 
 def cmd_train(args: argparse.Namespace) -> int:
     if args.help_config:
-        for key, tp, doc in config_help():
+        for key, tp, doc in help_rows():
             print(f"{key:<42} {tp:<22} {doc}")
         return 0
     from metarelabel.train import CheckpointError, NonFiniteError, TrainingInterrupted, train
@@ -130,22 +123,22 @@ def cmd_plot(args: argparse.Namespace) -> int:
 
 
 def cmd_list(args: argparse.Namespace) -> int:
+    from metarelabel.algorithms import ALGORITHMS
+    from metarelabel.config.overrides import all_keys
     from metarelabel.envs.registry import GYM_ENVS, family_names
 
     print("task families:")
     for name in family_names():
         presets = ", ".join(PRESETS.get(name, {})) or "-"
-        print(f"  {name:<20} presets: {presets}")
-    from metarelabel.relabel import ALIASES, STRATEGIES
-
-    print("algorithms (and the relabel strategy each means):")
-    for a, strategy in ALGOS.items():
-        print(f"  {a:<20} relabel.strategy={strategy}")
-    print("relabel strategies:")
-    for name, cls in STRATEGIES.items():
-        aliases = ", ".join(k for k, v in ALIASES.items() if v == name)
-        doc = (cls.__doc__ or sys.modules[cls.__module__].__doc__ or "").strip().splitlines()[0]
-        print(f"  {name:<20} {doc}" + (f" (aliases: {aliases})" if aliases else ""))
+        print(f"  {name:<28} presets: {presets}")
+    print("algorithms (--algo):")
+    for a in ALGORITHMS.values():
+        aliases = f" (aliases: {', '.join(a.aliases)})" if a.aliases else ""
+        print(f"  {a.name:<28} {a.summary}{aliases}")
+        settings = ", ".join(all_keys(a.strategy_config(), "relabel.")) or "none"
+        needs = ", ".join(sorted(a.requires)) or "nothing beyond the reward"
+        print(f"  {'':<28}   agent {a.agent.__name__}, strategy {a.strategy.__name__}; settings: {settings}")
+        print(f"  {'':<28}   needs of a family: {needs}")
     print("gymnasium ids:")
     for gid in GYM_ENVS:
         print(f"  {gid}")

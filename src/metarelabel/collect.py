@@ -11,7 +11,7 @@ from dataclasses import dataclass
 import numpy as np
 import torch
 
-from metarelabel.agents.pearl import PearlAgent
+from metarelabel.agents.base import Agent
 from metarelabel.data.types import Episodes
 from metarelabel.envs.base import BatchedEnv
 
@@ -26,7 +26,7 @@ class RolloutRng:
 
 def rollout(
     env: BatchedEnv,
-    agent: PearlAgent,
+    agent: Agent,
     tasks: np.ndarray,
     z: torch.Tensor,
     horizon: int,
@@ -37,7 +37,7 @@ def rollout(
 
     Args:
         env: batched environment with ``n`` slots.
-        agent: acts with ``pi(a | s, z)``.
+        agent: acts with ``pi(a | s, z)`` (its behaviour log-probability and pre-tanh action are stored).
         tasks: ``[n, task_dim]`` task of each slot.
         z: ``[n, latent]`` latent each slot acts with for the whole episode.
         horizon: number of steps (the family's horizon).
@@ -52,6 +52,7 @@ def rollout(
     obs_buf = np.zeros((n, horizon, obs.shape[-1]), np.float32)
     next_buf = np.zeros_like(obs_buf)
     act_buf = np.zeros((n, horizon, agent.action_dim), np.float32)
+    pre_buf = np.zeros_like(act_buf)
     lp_buf = np.zeros((n, horizon), np.float32)
     rew_buf: dict[str, np.ndarray] = {}
     term = np.zeros((n, horizon), bool)
@@ -61,12 +62,13 @@ def rollout(
     alive = np.ones(n, bool)
     device = agent.device
     for t in range(horizon):
-        a, lp = agent.act(torch.from_numpy(obs).to(device), z, deterministic, rng.torch)
-        a_np = a.cpu().numpy()
+        out = agent.act(torch.from_numpy(obs).to(device), z, deterministic, rng.torch)
+        a_np = out.action.cpu().numpy()
         res = env.step(a_np)
         obs_buf[:, t] = obs
         act_buf[:, t] = a_np
-        lp_buf[:, t] = lp.cpu().numpy()
+        pre_buf[:, t] = out.pre_tanh.cpu().numpy()
+        lp_buf[:, t] = out.log_prob.cpu().numpy()
         next_buf[:, t] = res.next_obs
         for kind, r in res.rewards.items():
             if kind not in rew_buf:
@@ -89,6 +91,7 @@ def rollout(
     return Episodes(
         obs=obs_buf,
         action=act_buf,
+        pre_tanh=pre_buf,
         rewards=rew_buf,
         next_obs=next_buf,
         terminated=term,

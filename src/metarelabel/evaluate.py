@@ -25,11 +25,10 @@ from dataclasses import dataclass
 import numpy as np
 import torch
 
-from metarelabel.agents.pearl import PearlAgent
-from metarelabel.agents.posterior import OnlinePosterior
+from metarelabel.agents.base import Agent
 from metarelabel.collect import RolloutRng, rollout
-from metarelabel.config import EvalConfig
-from metarelabel.data.types import Episodes
+from metarelabel.config.schema import EvalConfig
+from metarelabel.data.types import Episodes, TorchTransitions
 from metarelabel.envs.base import BatchedEnv, TaskFamily, TaskSplit
 
 
@@ -52,19 +51,29 @@ class AdaptationResult:
         return out
 
 
-def context_from_episodes(eps: Episodes, reward_kind: str, use_next_obs: bool) -> np.ndarray:
-    """``[n, L, ctx_dim]`` context rows (s, a, r[, s']) of collected episodes."""
-    parts = [eps.obs, eps.action, eps.rewards[reward_kind][..., None]]
-    if use_next_obs:
-        parts.append(eps.next_obs)
-    return np.concatenate(parts, axis=-1)
+def episode_context(eps: Episodes, reward_kind: str, device: torch.device) -> TorchTransitions:
+    """``[n, L, ...]`` context transitions of collected episodes, with the ``reward_kind`` reward."""
+
+    def t(a: np.ndarray) -> torch.Tensor:
+        return torch.from_numpy(np.ascontiguousarray(a, dtype=np.float32)).to(device)
+
+    return TorchTransitions(
+        obs=t(eps.obs),
+        action=t(eps.action),
+        reward=t(eps.rewards[reward_kind]),
+        next_obs=t(eps.next_obs),
+        terminated=t(eps.terminated),
+        truncated=t(eps.truncated),
+        log_prob=t(eps.log_prob),
+        pre_tanh=t(eps.pre_tanh),
+    )
 
 
 @torch.no_grad()
 def adapt_online(
     family: TaskFamily,
     env: BatchedEnv,
-    agent: PearlAgent,
+    agent: Agent,
     tasks: np.ndarray,
     cfg: EvalConfig,
     context_reward: str,
@@ -81,20 +90,19 @@ def adapt_online(
         raise ValueError(f"env has {env.n} slots, evaluation needs {n}")
     slot_tasks = np.repeat(tasks, cfg.num_evals, axis=0)
     n_traj = math.ceil(cfg.num_steps_per_eval / family.horizon)
-    post = OnlinePosterior(n, agent.cfg.latent_dim, agent.cfg.use_information_bottleneck, agent.device)
+    belief = agent.online_belief(n)
     returns = np.zeros((n, n_traj))
     success = np.zeros((n, n_traj), bool)
     prior = agent.prior(n)
     pending: list[Episodes] = []
     for k in range(n_traj):
         if k >= cfg.num_exp_traj_eval:
-            # fold the trajectories gathered since the last inference into the running posterior
+            # fold the trajectories gathered since the last inference into the running belief
             for eps in pending:
-                ctx = context_from_episodes(eps, context_reward, agent.cfg.use_next_obs_in_context)
-                ctx_t = torch.from_numpy(ctx).to(agent.device)
-                post.add(agent.encoder(ctx_t), torch.from_numpy(eps.valid).to(agent.device))
+                valid = torch.from_numpy(eps.valid).to(agent.device)
+                belief.observe(episode_context(eps, context_reward, agent.device), valid)
             pending = []
-            z = post.posterior().sample(rng.torch)
+            z = belief.current().sample(rng.torch)
         else:
             z = prior.sample(rng.torch)
         eps = rollout(env, agent, slot_tasks, z, family.horizon, rng, deterministic=cfg.deterministic)
@@ -108,7 +116,7 @@ def adapt_online(
 def evaluate_train_test(
     family: TaskFamily,
     make_env: Callable[[int], BatchedEnv],
-    agent: PearlAgent,
+    agent: Agent,
     split: TaskSplit,
     cfg: EvalConfig,
     context_reward: str,

@@ -21,20 +21,24 @@ from typing import Any
 import numpy as np
 import torch
 
-from metarelabel.agents.pearl import PearlAgent
+from metarelabel.agents.base import Agent, Belief
+from metarelabel.algorithms import get_algorithm
 from metarelabel.collect import RolloutRng, rollout
-from metarelabel.config import ConfigError, RunConfig, from_dict, to_dict, validate
+from metarelabel.config.presets import from_dict
+from metarelabel.config.schema import ConfigError, RunConfig, to_dict
+from metarelabel.config.validate import validate
 from metarelabel.data.replay import TaskReplay
-from metarelabel.data.types import context_tensor
 from metarelabel.envs.base import BatchedEnv, TaskFamily, TaskSplit
 from metarelabel.envs.registry import make_family
 from metarelabel.evaluate import AdaptationResult, evaluate_train_test, summarize
 from metarelabel.io import atomic_torch_save, atomic_write_json
 from metarelabel.logger import RunLogger
-from metarelabel.relabel import Relabeler, ReplayView, make_relabeler
+from metarelabel.relabel.base import Relabeler, RewardFn, StrategyContext
 from metarelabel.utils import RunRngs, resolve_device
 
-CHECKPOINT_FORMAT = 2
+CHECKPOINT_FORMAT = 3
+"""3: per-algorithm config sections, the behaviour policy's pre-tanh action in the buffers, the strategy's torch
+generator."""
 
 
 def config_hash(cfg: RunConfig) -> str:
@@ -67,7 +71,7 @@ class Trainer:
     cfg: RunConfig
     family: TaskFamily
     split: TaskSplit
-    agent: PearlAgent
+    agent: Agent
     rl_buffer: TaskReplay
     enc_buffer: TaskReplay
     rngs: RunRngs
@@ -96,28 +100,48 @@ class Trainer:
     """[n_train] some collected episode of the train task entered its true success region (exploration metric)."""
 
     @classmethod
-    def create(cls, cfg: RunConfig, device: torch.device | None = None) -> Trainer:
-        cfg = validate(cfg)
+    def create(
+        cls,
+        cfg: RunConfig,
+        device: torch.device | None = None,
+        validated: bool = False,
+        reward_fn: RewardFn | None = None,
+    ) -> Trainer:
+        """Build the run's family, tasks, agent, buffers and strategy.
+
+        Args:
+            cfg: the run config; validated here unless ``validated`` says the caller did (once per run).
+            device: default ``cfg.device`` resolved.
+            reward_fn: the reward the strategy relabels with (default: the family's pure reward).
+        """
+        if not validated:
+            cfg = validate(cfg)
+        algo = get_algorithm(cfg.algo)
         device = device or resolve_device(cfg.device)
         family = make_family(cfg.env.family, **cfg.env.params)
-        for consumer, kind in (
-            ("rl", cfg.reward.rl),
-            ("context", cfg.reward.context),
-            ("eval", cfg.reward.eval),
-        ):
-            if kind not in family.reward_kinds:
-                raise ValueError(f"reward.{consumer}={kind!r}: {family.name} has {', '.join(family.reward_kinds)}")
         rngs = RunRngs.from_seed(cfg.seed, device)
         split = family.sample_tasks(rngs.tasks, cfg.env.n_train_tasks, cfg.env.n_test_tasks)
-        agent = PearlAgent(family.obs_dim, family.action_dim, cfg.agent, device, rngs.init)
+        agent = algo.agent.build(family.obs_dim, family.action_dim, cfg.agent, device, rngs.init)
         n_train = split.train.shape[0]
         c = cfg.collect
         rl = TaskReplay(n_train, c.replay_buffer_size, family.obs_dim, family.action_dim, family.reward_kinds)
         enc = TaskReplay(n_train, c.replay_buffer_size, family.obs_dim, family.action_dim, family.reward_kinds)
-        view = ReplayView(
-            family, split.train, rl, enc, c.batch_size, c.embedding_batch_size, cfg.reward.rl, cfg.reward.context
+        ctx = StrategyContext(
+            family=family,
+            train_tasks=split.train,
+            rl=rl,
+            encoder=enc,
+            batch_size=c.batch_size,
+            context_size=c.embedding_batch_size,
+            rl_reward=cfg.reward.rl,
+            context_reward=cfg.reward.context,
+            reward_fn=reward_fn or family.reward,
+            device=device,
+            rng=rngs.relabel,
+            torch_rng=rngs.relabel_torch,
+            agent=agent,
         )
-        relabeler = make_relabeler(cfg.relabel, view, rngs.relabel)
+        relabeler = algo.strategy(cfg.relabel, ctx)
         tr = cls(cfg, family, split, agent, rl, enc, rngs, device, EnvPool(family), relabeler)
         tr.found = np.zeros(split.train.shape[0], bool)
         return tr
@@ -157,11 +181,11 @@ class Trainer:
                 post = self.infer_from_buffer(task_ids)
 
     @torch.no_grad()
-    def infer_from_buffer(self, task_ids: np.ndarray):
+    def infer_from_buffer(self, task_ids: np.ndarray) -> Belief:
         ctx = self.enc_buffer.sample_context(
             task_ids, self.cfg.collect.embedding_batch_size, self.rngs.sample, self.cfg.reward.context
-        ).to_torch(self.device)
-        return self.agent.infer_posterior(context_tensor(ctx, self.cfg.agent.use_next_obs_in_context))
+        )
+        return self.agent.infer(ctx.to_torch(self.device))
 
     def collect_iteration(self) -> None:
         c = self.cfg.collect
@@ -194,9 +218,10 @@ class Trainer:
         c = self.cfg.collect
         ids = self.rngs.sample.integers(0, self.split.train.shape[0], size=c.meta_batch)
         batch, diag = self.relabeler.sample(ids, self.rngs.sample, self.iteration)
-        info = self.agent.update(batch.rl.to_torch(self.device), batch.context.to_torch(self.device), self.rngs.train)
+        info = self.agent.update(batch.to_torch(self.device), self.rngs.train)
         for k, v in info.items():
             self.loss_sums[k] = self.loss_sums[k] + v if k in self.loss_sums else v.clone()
+        diag = {**diag, **self.relabeler.fit(batch, self.iteration)}
         for k, x in diag.items():
             acc = self.diag_sums.setdefault(k, [0.0, 0])
             if math.isfinite(x):
@@ -442,7 +467,7 @@ def train(
         if not cfg_path.exists():
             raise ConfigError(f"cannot resume {run_dir}: no config.json (not a run directory)")
         saved = validate(from_dict(json.loads(cfg_path.read_text())))
-        if cfg is not None and validate(cfg) != saved:
+        if cfg is not None and cfg != saved:
             raise ConfigError(f"cannot resume {run_dir} with a different config (drop the overrides)")
         cfg = saved
         ckpt = run_dir / "checkpoints" / "last.pt"
@@ -457,7 +482,7 @@ def train(
                 f"run directory {run_dir} exists; pass --resume to continue it or --overwrite to replace it"
             )
     torch.set_num_threads(cfg.num_threads)
-    tr = Trainer.create(cfg)
+    tr = Trainer.create(cfg, validated=True)
     if state is not None:
         tr.restore(state)
     if not resume:

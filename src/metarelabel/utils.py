@@ -33,6 +33,7 @@ class RunRngs:
         train: latents and action noise inside gradient steps.
         eval_torch: latents during evaluation.
         relabel: the relabeling strategy's own decisions (so ``none`` and K = 0 consume identical randomness).
+        relabel_torch: the strategy's own torch stream (sampling inside its networks or models).
     """
 
     tasks: np.random.Generator
@@ -44,21 +45,19 @@ class RunRngs:
     train: torch.Generator
     eval_torch: torch.Generator
     relabel: np.random.Generator
+    relabel_torch: torch.Generator
 
     _NP = ("tasks", "collect_env", "sample", "eval", "relabel")
-    _TORCH = ("init", "act", "train", "eval_torch")
+    _TORCH = ("init", "act", "train", "eval_torch", "relabel_torch")
 
     @classmethod
     def from_seed(cls, seed: int, device: torch.device) -> RunRngs:
-        children = np.random.SeedSequence(seed).spawn(9)  # child i is the same whatever the count
+        children = np.random.SeedSequence(seed).spawn(10)  # child i is the same whatever the count
         nps = [np.random.default_rng(c) for c in children[:4]]
-        gens = []
-        for c in children[4:8]:
-            g = torch.Generator(device=device)
-            g.manual_seed(int(c.generate_state(1, np.uint64)[0] >> np.uint64(1)))
-            gens.append(g)
+        gens = [_torch_generator(c, device) for c in children[4:8]]
         relabel = np.random.default_rng(children[8])
-        return cls(nps[0], nps[1], nps[2], nps[3], gens[0], gens[1], gens[2], gens[3], relabel)
+        relabel_torch = _torch_generator(children[9], device)
+        return cls(nps[0], nps[1], nps[2], nps[3], gens[0], gens[1], gens[2], gens[3], relabel, relabel_torch)
 
     def state(self) -> dict[str, Any]:
         out: dict[str, Any] = {k: getattr(self, k).bit_generator.state for k in self._NP}
@@ -70,3 +69,9 @@ class RunRngs:
             getattr(self, k).bit_generator.state = state[k]
         for k in self._TORCH:
             getattr(self, k).set_state(state[k])
+
+
+def _torch_generator(seq: np.random.SeedSequence, device: torch.device) -> torch.Generator:
+    g = torch.Generator(device=device)
+    g.manual_seed(int(seq.generate_state(1, np.uint64)[0] >> np.uint64(1)))
+    return g

@@ -15,7 +15,7 @@ import torch
 
 from metarelabel.agents.networks import MLP, EnsembleMLP, PolicyOutput
 from metarelabel.agents.posterior import Posterior
-from metarelabel.config import AgentConfig
+from metarelabel.config.schema import AgentConfig
 from metarelabel.data.types import TorchTransitions
 
 
@@ -30,6 +30,10 @@ class FlatBatch:
     terminated: torch.Tensor
     z: torch.Tensor
     """``[N, latent]`` z of each row's task (with gradient to the encoder)."""
+    weight: torch.Tensor | None = None
+    """``[N]`` per-row weight of the critic loss, or None (all 1)."""
+    bootstrap: torch.Tensor | None = None
+    """``[N]`` replacement of ``V_target(s', z)`` in the critic target where finite (NaN: keep), or None."""
 
 
 def flatten(batch: TorchTransitions, z: torch.Tensor) -> FlatBatch:
@@ -43,6 +47,8 @@ def flatten(batch: TorchTransitions, z: torch.Tensor) -> FlatBatch:
         next_obs=batch.next_obs.reshape(t * b, -1),
         terminated=batch.terminated.reshape(t * b),
         z=zz,
+        weight=None if batch.weight is None else batch.weight.reshape(t * b),
+        bootstrap=None if batch.bootstrap is None else batch.bootstrap.reshape(t * b),
     )
 
 
@@ -55,17 +61,29 @@ def kl_loss(posterior: Posterior, cfg: AgentConfig) -> tuple[torch.Tensor, dict[
 def critic_loss(
     qf: EnsembleMLP, target_vf: MLP, fb: FlatBatch, cfg: AgentConfig
 ) -> tuple[torch.Tensor, dict[str, torch.Tensor]]:
-    """Twin-Q regression on ``y = reward_scale * r + (1 - terminated) * gamma * V_target(s', z)``.
+    """Twin-Q regression on ``y = reward_scale * r + (1 - terminated) * gamma * v'``.
 
-    Sum over the twin of the per-network mean squared error. ``z`` keeps its gradient (the encoder learns from
-    this loss); the target is computed without autograd.
+    ``v' = V_target(s', z)``, except on rows where ``fb.bootstrap`` is finite, whose ``v'`` is that value (a
+    transfer strategy's corrected target, e.g. DRaT's doubly robust estimate). The loss is the sum over the twin of
+    the per-network mean of ``w * (Q - y)^2`` with ``w = fb.weight`` (1 when None): an importance-weighted mean,
+    not normalised by the weights' sum, so that it stays an unbiased estimate of the target distribution's error.
+    ``z`` keeps its gradient (the encoder learns from this loss); the target is computed without autograd.
     """
+    info: dict[str, torch.Tensor] = {}
     with torch.no_grad():
         v_next = target_vf(torch.cat([fb.next_obs, fb.z], -1)).squeeze(-1)
+        if fb.bootstrap is not None:
+            given = torch.isfinite(fb.bootstrap)
+            v_next = torch.where(given, fb.bootstrap, v_next)
+            info["train/bootstrap_share"] = given.float().mean()
         y = cfg.reward_scale * fb.reward + (1.0 - fb.terminated) * cfg.discount * v_next
     q = qf(torch.cat([fb.obs, fb.action, fb.z], -1)).squeeze(-1)  # [2, N]
-    loss = (q - y).pow(2).mean(-1).sum()
-    return loss, {"train/qf_loss": loss.detach(), "train/q_mean": q.detach().mean()}
+    err = (q - y).pow(2)
+    if fb.weight is not None:
+        err = err * fb.weight
+        info["train/weight_mean"] = fb.weight.mean()
+    loss = err.mean(-1).sum()
+    return loss, {"train/qf_loss": loss.detach(), "train/q_mean": q.detach().mean(), **info}
 
 
 def actor_value_loss(

@@ -144,9 +144,7 @@ class TanhGaussianPolicy(nn.Module):
     def forward(
         self, x: torch.Tensor, deterministic: bool = False, generator: torch.Generator | None = None
     ) -> PolicyOutput:
-        h = self.net.trunk(x)
-        mean = self.net.out(h).float()  # the distribution's arithmetic stays in fp32 under autocast
-        log_std = self.log_std_head(h).float().clamp(LOG_STD_MIN, LOG_STD_MAX)
+        mean, log_std = self.distribution(x)
         std = log_std.exp()
         if deterministic:
             pre_tanh = mean
@@ -154,7 +152,29 @@ class TanhGaussianPolicy(nn.Module):
             eps = torch.randn(mean.shape, generator=generator, device=mean.device, dtype=mean.dtype)
             pre_tanh = mean + std * eps
         action = torch.tanh(pre_tanh)
-        # log N(pre_tanh; mean, std) - sum log(1 - tanh^2 + 1e-6): rlkit's change of variables (with its epsilon).
-        normal_lp = -0.5 * ((pre_tanh - mean) / std) ** 2 - log_std - 0.5 * math.log(2 * math.pi)
-        log_prob = (normal_lp - torch.log1p(1e-6 - action.pow(2))).sum(-1)
-        return PolicyOutput(action, log_prob, mean, log_std, pre_tanh)
+        return PolicyOutput(action, _squashed_log_prob(pre_tanh, action, mean, log_std, std), mean, log_std, pre_tanh)
+
+    def distribution(self, x: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        """``(mean, log_std)`` ``[..., action_dim]`` of the Gaussian before the tanh (log_std clamped)."""
+        h = self.net.trunk(x)
+        mean = self.net.out(h).float()  # the distribution's arithmetic stays in fp32 under autocast
+        log_std = self.log_std_head(h).float().clamp(LOG_STD_MIN, LOG_STD_MAX)
+        return mean, log_std
+
+    def log_prob(self, x: torch.Tensor, pre_tanh: torch.Tensor) -> torch.Tensor:
+        """``[...]`` log-density of the action ``tanh(pre_tanh)`` under ``pi(. | x)``.
+
+        Takes the pre-tanh action so that saturated actions (``|a| = 1`` in float32) keep a finite density: no
+        ``atanh`` of the stored action is needed. Equals the ``log_prob`` that :meth:`forward` reports when it
+        sampled ``pre_tanh``.
+        """
+        mean, log_std = self.distribution(x)
+        return _squashed_log_prob(pre_tanh, torch.tanh(pre_tanh), mean, log_std, log_std.exp())
+
+
+def _squashed_log_prob(
+    pre_tanh: torch.Tensor, action: torch.Tensor, mean: torch.Tensor, log_std: torch.Tensor, std: torch.Tensor
+) -> torch.Tensor:
+    """log N(pre_tanh; mean, std) - sum log(1 - tanh^2 + 1e-6): rlkit's change of variables (with its epsilon)."""
+    normal_lp = -0.5 * ((pre_tanh - mean) / std) ** 2 - log_std - 0.5 * math.log(2 * math.pi)
+    return (normal_lp - torch.log1p(1e-6 - action.pow(2))).sum(-1)

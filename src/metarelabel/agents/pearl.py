@@ -7,19 +7,23 @@
 from __future__ import annotations
 
 import warnings
+from typing import Any
 
 import torch
 from torch import nn
 
+from metarelabel.agents.base import Action, Agent
 from metarelabel.agents.losses import actor_value_loss, critic_loss, flatten, kl_loss
 from metarelabel.agents.networks import MLP, EnsembleMLP, TanhGaussianPolicy
-from metarelabel.agents.posterior import Posterior, encode_posterior, prior
-from metarelabel.config import AgentConfig
-from metarelabel.data.types import TorchTransitions, context_tensor
+from metarelabel.agents.posterior import OnlinePosterior, Posterior, encode_posterior, prior
+from metarelabel.config.schema import AgentConfig
+from metarelabel.data.types import TorchMetaBatch, TorchTransitions, context_tensor
 
 
-class PearlAgent(nn.Module):
+class PearlAgent(Agent):
     """PEARL's encoder, tanh-Gaussian policy, twin Q, V and target V, with their Adam optimizers.
+
+    The task belief is the posterior ``q(z | c)`` of the encoder (:class:`~metarelabel.agents.posterior.Posterior`).
 
     Args:
         obs_dim, action_dim: sizes of the family's spaces.
@@ -27,6 +31,8 @@ class PearlAgent(nn.Module):
         device: where every module lives.
         generator: RNG used for the initialisation of every weight.
     """
+
+    config_class = AgentConfig
 
     def __init__(
         self,
@@ -38,7 +44,7 @@ class PearlAgent(nn.Module):
     ) -> None:
         super().__init__()
         self.cfg = cfg
-        self.obs_dim, self.action_dim = obs_dim, action_dim
+        self.obs_dim, self.action_dim, self.latent_dim = obs_dim, action_dim, cfg.latent_dim
         self.ctx_dim = obs_dim + action_dim + 1 + (obs_dim if cfg.use_next_obs_in_context else 0)
         z = cfg.latent_dim
         hidden = [cfg.net_size] * cfg.n_layers
@@ -77,8 +83,14 @@ class PearlAgent(nn.Module):
         """
         return encode_posterior(self.encoder(context), self.cfg.latent_dim, self.cfg.use_information_bottleneck)
 
+    def infer(self, context: TorchTransitions) -> Posterior:
+        return self.infer_posterior(context_tensor(context, self.cfg.use_next_obs_in_context))
+
     def prior(self, n_tasks: int) -> Posterior:
         return prior(n_tasks, self.cfg.latent_dim, self.device)
+
+    def online_belief(self, n: int) -> PearlOnlineBelief:
+        return PearlOnlineBelief(self, n)
 
     @torch.no_grad()
     def act(
@@ -87,7 +99,7 @@ class PearlAgent(nn.Module):
         z: torch.Tensor,
         deterministic: bool = False,
         generator: torch.Generator | None = None,
-    ) -> tuple[torch.Tensor, torch.Tensor]:
+    ) -> Action:
         """Actions for ``n`` episodes in one forward pass.
 
         Args:
@@ -95,25 +107,25 @@ class PearlAgent(nn.Module):
             z: ``[n, latent]`` latent of each episode's task.
 
         Returns:
-            ``([n, action_dim]`` actions in ``[-1, 1]``, ``[n]`` log-probabilities; 0 when deterministic).
+            actions in ``[-1, 1]``, log-probabilities (0 when deterministic) and pre-tanh actions.
         """
         out = self.policy(torch.cat([obs, z], -1), deterministic=deterministic, generator=generator)
         lp = torch.zeros_like(out.log_prob) if deterministic else out.log_prob
-        return out.action, lp
+        return Action(out.action, lp, out.pre_tanh)
+
+    def log_prob(self, obs: torch.Tensor, z: torch.Tensor, pre_tanh: torch.Tensor) -> torch.Tensor:
+        """``[...]`` log pi(tanh(pre_tanh) | s, z) (differentiable; wrap in ``torch.no_grad`` to only read)."""
+        return self.policy.log_prob(torch.cat([obs, z], -1), pre_tanh)
 
     # ------------------------------------------------------------------ training
 
-    def update(
-        self,
-        rl_batch: TorchTransitions,
-        ctx_batch: TorchTransitions,
-        generator: torch.Generator | None = None,
-    ) -> dict[str, torch.Tensor]:
+    def update(self, batch: TorchMetaBatch, generator: torch.Generator | None = None) -> dict[str, torch.Tensor]:
         """One PEARL gradient step on a meta-batch.
 
         Args:
-            rl_batch: ``[T, B, ...]`` transitions for the SAC losses.
-            ctx_batch: ``[T, Nc, ...]`` context transitions of the same T tasks, in the same order.
+            batch: ``batch.rl`` ``[T, B, ...]`` transitions for the SAC losses (their optional ``weight`` and
+                ``bootstrap`` enter the critic loss) and ``batch.context`` ``[T, Nc, ...]`` context transitions of
+                the same T tasks, in the same order.
             generator: RNG of the latent and action samples.
 
         Returns:
@@ -121,13 +133,13 @@ class PearlAgent(nn.Module):
         """
         cfg = self.cfg
         with torch.autocast(self.device.type, dtype=torch.bfloat16, enabled=cfg.precision == "bf16"):
-            return self._update(rl_batch, ctx_batch, generator)
+            return self._update(batch.rl, batch.context, generator)
 
     def _update(
         self, rl_batch: TorchTransitions, ctx_batch: TorchTransitions, generator: torch.Generator | None
     ) -> dict[str, torch.Tensor]:
         cfg = self.cfg
-        posterior = self.infer_posterior(context_tensor(ctx_batch, cfg.use_next_obs_in_context))
+        posterior = self.infer(ctx_batch)
         z = posterior.sample(generator)
         fb = flatten(rl_batch, z)
         z_det = fb.z.detach()
@@ -158,7 +170,7 @@ class PearlAgent(nn.Module):
 
     # ------------------------------------------------------------------ state
 
-    def full_state(self) -> dict:
+    def full_state(self) -> dict[str, Any]:
         """Networks and optimizers, for checkpoints."""
         return {
             "modules": self.state_dict(),
@@ -166,10 +178,31 @@ class PearlAgent(nn.Module):
             "actor_optim": self.actor_optim.state_dict(),
         }
 
-    def load_full_state(self, state: dict) -> None:
+    def load_full_state(self, state: dict[str, Any]) -> None:
         self.load_state_dict(state["modules"])
         for name in ("critic_optim", "actor_optim"):
             getattr(self, name).load_state_dict(state[name])
+
+
+class PearlOnlineBelief:
+    """PEARL's posterior over the tasks of ``n`` parallel episodes, grown one trajectory at a time.
+
+    Adding context only adds its factors to a running product (:class:`OnlinePosterior`); the accumulated context is
+    never re-encoded.
+    """
+
+    def __init__(self, agent: PearlAgent, n: int) -> None:
+        self.agent = agent
+        cfg = agent.cfg
+        self.post = OnlinePosterior(n, cfg.latent_dim, cfg.use_information_bottleneck, agent.device)
+
+    @torch.no_grad()
+    def observe(self, context: TorchTransitions, valid: torch.Tensor) -> None:
+        ctx = context_tensor(context, self.agent.cfg.use_next_obs_in_context)
+        self.post.add(self.agent.encoder(ctx), valid)
+
+    def current(self) -> Posterior:
+        return self.post.posterior()
 
 
 def _adam(groups: list[tuple[nn.Module, float]], fused: bool) -> torch.optim.Adam:

@@ -23,14 +23,17 @@ Design notes:
 from __future__ import annotations
 
 from collections.abc import Sequence
+from dataclasses import fields
 
 import numpy as np
 
-from metarelabel.data.types import Episodes, Transitions
+from metarelabel.data.types import STEP_FIELDS, Episodes, Transitions
 
-_FLOAT_FIELDS = ("obs", "action", "next_obs", "log_prob")
-_BOOL_FIELDS = ("terminated", "truncated", "success")
 _INDEX_FIELDS = ("ep_start", "ep_len", "ep_id")
+TRANSITION_FIELDS: tuple[str, ...] = tuple(
+    f.name for f in fields(Transitions) if f.name in STEP_FIELDS
+)
+"""Stored per-step fields that a sampled :class:`Transitions` carries (``reward`` is chosen by kind)."""
 _INITIAL_LOG = 64
 
 
@@ -82,14 +85,12 @@ class TaskReplay:
         self._alloc = min(initial, self.capacity)
         self._log_alloc = min(_INITIAL_LOG, self.capacity)
         n, s = self.n_tasks, self._alloc
-        self._obs = np.zeros((n, s, self.obs_dim), np.float32)
-        self._next_obs = np.zeros((n, s, self.obs_dim), np.float32)
-        self._action = np.zeros((n, s, self.action_dim), np.float32)
-        self._log_prob = np.zeros((n, s), np.float32)
+        # One array per stored per-step field of Episodes (data/types.py::STEP_FIELDS), plus one per reward kind.
+        trailing = {"obs": (self.obs_dim,), "action": (self.action_dim,), "scalar": ()}
+        self._data: dict[str, np.ndarray] = {
+            name: np.zeros((n, s, *trailing[dim]), dtype) for name, (dim, dtype) in STEP_FIELDS.items()
+        }
         self._rewards = {k: np.zeros((n, s), np.float32) for k in kinds}
-        self._terminated = np.zeros((n, s), bool)
-        self._truncated = np.zeros((n, s), bool)
-        self._success = np.zeros((n, s), bool)
         # Episode bounds per slot: absolute start of the slot's episode, its length, its per-task serial.
         self._ep_start = np.zeros((n, s), np.int64)
         self._ep_len = np.zeros((n, s), np.int32)
@@ -201,15 +202,10 @@ class TaskReplay:
         r, j, tr, a = r[keep], j[keep], tr[keep], a[keep]
         src = rows[r]
         slot = a % self.capacity
-        self._obs[tr, slot] = episodes.obs[src, j]
-        self._next_obs[tr, slot] = episodes.next_obs[src, j]
-        self._action[tr, slot] = episodes.action[src, j]
-        self._log_prob[tr, slot] = episodes.log_prob[src, j]
+        for name, arr in self._data.items():
+            arr[tr, slot] = getattr(episodes, name)[src, j]
         for k in self.reward_kinds:
             self._rewards[k][tr, slot] = episodes.rewards[k][src, j]
-        self._terminated[tr, slot] = episodes.terminated[src, j]
-        self._truncated[tr, slot] = episodes.truncated[src, j]
-        self._success[tr, slot] = episodes.success[src, j]
         self._ep_start[tr, slot] = start[r]
         self._ep_len[tr, slot] = ln[r]
         self._ep_id[tr, slot] = serial[r]
@@ -269,22 +265,18 @@ class TaskReplay:
         """
         rew = self._reward_array(reward_kind)
         flat, shape = self._flat_index(task_ids, slots)
-        return Transitions(
-            obs=self._take(self._obs, flat, shape),
-            action=self._take(self._action, flat, shape),
-            reward=self._take(rew, flat, shape),
-            next_obs=self._take(self._next_obs, flat, shape),
-            terminated=self._take(self._terminated, flat, shape).astype(np.float32),
-            truncated=self._take(self._truncated, flat, shape).astype(np.float32),
-            log_prob=self._take(self._log_prob, flat, shape),
-        )
+        stored = {
+            name: self._take(self._data[name], flat, shape).astype(np.float32, copy=False)
+            for name in TRANSITION_FIELDS
+        }
+        return Transitions(reward=self._take(rew, flat, shape), **stored)
 
     def gather_field(self, name: str, task_ids: np.ndarray, slots: np.ndarray) -> np.ndarray:
         """Raw stored values of one field at ``[task_ids[:, None], slots]`` (e.g. ``success`` for relabeling).
 
         Args:
-            name: one of ``obs, action, next_obs, log_prob, terminated, truncated, success, ep_start, ep_len,
-                ep_id`` or ``reward/<kind>``.
+            name: a stored per-step field (``data/types.py::STEP_FIELDS``: obs, action, pre_tanh, ..., success),
+                ``ep_start``, ``ep_len``, ``ep_id`` or ``reward/<kind>``.
             task_ids: ``[M]`` task ids.
             slots: ``[M, B]`` (or any shape broadcastable with ``[M, 1]``) slot indices.
 
@@ -403,7 +395,7 @@ class TaskReplay:
         slots = np.where(mask, start[:, None] + steps[None, :], start[:, None]) % self.capacity
         batch = self.gather(t, slots, reward_kind)
         pad = ~mask
-        for f in ("obs", "action", "next_obs", "reward", "terminated", "truncated", "log_prob"):
+        for f in ("reward", *TRANSITION_FIELDS):
             getattr(batch, f)[pad] = 0.0  # gather returned fresh copies, so this does not touch the storage
         return batch, mask
 
@@ -473,18 +465,8 @@ class TaskReplay:
 
     def _arrays(self) -> dict[str, np.ndarray]:
         """Every ``[n_tasks, alloc, ...]`` array by name."""
-        out = {
-            "obs": self._obs,
-            "action": self._action,
-            "next_obs": self._next_obs,
-            "log_prob": self._log_prob,
-            "terminated": self._terminated,
-            "truncated": self._truncated,
-            "success": self._success,
-            "ep_start": self._ep_start,
-            "ep_len": self._ep_len,
-            "ep_id": self._ep_id,
-        }
+        out = dict(self._data)
+        out.update({k: getattr(self, f"_{k}") for k in _INDEX_FIELDS})
         out.update({f"reward/{k}": v for k, v in self._rewards.items()})
         return out
 
@@ -492,6 +474,8 @@ class TaskReplay:
         for k, v in arrays.items():
             if k.startswith("reward/"):
                 self._rewards[k.removeprefix("reward/")] = v
+            elif k in self._data:
+                self._data[k] = v
             else:
                 setattr(self, f"_{k}", v)
 
@@ -589,15 +573,9 @@ class TaskReplay:
         if ep.obs.ndim != 3 or ep.obs.shape[0] != n or ep.obs.shape[2] != self.obs_dim:
             raise ValueError(f"episodes.obs must be [n={n}, L, {self.obs_dim}], got {ep.obs.shape}")
         horizon = ep.obs.shape[1]
-        expect = {
-            "action": (n, horizon, self.action_dim),
-            "next_obs": (n, horizon, self.obs_dim),
-            "terminated": (n, horizon),
-            "truncated": (n, horizon),
-            "log_prob": (n, horizon),
-            "success": (n, horizon),
-            "valid": (n, horizon),
-        }
+        trailing = {"obs": (self.obs_dim,), "action": (self.action_dim,), "scalar": ()}
+        expect = {name: (n, horizon, *trailing[dim]) for name, (dim, _) in STEP_FIELDS.items()}
+        expect["valid"] = (n, horizon)
         for name, shape in expect.items():
             got = np.shape(getattr(ep, name))
             if got != shape:

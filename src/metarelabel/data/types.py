@@ -1,11 +1,24 @@
-"""Typed containers for experience. Shapes are documented per field; ``T`` is the task (meta-batch) axis."""
+"""Typed containers for experience. Shapes are documented per field; ``T`` is the task (meta-batch) axis.
+
+The field lists are the dataclasses' own: storage (``data/replay.py``), slot replacement (``relabel/base.py``) and
+device transfer iterate over :func:`dataclasses.fields`, so adding a field is one line here (plus, for a stored
+per-step field, its ``metadata``).
+"""
 
 from __future__ import annotations
 
-from dataclasses import dataclass, fields, replace
+from dataclasses import dataclass, field, fields, replace
+from typing import Any, Literal
 
 import numpy as np
 import torch
+
+StepDim = Literal["obs", "action", "scalar"]
+
+
+def _step(dim: StepDim, dtype: type) -> Any:
+    """A per-step field of :class:`Episodes` that the replay stores: trailing size and storage dtype."""
+    return field(metadata={"step": dim, "dtype": dtype})
 
 
 @dataclass(frozen=True)
@@ -15,6 +28,8 @@ class Episodes:
     Attributes:
         obs: ``[n, L, obs_dim]``.
         action: ``[n, L, action_dim]`` normalised actions in ``[-1, 1]``.
+        pre_tanh: ``[n, L, action_dim]`` the behaviour policy's action before the tanh squashing, so that the
+            density of ``action`` under another policy is computed without ``atanh`` of saturated actions.
         rewards: reward kind -> ``[n, L]``.
         next_obs: ``[n, L, obs_dim]``.
         terminated: ``[n, L]`` bool, MDP terminal (no bootstrap).
@@ -24,15 +39,16 @@ class Episodes:
         valid: ``[n, L]`` bool, the step happened (False after an early termination). Valid steps form a prefix.
     """
 
-    obs: np.ndarray
-    action: np.ndarray
-    rewards: dict[str, np.ndarray]
-    next_obs: np.ndarray
-    terminated: np.ndarray
-    truncated: np.ndarray
-    log_prob: np.ndarray
-    success: np.ndarray
-    valid: np.ndarray
+    obs: np.ndarray = _step("obs", np.float32)
+    action: np.ndarray = _step("action", np.float32)
+    pre_tanh: np.ndarray = _step("action", np.float32)
+    rewards: dict[str, np.ndarray] = field()
+    next_obs: np.ndarray = _step("obs", np.float32)
+    terminated: np.ndarray = _step("scalar", np.bool_)
+    truncated: np.ndarray = _step("scalar", np.bool_)
+    log_prob: np.ndarray = _step("scalar", np.float32)
+    success: np.ndarray = _step("scalar", np.bool_)
+    valid: np.ndarray = field()
 
     @property
     def n(self) -> int:
@@ -42,6 +58,12 @@ class Episodes:
     def lengths(self) -> np.ndarray:
         """``[n]`` number of valid steps per episode."""
         return self.valid.sum(axis=1)
+
+
+STEP_FIELDS: dict[str, tuple[StepDim, type]] = {
+    f.name: (f.metadata["step"], f.metadata["dtype"]) for f in fields(Episodes) if "step" in f.metadata
+}
+"""Per-step fields the replay stores, name -> (trailing size, storage dtype), in declaration order."""
 
 
 @dataclass(frozen=True)
@@ -56,6 +78,10 @@ class Transitions:
         terminated: ``[T, B]`` float (1.0 = terminal, do not bootstrap).
         truncated: ``[T, B]`` float (1.0 = last step of a horizon-cut episode).
         log_prob: ``[T, B]`` behaviour policy log-probability of ``action``.
+        pre_tanh: ``[T, B, action_dim]`` behaviour policy's pre-tanh action.
+        weight: optional ``[T, B]`` per-transition weight of the critic loss (importance weights; None = 1).
+        bootstrap: optional ``[T, B]`` value that replaces the critic's bootstrap ``V_target(s', z)`` in its target
+            where it is finite (NaN = keep the critic's own); None = nowhere.
     """
 
     obs: np.ndarray
@@ -65,17 +91,28 @@ class Transitions:
     terminated: np.ndarray
     truncated: np.ndarray
     log_prob: np.ndarray
+    pre_tanh: np.ndarray
+    weight: np.ndarray | None = None
+    bootstrap: np.ndarray | None = None
 
     def to_torch(self, device: torch.device) -> TorchTransitions:
-        """Convert every field to a float32 tensor on ``device`` (one copy per field)."""
-        out = {}
+        """Convert every field to a float32 tensor on ``device`` (one copy per field; None stays None)."""
+        out: dict[str, torch.Tensor | None] = {}
         for f in fields(self):
-            t = torch.from_numpy(np.ascontiguousarray(getattr(self, f.name), dtype=np.float32))
+            v = getattr(self, f.name)
+            if v is None:
+                out[f.name] = None
+                continue
+            t = torch.from_numpy(np.ascontiguousarray(v, dtype=np.float32))
             out[f.name] = t.to(device=device, non_blocking=True)
-        return TorchTransitions(**out)
+        return TorchTransitions(**out)  # type: ignore[arg-type]
 
     def with_reward(self, reward: np.ndarray) -> Transitions:
         return replace(self, reward=reward)
+
+
+OPTIONAL_FILL: dict[str, float] = {"weight": 1.0, "bootstrap": float("nan")}
+"""Value of each optional :class:`Transitions` field that means "not given" (used when slots are mixed)."""
 
 
 @dataclass(frozen=True)
@@ -89,6 +126,48 @@ class TorchTransitions:
     terminated: torch.Tensor
     truncated: torch.Tensor
     log_prob: torch.Tensor
+    pre_tanh: torch.Tensor
+    weight: torch.Tensor | None = None
+    bootstrap: torch.Tensor | None = None
+
+
+@dataclass(frozen=True)
+class MetaBatch:
+    """One gradient step's data, ``T`` task slots (numpy).
+
+    Attributes:
+        task_ids: ``[T]`` train task each slot was drawn from.
+        tasks: ``[T, task_dim]`` the task each slot is trained under (the true task, or a hindsight task).
+        relabeled: ``[T]`` bool, the slot's task is a hindsight (relabelled or transferred) task.
+        rl: ``[T, B, ...]`` RL batch.
+        context: ``[T, Nc, ...]`` context batch (the same task per slot as ``rl``).
+    """
+
+    task_ids: np.ndarray
+    tasks: np.ndarray
+    relabeled: np.ndarray
+    rl: Transitions
+    context: Transitions
+
+    def to_torch(self, device: torch.device) -> TorchMetaBatch:
+        return TorchMetaBatch(
+            task_ids=torch.as_tensor(np.asarray(self.task_ids, dtype=np.int64), device=device),
+            tasks=torch.as_tensor(np.asarray(self.tasks, dtype=np.float32), device=device),
+            relabeled=torch.as_tensor(np.asarray(self.relabeled, dtype=bool), device=device),
+            rl=self.rl.to_torch(device),
+            context=self.context.to_torch(device),
+        )
+
+
+@dataclass(frozen=True)
+class TorchMetaBatch:
+    """:class:`MetaBatch` on the training device: what :meth:`metarelabel.agents.base.Agent.update` takes."""
+
+    task_ids: torch.Tensor
+    tasks: torch.Tensor
+    relabeled: torch.Tensor
+    rl: TorchTransitions
+    context: TorchTransitions
 
 
 def context_tensor(batch: TorchTransitions, use_next_obs: bool) -> torch.Tensor:

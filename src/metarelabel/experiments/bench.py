@@ -19,7 +19,9 @@ from typing import Any
 
 import torch
 
-from metarelabel.config import ConfigError, apply_overrides, make_config, validate
+from metarelabel.config.presets import apply_overrides, make_config
+from metarelabel.config.schema import ConfigError
+from metarelabel.config.validate import validate
 
 
 def matmul_gflops(threads: int, device: torch.device, repeats: int = 50, dtype: torch.dtype = torch.float32) -> float:
@@ -56,7 +58,7 @@ def bench_preset(
     cfg = make_config(family, preset=preset)
     cfg = validate(apply_overrides(cfg, {**(overrides or {}), "num_threads": str(threads), "device": device_name}))
     torch.set_num_threads(threads)
-    tr = Trainer.create(cfg)
+    tr = Trainer.create(cfg, validated=True)
     dev = tr.device
     c = cfg.collect
 

@@ -34,17 +34,10 @@ from dataclasses import dataclass, field, replace
 from pathlib import Path
 from typing import Any, Literal
 
-from metarelabel.config import (
-    ALGOS,
-    ConfigError,
-    RunConfig,
-    apply_overrides,
-    flatten_dict,
-    from_dict,
-    make_config,
-    to_dict,
-    validate,
-)
+from metarelabel.algorithms import get_algorithm
+from metarelabel.config.presets import apply_overrides, from_dict, make_config
+from metarelabel.config.schema import ConfigError, RunConfig, flatten_dict, to_dict
+from metarelabel.config.validate import validate
 from metarelabel.experiments.naming import NON_EXPERIMENT_KEYS, config_differences, dir_token, format_value, short_keys
 
 __all__ = [
@@ -71,7 +64,6 @@ RESERVED_AXES = {
     "algo": "use algos = [...]",
     "preset": "set preset at the top level (one preset per sweep)",
     "env.family": "set family at the top level (one family per sweep)",
-    "relabel.strategy": "it follows the algorithm; use algos = [...]",
 }
 
 FINAL_KEYS: tuple[str, ...] = ("AverageReturn_all_test_tasks", "eval_test/success_last")
@@ -158,8 +150,10 @@ def parse_spec(data: Mapping[str, Any], source: str = "<spec>") -> SweepSpec:
     if len(set(algos)) != len(algos):
         raise err(f"algos has duplicates: {list(algos)}")
     for a in algos:
-        if a not in ALGOS:
-            raise err(f"unknown algo {a!r}; valid: {', '.join(ALGOS)}")
+        try:
+            get_algorithm(a)
+        except ConfigError as e:
+            raise err(str(e)) from None
 
     seeds_raw = data.get("seeds", [0])
     if (

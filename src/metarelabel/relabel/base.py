@@ -1,39 +1,63 @@
-"""The relabeling layer: how a meta-batch is drawn (and possibly relabelled) for one PEARL gradient step.
+"""The relabeling layer: how a meta-batch is drawn (and possibly relabelled or transferred) for one gradient step.
 
-A strategy is a :class:`Relabeler`: it reads the replay buffers through a :class:`ReplayView`, never writes into
-them, and returns a :class:`MetaBatch` whose rewards are recomputed with the task family's pure reward function.
-Strategies that relabel at data-generation time (Episode Clustering) see every collected batch of episodes through
-:meth:`Relabeler.observe` and keep whatever they derive from it in their own storage.
+A strategy is a :class:`Relabeler`. It is built with its own settings (a :class:`StrategyConfig` subclass
+defined next to it) and a :class:`StrategyContext`: the replay buffers (read-only), the reward function, the
+device, RNGs of its own and read-only access to the agent. Each gradient step it returns a :class:`MetaBatch`
+whose rewards are recomputed with the context's reward function. Optional hooks:
 
-Adding a strategy: one file defining a :class:`Relabeler` subclass, plus one line in ``relabel/registry.py``.
+* :meth:`Relabeler.observe` sees every batch of collected episodes after it was stored (Episode Clustering
+  relabels at data-generation time and keeps what it derives in its own storage);
+* :meth:`Relabeler.fit` runs after every gradient step, to train a model of the strategy's own (a dynamics model,
+  a value estimate); it returns diagnostics, and :meth:`state_dict` checkpoints whatever it learned.
+
+A strategy declares what it needs of a task family in :attr:`Relabeler.requires` (names of
+``envs.base.CAPABILITIES``); an algorithm whose family lacks one is refused before any work starts.
+
+Adding a strategy: one file defining a :class:`Relabeler` subclass (and its config dataclass), plus one line in
+``metarelabel/algorithms.py`` (``docs/extending.md`` has a worked example).
 """
 
 from __future__ import annotations
 
 from abc import ABC, abstractmethod
-from dataclasses import dataclass
-from typing import Any, ClassVar
+from collections.abc import Callable
+from dataclasses import dataclass, fields
+from typing import TYPE_CHECKING, Any, ClassVar
 
 import numpy as np
+import torch
 
-from metarelabel.config import RelabelConfig
+from metarelabel.config.schema import ConfigError, StrategyConfig, in_unit_interval
 from metarelabel.data.replay import TaskReplay
-from metarelabel.data.types import Episodes, Transitions
+from metarelabel.data.types import OPTIONAL_FILL, Episodes, MetaBatch, Transitions
 from metarelabel.envs.base import TaskFamily
+
+if TYPE_CHECKING:
+    from metarelabel.agents.base import Agent
+
+RewardFn = Callable[[np.ndarray, np.ndarray, np.ndarray, np.ndarray, str], np.ndarray]
+"""``reward(tasks [..., task_dim], obs, action, next_obs, kind) -> [...]``: the signature of
+:meth:`TaskFamily.reward`, which a learned reward model can stand in for."""
 
 
 @dataclass(frozen=True)
-class ReplayView:
-    """Read-only access to what a strategy may sample from.
+class StrategyContext:
+    """What a strategy works with. Everything here is read-only to the strategy.
 
     Attributes:
-        family: the task family (pure ``reward``, ``hindsight_task``).
+        family: the task family (``hindsight_task``, ``success``, spaces).
         train_tasks: ``[n_train, task_dim]`` the true train tasks (row = task id of the buffers).
         rl: the RL replay (everything collected per task).
         encoder: the encoder replay (each task's latest collection round).
         batch_size: RL transitions per task slot.
         context_size: context transitions per task slot.
         rl_reward, context_reward: reward kinds of the RL and context batches.
+        reward_fn: the reward used to relabel (default ``family.reward``; a learned model may replace it).
+        device: the training device (for strategies that evaluate networks).
+        rng: the strategy's own numpy stream (relabel decisions, episode picks), so that a strategy that relabels
+            nothing consumes exactly the randomness of ``none``.
+        torch_rng: the strategy's own torch generator (on ``device``), for sampling inside its networks.
+        agent: the agent being trained; read its networks under ``torch.no_grad()``, never step or modify them.
     """
 
     family: TaskFamily
@@ -44,49 +68,33 @@ class ReplayView:
     context_size: int
     rl_reward: str
     context_reward: str
-
-
-@dataclass(frozen=True)
-class MetaBatch:
-    """One gradient step's data, ``T`` task slots.
-
-    Attributes:
-        task_ids: ``[T]`` train task each slot was drawn from.
-        tasks: ``[T, task_dim]`` the task each slot is trained under (the true task, or a hindsight task).
-        relabeled: ``[T]`` bool, the slot's task is a hindsight task.
-        rl: ``[T, B, ...]`` RL batch.
-        context: ``[T, Nc, ...]`` context batch (the same task per slot as ``rl``).
-    """
-
-    task_ids: np.ndarray
-    tasks: np.ndarray
-    relabeled: np.ndarray
-    rl: Transitions
-    context: Transitions
+    reward_fn: RewardFn
+    device: torch.device
+    rng: np.random.Generator
+    torch_rng: torch.Generator
+    agent: Agent | None = None
 
 
 class Relabeler(ABC):
-    """Base class of relabeling strategies.
+    """Base class of relabeling and transfer strategies.
 
     Args:
-        cfg: the ``relabel`` section of the run config.
-        view: the buffers and sizes to sample from.
-        rng: the strategy's own random stream (relabel decisions, episode picks, clustering), so that a strategy
-            that relabels nothing consumes exactly the randomness of ``none``.
+        cfg: the ``relabel`` section of the run config: an instance of :attr:`config_class`.
+        ctx: buffers, reward function, device, RNGs and the agent.
     """
 
     name: ClassVar[str]
+    config_class: ClassVar[type[StrategyConfig]] = StrategyConfig
+    """The dataclass of this strategy's settings (``relabel.<field>``)."""
+    requires: ClassVar[frozenset[str]] = frozenset()
+    """Family capabilities this strategy needs (``envs.base.CAPABILITIES``)."""
 
-    def __init__(self, cfg: RelabelConfig, view: ReplayView, rng: np.random.Generator) -> None:
+    def __init__(self, cfg: StrategyConfig, ctx: StrategyContext) -> None:
+        if not isinstance(cfg, self.config_class):
+            raise TypeError(f"{type(self).__name__} takes a {self.config_class.__name__}, got {type(cfg).__name__}")
         self.cfg = cfg
-        self.view = view
-        self.rng = rng
-
-    def k_at(self, iteration: int) -> float:
-        """The relabeling probability in effect at ``iteration`` (linear annealing to 0 if configured)."""
-        if self.cfg.k_anneal_iterations <= 0:
-            return self.cfg.k
-        return self.cfg.k * max(0.0, 1.0 - iteration / self.cfg.k_anneal_iterations)
+        self.ctx = ctx
+        self.rng = ctx.rng
 
     def observe(self, task_ids: np.ndarray, episodes: Episodes) -> None:  # noqa: B027 - optional hook
         """Called with every batch of collected episodes after it was stored. Default: nothing."""
@@ -106,6 +114,13 @@ class Relabeler(ABC):
             The meta-batch and scalar diagnostics (``relabel/...``).
         """
 
+    def fit(self, batch: MetaBatch, iteration: int) -> dict[str, float]:
+        """Called after every gradient step with that step's meta-batch: train the strategy's own models.
+
+        Returns scalar diagnostics (averaged per iteration into ``progress.csv``). Default: nothing, no RNG used.
+        """
+        return {}
+
     def state_dict(self) -> dict[str, Any]:
         """Strategy state for checkpoints (default: none)."""
         return {}
@@ -114,29 +129,68 @@ class Relabeler(ABC):
         """Restore :meth:`state_dict`."""
 
 
+# --------------------------------------------------------------------------------------------- shared settings
+
+
+@dataclass(frozen=True)
+class RelabelProbabilityConfig(StrategyConfig):
+    """Settings of strategies that relabel each task slot with a probability K."""
+
+    k: float = 0.8
+    """Relabeling probability K per task slot of a meta-batch (HTR §5.3: 0.5-0.8 work)."""
+    k_anneal_iterations: int = 0
+    """Anneal K linearly to 0 over this many iterations (0 = constant K; HTR §4.4)."""
+
+    def check(self) -> None:
+        in_unit_interval("k", self.k)
+        if self.k_anneal_iterations < 0:
+            raise ConfigError(f"k_anneal_iterations: must be >= 0, got {self.k_anneal_iterations!r}")
+
+    def k_at(self, iteration: int) -> float:
+        """The relabeling probability in effect at ``iteration`` (linear annealing to 0 if configured)."""
+        if self.k_anneal_iterations <= 0:
+            return self.k
+        return self.k * max(0.0, 1.0 - iteration / self.k_anneal_iterations)
+
+
+# --------------------------------------------------------------------------------------------- helpers
+
+
 def standard_batches(
-    view: ReplayView, task_ids: np.ndarray, rng: np.random.Generator
+    ctx: StrategyContext, task_ids: np.ndarray, rng: np.random.Generator
 ) -> tuple[Transitions, Transitions]:
     """PEARL's sampling: RL batch from the RL buffer, then an independent context batch from the encoder buffer."""
-    rl = view.rl.sample(task_ids, view.batch_size, rng, view.rl_reward)
-    ctx = view.encoder.sample_context(task_ids, view.context_size, rng, view.context_reward)
-    return rl, ctx
+    rl = ctx.rl.sample(task_ids, ctx.batch_size, rng, ctx.rl_reward)
+    context = ctx.encoder.sample_context(task_ids, ctx.context_size, rng, ctx.context_reward)
+    return rl, context
 
 
-def relabel_rewards(view: ReplayView, batch: Transitions, tasks: np.ndarray, kind: str) -> Transitions:
-    """``batch`` ``[T, N, ...]`` with rewards recomputed under ``tasks`` ``[T, task_dim]`` by the family's reward."""
-    r = view.family.reward(tasks[:, None, :], batch.obs, batch.action, batch.next_obs, kind)
+def relabel_rewards(ctx: StrategyContext, batch: Transitions, tasks: np.ndarray, kind: str) -> Transitions:
+    """``batch`` ``[T, N, ...]`` with rewards recomputed under ``tasks`` ``[T, task_dim]`` by the reward function."""
+    r = ctx.reward_fn(tasks[:, None, :], batch.obs, batch.action, batch.next_obs, kind)
     return batch.with_reward(np.asarray(r, dtype=np.float32))
 
 
 def replace_slots(batch: Transitions, mask: np.ndarray, rows: Transitions) -> Transitions:
-    """Replace the slots of ``batch`` ``[T, ...]`` where ``mask`` ``[T]`` holds by ``rows`` ``[mask.sum(), ...]``."""
-    out = {}
-    for name in ("obs", "action", "reward", "next_obs", "terminated", "truncated", "log_prob"):
-        arr = np.array(getattr(batch, name), copy=True)
-        arr[mask] = getattr(rows, name)
-        out[name] = arr
-    return Transitions(**out)
+    """Replace the slots of ``batch`` ``[T, ...]`` where ``mask`` ``[T]`` holds by ``rows`` ``[mask.sum(), ...]``.
+
+    Every field of :class:`Transitions` is replaced; an optional field given on one side only is filled with its
+    "not given" value (``data/types.py::OPTIONAL_FILL``) on the other.
+    """
+    out: dict[str, np.ndarray | None] = {}
+    for f in fields(Transitions):
+        mine, theirs = getattr(batch, f.name), getattr(rows, f.name)
+        if mine is None and theirs is None:
+            out[f.name] = None
+            continue
+        if mine is None:
+            mine = np.full(batch.reward.shape, OPTIONAL_FILL[f.name], np.float32)
+        if theirs is None:
+            theirs = np.full(rows.reward.shape, OPTIONAL_FILL[f.name], np.float32)
+        arr = np.array(mine, copy=True)
+        arr[mask] = theirs
+        out[f.name] = arr
+    return Transitions(**out)  # type: ignore[arg-type]
 
 
 def reward_diagnostics(rl: Transitions, relabeled: np.ndarray, tasks: np.ndarray) -> dict[str, float]:

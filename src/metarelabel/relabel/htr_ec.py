@@ -19,21 +19,58 @@ The hindsight buffers are this strategy's own storage. The real buffers are neve
 
 from __future__ import annotations
 
+from dataclasses import dataclass
 from typing import Any
 
 import numpy as np
 
+from metarelabel.config.schema import ConfigError, StrategyConfig, non_negative
 from metarelabel.data.replay import TaskReplay
-from metarelabel.data.types import Episodes
-from metarelabel.relabel.base import MetaBatch, Relabeler, replace_slots, reward_diagnostics, standard_batches
+from metarelabel.data.types import Episodes, MetaBatch
+from metarelabel.relabel.base import (
+    RelabelProbabilityConfig,
+    Relabeler,
+    StrategyContext,
+    replace_slots,
+    reward_diagnostics,
+    standard_batches,
+)
+
+
+@dataclass(frozen=True)
+class ECConfig(RelabelProbabilityConfig):
+    """HTR with Episode Clustering: K, its annealing, and the grid of hindsight buffers."""
+
+    ec_cell_size: float = 0.2
+    """Side of the grid cells that discretise the task space into hindsight tasks."""
+    ec_max_cells: int = 1024
+    """Most hindsight buffers kept; episodes of further cells are dropped (counted)."""
+    ec_buffer_size: int = 20_000
+    """Capacity of each hindsight buffer (a ring: the most recent transitions)."""
+    ec_exploration_ratio: float = 1.0
+    """Other episodes added (relabelled) per episode that reached a cell, to keep exploratory data."""
+
+    def check(self) -> None:
+        super().check()
+        if not self.ec_cell_size > 0:
+            raise ConfigError(f"ec_cell_size: must be > 0, got {self.ec_cell_size!r}")
+        for name in ("ec_max_cells", "ec_buffer_size"):
+            if getattr(self, name) < 1:
+                raise ConfigError(f"{name}: must be > 0, got {getattr(self, name)!r}")
+        non_negative("ec_exploration_ratio", self.ec_exploration_ratio)
 
 
 class EpisodeClustering(Relabeler):
-    name = "htr-ec"
+    """HTR, Episode Clustering: episodes relabelled into grid-cell hindsight buffers as they are collected."""
 
-    def __init__(self, *args: Any, **kwargs: Any) -> None:
-        super().__init__(*args, **kwargs)
-        fam = self.view.family
+    name = "htr-ec"
+    config_class = ECConfig
+    requires = frozenset({"hindsight_task"})
+    cfg: ECConfig
+
+    def __init__(self, cfg: StrategyConfig, ctx: StrategyContext) -> None:
+        super().__init__(cfg, ctx)
+        fam = self.ctx.family
         self.buffers = TaskReplay(
             self.cfg.ec_max_cells,
             self.cfg.ec_buffer_size,
@@ -62,7 +99,7 @@ class EpisodeClustering(Relabeler):
         return row
 
     def observe(self, task_ids: np.ndarray, episodes: Episodes) -> None:
-        fam = self.view.family
+        fam = self.ctx.family
         n = episodes.n
         rows_n = np.arange(n)
         last = episodes.lengths - 1
@@ -88,13 +125,14 @@ class EpisodeClustering(Relabeler):
         tasks = self.cell_tasks[d][:, None, :]
         obs, act, nxt = episodes.obs[s], episodes.action[s], episodes.next_obs[s]
         valid = episodes.valid[s]
-        rewards = {k: (fam.reward(tasks, obs, act, nxt, k) * valid).astype(np.float32) for k in fam.reward_kinds}
+        rewards = {k: (self.ctx.reward_fn(tasks, obs, act, nxt, k) * valid).astype(np.float32) for k in fam.reward_kinds}
         succ = fam.success(tasks, obs, act, nxt) & valid
         relabelled = Episodes(
             obs=obs,
             action=act,
             rewards=rewards,
             next_obs=nxt,
+            pre_tanh=episodes.pre_tanh[s],
             terminated=episodes.terminated[s],
             truncated=episodes.truncated[s],
             log_prob=episodes.log_prob[s],
@@ -106,8 +144,8 @@ class EpisodeClustering(Relabeler):
     def sample(
         self, task_ids: np.ndarray, rng: np.random.Generator, iteration: int
     ) -> tuple[MetaBatch, dict[str, float]]:
-        v = self.view
-        k = self.k_at(iteration)
+        v = self.ctx
+        k = self.cfg.k_at(iteration)
         relabel = self.rng.random(len(task_ids)) < k
         rl, ctx = standard_batches(v, task_ids, rng)
         tasks = v.train_tasks[task_ids].copy()

@@ -4,6 +4,8 @@ Per task slot of the meta-batch, with probability K: pick one whole stored episo
 buffer), take a hindsight task from a state reached in it, and draw **both** the context batch and the RL batch from
 that one episode, with every reward recomputed under the hindsight task. Otherwise the slot is sampled as in PEARL.
 
+Settings (:class:`SERConfig`):
+
 * ``relabel.hindsight_state = "final"``: the task achieved by the episode's last transition;
   ``"future"``: the task achieved by a uniformly random transition of the episode (HER's "future" strategy seen
   from the episode's start).
@@ -17,14 +19,17 @@ experiments call K the relabeling probability; we follow the text: K = 1 relabel
 
 from __future__ import annotations
 
-from typing import Any
+from dataclasses import dataclass
+from typing import Any, Literal
 
 import numpy as np
 
-from metarelabel.data.types import Episodes
+from metarelabel.config.schema import StrategyConfig
+from metarelabel.data.types import Episodes, MetaBatch
 from metarelabel.relabel.base import (
-    MetaBatch,
+    RelabelProbabilityConfig,
     Relabeler,
+    StrategyContext,
     relabel_rewards,
     replace_slots,
     reward_diagnostics,
@@ -32,23 +37,38 @@ from metarelabel.relabel.base import (
 )
 
 
-class SingleEpisodeRelabeling(Relabeler):
-    name = "htr-ser"
+@dataclass(frozen=True)
+class SERConfig(RelabelProbabilityConfig):
+    """HTR with Single Episode Relabeling: K, its annealing, and how the hindsight task is chosen."""
 
-    def __init__(self, *args: Any, **kwargs: Any) -> None:
-        super().__init__(*args, **kwargs)
-        self.true_rewarded = np.zeros(len(self.view.train_tasks), dtype=bool)
+    hindsight_state: Literal["final", "future"] = "final"
+    """Hindsight task from the episode's last transition (final) or a uniformly random one (future)."""
+    only_unrewarded: bool = False
+    """Relabel only tasks whose collected data never held a non-zero true reward (HTR §4.4)."""
+
+
+class SingleEpisodeRelabeling(Relabeler):
+    """HTR, Single Episode Relabeling: context and RL batch from one stored episode, under the task it achieved."""
+
+    name = "htr-ser"
+    config_class = SERConfig
+    requires = frozenset({"hindsight_task"})
+    cfg: SERConfig
+
+    def __init__(self, cfg: StrategyConfig, ctx: StrategyContext) -> None:
+        super().__init__(cfg, ctx)
+        self.true_rewarded = np.zeros(len(self.ctx.train_tasks), dtype=bool)
         """[n_train] the task's collected data contains a non-zero true reward (of the RL reward kind)."""
 
     def observe(self, task_ids: np.ndarray, episodes: Episodes) -> None:
-        got = ((episodes.rewards[self.view.rl_reward] != 0) & episodes.valid).any(axis=1)
+        got = ((episodes.rewards[self.ctx.rl_reward] != 0) & episodes.valid).any(axis=1)
         np.logical_or.at(self.true_rewarded, task_ids, got)
 
     def sample(
         self, task_ids: np.ndarray, rng: np.random.Generator, iteration: int
     ) -> tuple[MetaBatch, dict[str, float]]:
-        v = self.view
-        k = self.k_at(iteration)
+        v = self.ctx
+        k = self.cfg.k_at(iteration)
         relabel = self.rng.random(len(task_ids)) < k
         if self.cfg.only_unrewarded:
             relabel &= ~self.true_rewarded[task_ids]

@@ -4,7 +4,8 @@ from __future__ import annotations
 
 import numpy as np
 
-from metarelabel.relabel.base import MetaBatch, Relabeler, standard_batches
+from metarelabel.data.types import MetaBatch
+from metarelabel.relabel.base import Relabeler, standard_batches
 
 
 class NoRelabel(Relabeler):
@@ -15,6 +16,6 @@ class NoRelabel(Relabeler):
     def sample(
         self, task_ids: np.ndarray, rng: np.random.Generator, iteration: int
     ) -> tuple[MetaBatch, dict[str, float]]:
-        rl, ctx = standard_batches(self.view, task_ids, rng)
+        rl, ctx = standard_batches(self.ctx, task_ids, rng)
         relabeled = np.zeros(len(task_ids), dtype=bool)
-        return MetaBatch(task_ids, self.view.train_tasks[task_ids], relabeled, rl, ctx), {}
+        return MetaBatch(task_ids, self.ctx.train_tasks[task_ids], relabeled, rl, ctx), {}

@@ -1,4 +1,4 @@
-"""``paper`` and ``fast`` presets of the MuJoCo locomotion families (merged into ``config.PRESETS``).
+"""``paper`` and ``fast`` presets of the MuJoCo locomotion families (merged into ``config.presets.PRESETS``).
 
 ``paper`` applies oyster's per-env JSON deltas (REFERENCE Part A §2b) to the defaults; families oyster has no config
 for (negated joints, the semicircle ant) take the deltas of the closest oyster env. Task counts are left to the
@@ -13,20 +13,18 @@ family (``None`` = the paper's counts for the chosen ``split``). Deviations, all
 ``fast`` keeps each family's protocol on a CPU-sized budget: 128x2 networks, ``meta_batch`` 8, batch 128, fewer
 gradient steps per iteration and fewer iterations. ``cheetah-vel`` ``fast`` is sized to show learning in about
 20-30 minutes on 2 cores (``docs/envs.md``).
-
-This module does not import :mod:`metarelabel.config` at run time (so ``config`` can import it at its end).
 """
 
 from __future__ import annotations
 
 from collections.abc import Callable
 from dataclasses import replace
-from typing import TYPE_CHECKING, Any
+from typing import Any
 
-if TYPE_CHECKING:
-    from metarelabel.config import RunConfig
+from metarelabel.config.presets_point_robot import point_robot_fast, point_robot_paper
+from metarelabel.config.schema import RunConfig
 
-Preset = Callable[["RunConfig"], "RunConfig"]
+Preset = Callable[[RunConfig], RunConfig]
 
 
 def _set(cfg: RunConfig, **sections: dict[str, Any]) -> RunConfig:
@@ -165,9 +163,7 @@ def ant_goal_params_sparse_paper(cfg: RunConfig) -> RunConfig:
 def point_robot_params_paper(cfg: RunConfig) -> RunConfig:
     """DRaT's Point-Robot-Params: oyster ``sparse-point-robot`` (the ``point-robot`` paper preset), sparse reward
     everywhere, ``s'`` in the context."""
-    from metarelabel.config import PRESETS
-
-    cfg = PRESETS["point-robot"]["paper"](cfg)
+    cfg = point_robot_paper(cfg)
     return _set(
         cfg,
         agent={"use_next_obs_in_context": True},
@@ -177,9 +173,7 @@ def point_robot_params_paper(cfg: RunConfig) -> RunConfig:
 
 def point_robot_params_fast(cfg: RunConfig) -> RunConfig:
     """The ``point-robot`` fast preset, sparse reward everywhere, ``s'`` in the context."""
-    from metarelabel.config import PRESETS
-
-    cfg = PRESETS["point-robot"]["fast"](cfg)
+    cfg = point_robot_fast(cfg)
     return _set(
         cfg,
         agent={"use_next_obs_in_context": True},
@@ -307,4 +301,4 @@ MUJOCO_PRESETS: dict[str, dict[str, Preset]] = {
         "fast": humanoid_goal_params_sparse_fast,
     },
 }
-"""Family -> ``{"paper": fn, "fast": fn}``, merged into :data:`metarelabel.config.PRESETS`."""
+"""Family -> ``{"paper": fn, "fast": fn}``, merged into :data:`metarelabel.config.presets.PRESETS`."""

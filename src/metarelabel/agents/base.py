@@ -1,0 +1,134 @@
+"""The agent protocol: what the trainer, collection, evaluation and the Python API need of a meta-RL agent.
+
+An agent acts with a *task belief* and keeps no hidden "current task": beliefs are values that callers hold and
+pass back in.
+
+* :meth:`Agent.prior` / :meth:`Agent.infer`: the belief about ``T`` tasks before any context, and inferred from a
+  context batch ``[T, N, ...]`` (PEARL: the posterior q(z | c) of its encoder; a model-based agent could adapt its
+  model instead);
+* :meth:`Agent.online_belief`: a belief that grows with the context of ``n`` parallel episodes, one trajectory at
+  a time (the evaluation protocol and :class:`metarelabel.api.Adapter` use it);
+* :meth:`Agent.act`: actions for ``n`` observations under latents sampled from a belief, with the behaviour
+  distribution's log-probability and pre-tanh action (stored for importance weighting);
+* :meth:`Agent.log_prob`: the log-density of stored pre-tanh actions under the agent's policy for other latents;
+* :meth:`Agent.update`: one gradient step on a :class:`~metarelabel.data.types.TorchMetaBatch`;
+* :meth:`Agent.full_state` / :meth:`Agent.load_full_state`: networks and optimizers for checkpoints.
+
+Adding an agent: one file with an :class:`Agent` subclass (and its config dataclass), plus one line in
+``metarelabel/algorithms.py``.
+"""
+
+from __future__ import annotations
+
+from abc import ABC, abstractmethod
+from dataclasses import dataclass
+from typing import Any, ClassVar, Protocol
+
+import torch
+from torch import nn
+
+from metarelabel.data.types import TorchMetaBatch, TorchTransitions
+
+
+class Belief(Protocol):
+    """A belief about ``T`` tasks from which latents to act with are drawn."""
+
+    def sample(self, generator: torch.Generator | None = None) -> torch.Tensor:
+        """``[T, latent_dim]`` latents (one per task)."""
+        ...
+
+
+class OnlineBelief(Protocol):
+    """A belief about the tasks of ``n`` parallel episodes that grows with their context."""
+
+    def observe(self, context: TorchTransitions, valid: torch.Tensor) -> None:
+        """Fold in ``[n, L, ...]`` context transitions; ``valid`` ``[n, L]`` masks padded steps."""
+        ...
+
+    def current(self) -> Belief:
+        """The belief given everything observed so far (the prior for episodes with no context yet)."""
+        ...
+
+
+@dataclass(frozen=True)
+class Action:
+    """What :meth:`Agent.act` returns for ``n`` observations.
+
+    Attributes:
+        action: ``[n, action_dim]`` in ``[-1, 1]``.
+        log_prob: ``[n]`` log-probability of ``action`` under the behaviour policy (0 when deterministic).
+        pre_tanh: ``[n, action_dim]`` the action before squashing (the mean when deterministic).
+    """
+
+    action: torch.Tensor
+    log_prob: torch.Tensor
+    pre_tanh: torch.Tensor
+
+
+class Agent(nn.Module, ABC):
+    """Base class of agents. Subclasses own their networks and optimizers and nothing else (no hidden task state).
+
+    Attributes:
+        obs_dim, action_dim: the family's spaces.
+        latent_dim: size of the latents :meth:`act` takes.
+        device: where every module lives (decided once at the entry point).
+        config_class: the dataclass of the agent's settings (the run config's ``agent`` section).
+        requires: family capabilities this agent needs (``envs.base.CAPABILITIES``).
+    """
+
+    obs_dim: int
+    action_dim: int
+    latent_dim: int
+    device: torch.device
+    config_class: ClassVar[type]
+    requires: ClassVar[frozenset[str]] = frozenset()
+
+    @classmethod
+    def build(
+        cls, obs_dim: int, action_dim: int, cfg: Any, device: torch.device, generator: torch.Generator | None = None
+    ) -> Agent:
+        """Construct the agent for a family's spaces (default: the constructor with the same arguments)."""
+        return cls(obs_dim, action_dim, cfg, device, generator)  # type: ignore[call-arg]
+
+    @abstractmethod
+    def prior(self, n_tasks: int) -> Belief:
+        """The belief about ``n_tasks`` tasks before any context."""
+
+    @abstractmethod
+    def infer(self, context: TorchTransitions) -> Belief:
+        """The belief inferred from ``[T, N, ...]`` context transitions of ``T`` tasks (no gradient if under
+        ``torch.no_grad``)."""
+
+    @abstractmethod
+    def online_belief(self, n: int) -> OnlineBelief:
+        """An empty belief about ``n`` parallel episodes' tasks, to grow one trajectory at a time."""
+
+    @abstractmethod
+    def act(
+        self,
+        obs: torch.Tensor,
+        z: torch.Tensor,
+        deterministic: bool = False,
+        generator: torch.Generator | None = None,
+    ) -> Action:
+        """Actions for ``obs`` ``[n, obs_dim]`` with latents ``z`` ``[n, latent_dim]`` (no gradient)."""
+
+    @abstractmethod
+    def log_prob(self, obs: torch.Tensor, z: torch.Tensor, pre_tanh: torch.Tensor) -> torch.Tensor:
+        """``[n]`` log-density, under the policy with latents ``z``, of the actions ``tanh(pre_tanh)``."""
+
+    @abstractmethod
+    def update(self, batch: TorchMetaBatch, generator: torch.Generator | None = None) -> dict[str, torch.Tensor]:
+        """One gradient step on a meta-batch; returns detached scalar diagnostics (``train/...``)."""
+
+    @abstractmethod
+    def full_state(self) -> dict[str, Any]:
+        """Networks and optimizer states, for checkpoints."""
+
+    @abstractmethod
+    def load_full_state(self, state: dict[str, Any]) -> None:
+        """Restore :meth:`full_state`."""
+
+    def load_weights(self, state: dict[str, Any]) -> None:
+        """Load only the networks of a :meth:`full_state` (for evaluation of a trained run)."""
+        self.load_state_dict(state["modules"])

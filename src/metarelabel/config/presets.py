@@ -1,0 +1,131 @@
+"""Building a run's config: presets per family, the algorithm's sections, overrides and ``config.json`` files.
+
+Presets are named functions of the family: ``paper`` reproduces the reference configuration (oyster's JSON configs
+on top of its ``default.py``), ``fast`` is sized for a 2-core CPU. The algorithm decides the class of the
+``agent`` and ``relabel`` sections (``metarelabel/algorithms.py``); :func:`with_algo` switches them, keeping the
+settings the new classes share with the old ones.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Mapping
+from dataclasses import fields, replace
+from typing import Any
+
+from metarelabel.algorithms import ALGORITHMS, get_algorithm
+from metarelabel.config.overrides import config_help, set_key, unknown
+from metarelabel.config.presets_mujoco import MUJOCO_PRESETS
+from metarelabel.config.presets_point_robot import POINT_ROBOT_PRESETS, Preset
+from metarelabel.config.schema import ConfigError, EnvConfig, RunConfig
+
+PRESET_NAMES: tuple[str, ...] = ("paper", "fast")
+PRESETS: dict[str, dict[str, Preset]] = {**POINT_ROBOT_PRESETS, **MUJOCO_PRESETS}
+"""Family -> ``{"paper": fn, "fast": fn}``."""
+
+POLYMORPHIC_SECTIONS: tuple[str, ...] = ("agent", "relabel")
+"""Sections whose dataclass the algorithm chooses."""
+
+
+def _section_classes(algo: str) -> dict[str, type]:
+    a = get_algorithm(algo)
+    return {"agent": a.agent_config, "relabel": a.strategy_config}
+
+
+def with_algo(cfg: RunConfig, algo: str) -> RunConfig:
+    """``cfg`` for algorithm ``algo`` (an alias resolves to its name): the ``agent`` and ``relabel`` sections become
+    the algorithm's classes, keeping the values of the fields the old and new classes share."""
+    a = get_algorithm(algo)
+    sections = {}
+    for name, cls in _section_classes(a.name).items():
+        cur = getattr(cfg, name)
+        if type(cur) is cls:
+            continue
+        shared = {f.name: getattr(cur, f.name) for f in fields(cur) if f.name in {g.name for g in fields(cls)}}
+        sections[name] = cls(**shared)
+    return replace(cfg, algo=a.name, **sections)
+
+
+def make_config(family: str = "point-robot", preset: str = "fast", algo: str = "pearl", **top: Any) -> RunConfig:
+    """Build a preset config for a family and an algorithm. Extra keyword arguments are overrides (``seed=3``)."""
+    if family not in PRESETS:
+        raise ConfigError(unknown("family", family, list(PRESETS)))
+    if preset not in PRESETS[family]:
+        raise ConfigError(unknown("preset", preset, list(PRESETS[family])))
+    cfg = with_algo(RunConfig(preset=preset, env=EnvConfig(family=family)), algo)
+    cfg = PRESETS[family][preset](cfg)
+    if top:
+        cfg = apply_overrides(cfg, dict(top))
+    return cfg
+
+
+def apply_overrides(cfg: RunConfig, overrides: Mapping[str, Any]) -> RunConfig:
+    """Apply ``{"agent.kl_lambda": "0.5", ...}`` (strings are parsed by the field's type).
+
+    ``algo`` is applied first (it decides which keys exist); a key of another strategy than the chosen one is an
+    error that says whose setting it is.
+    """
+    overrides = dict(overrides)
+    if "algo" in overrides:
+        algo = overrides.pop("algo")
+        if not isinstance(algo, str):
+            raise ConfigError(f"algo: expected a string, got {algo!r}")
+        cfg = with_algo(cfg, algo)
+    for key, value in overrides.items():
+        try:
+            cfg = set_key(cfg, key, value)
+        except ConfigError as e:
+            raise ConfigError(_whose_setting(cfg, key) or str(e)) from None
+    return cfg
+
+
+def _whose_setting(cfg: RunConfig, key: str) -> str | None:
+    """For an unknown ``agent.x`` / ``relabel.x`` key: a message naming the algorithms that do have it."""
+    section, _, rest = key.partition(".")
+    if section not in POLYMORPHIC_SECTIONS or not rest:
+        return None
+    mine = {f.name for f in fields(getattr(cfg, section))}
+    head = rest.split(".")[0]
+    if head in mine:
+        return None
+    owners = [a.name for a in ALGORITHMS.values() if head in {f.name for f in fields(_section_classes(a.name)[section])}]
+    if not owners:
+        return None
+    have = ", ".join(f"{section}.{n}" for n in sorted(mine)) or "none"
+    return f"{key} is not a setting of {cfg.algo} (it belongs to {', '.join(owners)}); {cfg.algo}'s {section} settings: {have}"
+
+
+def from_dict(d: Mapping[str, Any]) -> RunConfig:
+    """Rebuild a :class:`RunConfig` from :func:`~metarelabel.config.schema.to_dict` output (or a JSON file), with
+    the override type checks. ``config.json`` files of versions before the algorithm registry (a flat ``relabel``
+    section with a ``strategy`` field) are read too: the settings their strategy ignored are dropped."""
+    if not isinstance(d, Mapping):
+        raise ConfigError(f"a config must be a JSON object, got {type(d).__name__}")
+    d = dict(d)
+    algo = d.pop("algo", RunConfig.algo)
+    if not isinstance(algo, str):
+        raise ConfigError(f"algo: expected a string, got {algo!r}")
+    cfg = with_algo(RunConfig(), algo)
+    relabel = d.get("relabel")
+    if isinstance(relabel, Mapping) and "strategy" in relabel:  # the flat format of checkpoint format 2
+        mine = {f.name for f in fields(cfg.relabel)}
+        d["relabel"] = {k: v for k, v in relabel.items() if k in mine}
+    for k, v in d.items():
+        cfg = set_key(cfg, k, v)
+    return cfg
+
+
+def help_rows() -> list[tuple[str, str, str]]:
+    """``(key, type, doc)`` of every config key; a key of an algorithm-specific section that not every algorithm
+    has names the algorithms that have it."""
+    rows: list[tuple[str, str, str]] = []
+    for f in fields(RunConfig):
+        if f.name not in POLYMORPHIC_SECTIONS:
+            rows += [r for r in config_help(RunConfig) if r[0] == f.name or r[0].startswith(f.name + ".")]
+            continue
+        owners: dict[tuple[str, str, str], list[str]] = {}
+        for a in ALGORITHMS.values():
+            for row in config_help(_section_classes(a.name)[f.name], prefix=f"{f.name}."):
+                owners.setdefault(row, []).append(a.name)
+        for (key, tp, doc), algos in owners.items():
+            rows.append((key, tp, doc if len(algos) == len(ALGORITHMS) else f"[{', '.join(algos)}] {doc}"))
+    return rows
