@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import copy
 import math
 
 import numpy as np
@@ -13,7 +14,7 @@ from metarelabel.agents.networks import MLP, EnsembleMLP, TanhGaussianPolicy
 from metarelabel.agents.pearl import PearlAgent
 from metarelabel.agents.posterior import OnlinePosterior, Posterior, encode_posterior, product_of_gaussians
 from metarelabel.config import AgentConfig
-from metarelabel.data.types import TorchTransitions
+from metarelabel.data.types import TorchMetaBatch, TorchTransitions
 
 
 def test_product_of_two_gaussians_closed_form():
@@ -120,7 +121,13 @@ def _batch(t: int, b: int, obs_dim: int, act_dim: int, seed: int) -> TorchTransi
         terminated=torch.zeros(t, b),
         truncated=torch.zeros(t, b),
         log_prob=torch.zeros(t, b),
+        pre_tanh=torch.randn(t, b, act_dim, generator=g),
     )
+
+
+def _meta(rl: TorchTransitions, ctx: TorchTransitions) -> TorchMetaBatch:
+    t = rl.reward.shape[0]
+    return TorchMetaBatch(torch.arange(t), torch.zeros(t, 2), torch.zeros(t, dtype=torch.bool), rl, ctx)
 
 
 def _small_agent(**kw) -> PearlAgent:
@@ -146,7 +153,7 @@ def test_encoder_gradients_come_from_critic_and_kl_only(monkeypatch):
     real_critic, real_kl = pearl_mod.critic_loss, pearl_mod.kl_loss
     monkeypatch.setattr(pearl_mod, "critic_loss", lambda *a: (real_critic(*a)[0] * 0.0, real_critic(*a)[1]))
     monkeypatch.setattr(pearl_mod, "kl_loss", lambda *a: (real_kl(*a)[0] * 0.0, real_kl(*a)[1]))
-    agent.update(rl, ctx, torch.Generator().manual_seed(0))
+    agent.update(_meta(rl, ctx), torch.Generator().manual_seed(0))
     assert all(g is not None and torch.count_nonzero(g) == 0 for g in grads["enc"])
     # the actor/value losses ran and changed the policy, yet the encoder did not move
     for p, q in zip(agent.encoder.parameters(), enc_before, strict=True):
@@ -155,14 +162,14 @@ def test_encoder_gradients_come_from_critic_and_kl_only(monkeypatch):
     # with the real losses the encoder gets non-zero gradients
     monkeypatch.setattr(pearl_mod, "critic_loss", real_critic)
     monkeypatch.setattr(pearl_mod, "kl_loss", real_kl)
-    agent.update(rl, ctx, torch.Generator().manual_seed(0))
+    agent.update(_meta(rl, ctx), torch.Generator().manual_seed(0))
     assert any(torch.count_nonzero(g) > 0 for g in grads["enc"] if g is not None)
 
 
 def test_actor_loss_leaves_no_q_gradient():
     agent = _small_agent()
     rl, ctx = _batch(2, 8, 2, 2, 0), _batch(2, 8, 2, 2, 1)
-    agent.update(rl, ctx, torch.Generator().manual_seed(0))
+    agent.update(_meta(rl, ctx), torch.Generator().manual_seed(0))
     # after update() the last backward was the actor/value one: Q grads are those of the critic step, unchanged
     q_grads = [p.grad.clone() for p in agent.qf.parameters()]
     from metarelabel.agents.losses import actor_value_loss, flatten
@@ -198,7 +205,7 @@ def test_critic_target_closed_form():
 def test_update_runs_and_target_moves(ib):
     agent = _small_agent(use_information_bottleneck=ib, soft_target_tau=0.5)
     before = [p.clone() for p in agent.target_vf.parameters()]
-    info = agent.update(_batch(3, 8, 2, 2, 0), _batch(3, 16, 2, 2, 1), torch.Generator().manual_seed(0))
+    info = agent.update(_meta(_batch(3, 8, 2, 2, 0), _batch(3, 16, 2, 2, 1)), torch.Generator().manual_seed(0))
     assert all(np.isfinite(float(v)) for v in info.values())
     assert ("train/kl_div" in info) == ib
     for p, q, v in zip(agent.target_vf.parameters(), before, agent.vf.parameters(), strict=True):
@@ -218,7 +225,7 @@ def test_bf16_update_matches_fp32_and_keeps_fp32_state():
         a.qf.register_forward_hook(lambda m, i, out, p=p: seen[p].add(out.dtype))
     infos = {}
     for p, a in agents.items():
-        infos[p] = a.update(_batch(3, 8, 2, 2, 0), _batch(3, 16, 2, 2, 1), torch.Generator().manual_seed(0))
+        infos[p] = a.update(_meta(_batch(3, 8, 2, 2, 0), _batch(3, 16, 2, 2, 1)), torch.Generator().manual_seed(0))
     assert seen == {"fp32": {torch.float32}, "bf16": {torch.float32}}  # networks hand fp32 to the losses
     for k, v in infos["fp32"].items():
         b = infos["bf16"][k]
@@ -236,3 +243,102 @@ def test_bf16_warns_without_native_support(monkeypatch):
     monkeypatch.setattr(pearl_mod, "native_bf16", lambda device: False)
     with pytest.warns(UserWarning, match="emulated"):
         _small_agent(precision="bf16")
+
+
+def test_policy_log_prob_matches_an_independent_formula_and_the_sampling_path():
+    """log pi(tanh(u) | x) = sum_i [log N(u_i; mu_i, sigma_i) - log(1 - tanh(u_i)^2 + 1e-6)] (rlkit's epsilon),
+    computed here with torch.distributions, against ``log_prob``; and ``log_prob`` of the sampled pre-tanh action
+    equals the log-probability the sampling path reported."""
+    agent = _small_agent()
+    g = torch.Generator().manual_seed(3)
+    obs, z = torch.randn(64, 2, generator=g), torch.randn(64, 3, generator=g)
+    x = torch.cat([obs, z], -1)
+    out = agent.policy(x, generator=g)
+    with torch.no_grad():
+        torch.testing.assert_close(agent.log_prob(obs, z, out.pre_tanh), out.log_prob)
+        u = (2.0 * torch.randn(64, 2, generator=g)).clamp(-3, 3)  # away from u = 0 and from float32 saturation
+        mean, log_std = (t.double() for t in agent.policy.distribution(x))
+        normal = torch.distributions.Normal(mean, log_std.exp())
+        ud = u.double()
+        expected = (normal.log_prob(ud) - torch.log(1 - torch.tanh(ud) ** 2 + 1e-6)).sum(-1)
+        torch.testing.assert_close(agent.log_prob(obs, z, u).double(), expected, rtol=1e-5, atol=1e-5)
+        far = torch.full((64, 2), 20.0)  # tanh(20) is exactly 1 in float32: atanh of the stored action would be inf
+        assert (torch.tanh(far) == 1).all() and torch.isfinite(agent.log_prob(obs, z, far)).all()
+
+
+def test_act_returns_the_pre_tanh_action_it_squashed():
+    agent = _small_agent()
+    obs, z = torch.randn(16, 2), torch.randn(16, 3)
+    sampled = agent.act(obs, z, generator=torch.Generator().manual_seed(0))
+    torch.testing.assert_close(torch.tanh(sampled.pre_tanh), sampled.action)
+    torch.testing.assert_close(agent.log_prob(obs, z, sampled.pre_tanh), sampled.log_prob)
+    mean = agent.act(obs, z, deterministic=True)
+    torch.testing.assert_close(mean.pre_tanh, agent.policy.distribution(torch.cat([obs, z], -1))[0])
+    assert torch.count_nonzero(mean.log_prob) == 0
+
+
+def test_critic_loss_weight_and_bootstrap_closed_form():
+    """Rows with a finite ``bootstrap`` b use it in place of V_target(s'): y = scale*r + (1-d)*gamma*b; the loss is
+    the weighted mean sum_twin mean_rows(w * (Q - y)^2). Oracle written from the formula, not from the code."""
+    from metarelabel.agents.losses import critic_loss, flatten
+
+    agent = _small_agent(reward_scale=3.0, discount=0.5)
+    rl = _batch(1, 4, 2, 2, 7)
+    boot = torch.tensor([[float("nan"), 2.0, -1.0, float("nan")]])
+    w = torch.tensor([[1.0, 0.5, 2.0, 0.0]])
+    term = torch.tensor([[0.0, 0.0, 1.0, 0.0]])
+    rl = TorchTransitions(**{**rl.__dict__, "terminated": term, "bootstrap": boot, "weight": w})
+    fb = flatten(rl, torch.zeros(1, 3))
+    loss, info = critic_loss(agent.qf, agent.target_vf, fb, agent.cfg)
+    with torch.no_grad():
+        v_next = agent.target_vf(torch.cat([fb.next_obs, fb.z], -1)).squeeze(-1)
+        q = agent.qf(torch.cat([fb.obs, fb.action, fb.z], -1)).squeeze(-1)
+    r = fb.reward
+    y = torch.stack(
+        [
+            3.0 * r[0] + 0.5 * v_next[0],  # no bootstrap given: the critic's own
+            3.0 * r[1] + 0.5 * 2.0,  # bootstrap replaces V_target(s')
+            3.0 * r[2],  # terminal: no bootstrap at all
+            3.0 * r[3] + 0.5 * v_next[3],
+        ]
+    )
+    weights = torch.tensor([1.0, 0.5, 2.0, 0.0])
+    expected = sum((weights * (q[i] - y) ** 2).mean() for i in range(2))
+    torch.testing.assert_close(loss.detach(), expected)
+    torch.testing.assert_close(info["train/bootstrap_share"], torch.tensor(0.5))
+    torch.testing.assert_close(info["train/weight_mean"], torch.tensor(0.875))
+    # without the optional fields the diagnostics do not appear (PEARL's columns are unchanged)
+    plain = flatten(_batch(1, 4, 2, 2, 7), torch.zeros(1, 3))
+    assert set(critic_loss(agent.qf, agent.target_vf, plain, agent.cfg)[1]) == {"train/qf_loss", "train/q_mean"}
+
+
+def test_online_belief_equals_batch_inference_on_the_same_context():
+    """PEARL's running product over trajectories gives the same posterior as encoding all context at once."""
+    agent = _small_agent()
+    a, b = _batch(3, 5, 2, 2, 0), _batch(3, 7, 2, 2, 1)
+    belief = agent.online_belief(3)
+    prior = belief.current()
+    torch.testing.assert_close(prior.mean, torch.zeros(3, 3))
+    torch.testing.assert_close(prior.var, torch.ones(3, 3))
+    with torch.no_grad():
+        belief.observe(a, torch.ones(3, 5, dtype=torch.bool))
+        belief.observe(b, torch.ones(3, 7, dtype=torch.bool))
+        both = TorchTransitions(**{f: torch.cat([getattr(a, f), getattr(b, f)], 1) for f in ("obs", "action",
+            "reward", "next_obs", "terminated", "truncated", "log_prob", "pre_tanh")})
+        batch = agent.infer(both)
+    torch.testing.assert_close(belief.current().mean, batch.mean, rtol=1e-5, atol=1e-6)
+    torch.testing.assert_close(belief.current().var, batch.var, rtol=1e-5, atol=1e-7)
+
+
+def test_full_state_round_trip_restores_networks_and_optimizers():
+    a = _small_agent()
+    b = PearlAgent(2, 2, a.cfg, torch.device("cpu"), torch.Generator().manual_seed(99))  # other initial weights
+    a.update(_meta(_batch(2, 8, 2, 2, 0), _batch(2, 8, 2, 2, 1)), torch.Generator().manual_seed(0))
+    b.load_full_state(copy.deepcopy(a.full_state()))  # as through a checkpoint file (no shared tensors)
+    for p, q in zip(a.parameters(), b.parameters(), strict=True):
+        torch.testing.assert_close(p, q)
+    batch = _meta(_batch(2, 8, 2, 2, 2), _batch(2, 8, 2, 2, 3))
+    ia = a.update(batch, torch.Generator().manual_seed(1))
+    ib = b.update(batch, torch.Generator().manual_seed(1))
+    for k in ia:
+        torch.testing.assert_close(ia[k], ib[k])

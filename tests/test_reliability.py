@@ -16,6 +16,9 @@ import torch
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
+from metarelabel import make_config, validate
+from metarelabel.agents.pearl import PearlAgent
+from metarelabel.algorithms import ALGORITHMS
 from metarelabel.cli import main
 from metarelabel.config import all_keys
 from metarelabel.train import CheckpointError, NonFiniteError, TrainingInterrupted, train
@@ -154,7 +157,7 @@ def test_corrupted_or_foreign_checkpoint_is_refused(tmp_path, capsys):
 
 def test_nan_stops_with_named_loss_and_diagnostic_checkpoint(tmp_path, monkeypatch):
     run = tmp_path / "run"
-    real_update = train_mod.PearlAgent.update
+    real_update = PearlAgent.update
     calls = {"n": 0}
 
     def poisoned(self, *a, **k):
@@ -164,7 +167,7 @@ def test_nan_stops_with_named_loss_and_diagnostic_checkpoint(tmp_path, monkeypat
             info["train/qf_loss"] = info["train/qf_loss"] * float("nan")
         return info
 
-    monkeypatch.setattr(train_mod.PearlAgent, "update", poisoned)
+    monkeypatch.setattr(PearlAgent, "update", poisoned)
     with pytest.raises(NonFiniteError, match=r"loss train/qf_loss at iteration 1"):
         train(tiny_config(**{"collect.num_iterations": "3", "checkpoint_every": "1"}), run_dir=run, quiet=True)
     assert (run / "checkpoints" / "diagnostic_it1.pt").exists()
@@ -180,7 +183,7 @@ def test_existing_run_dir_needs_resume_or_overwrite(tmp_path, capsys):
     assert main(["train", "--resume", str(run), "seed=3"]) == 2
 
 
-KEYS = all_keys()
+KEYS = sorted({k for a in ALGORITHMS for k in all_keys(make_config("point-robot-far", algo=a))})
 BAD_VALUES = st.one_of(
     st.sampled_from(["-1", "0", "-0.5", "1.5", "nan", "abc", "", "[1, 2]", "{}", "none", "1e400", "-1e9"]),
     st.text(max_size=8),
@@ -202,6 +205,7 @@ def test_fuzzed_config_input_exits_2_without_traceback(key, value, monkeypatch, 
     reached = {}
 
     def fake_train(cfg, **kw):
+        validate(cfg)  # what train() does first, before any work
         reached["cfg"] = cfg
 
     monkeypatch.setattr(train_mod, "train", fake_train)

@@ -53,6 +53,7 @@ def make_episodes(
     return Episodes(
         obs=obs,
         action=action,
+        pre_tanh=(3.0 * action).astype(np.float32),
         rewards={"dense": dense_of(tag), "sparse": sparse_of(tag)},
         next_obs=next_obs.astype(np.float32),
         terminated=last & ~full,  # shorter episodes ended early by termination
@@ -134,7 +135,9 @@ def test_sample_shapes_dtypes_and_per_task_isolation() -> None:
     np.testing.assert_array_equal(batch.next_obs, batch.obs + 0.5)
     np.testing.assert_array_equal(batch.action[..., 0], batch.obs[..., 0])
     np.testing.assert_allclose(batch.log_prob, batch.obs[..., 0] / 10.0, rtol=1e-6)
+    np.testing.assert_array_equal(batch.pre_tanh, 3.0 * batch.action)
     np.testing.assert_array_equal(batch.reward, dense_of(t))
+    assert batch.weight is None and batch.bootstrap is None  # optional fields: not given by the buffer
 
 
 def test_reward_kind_selects_array() -> None:
@@ -157,7 +160,7 @@ def test_sample_deterministic_for_seed() -> None:
     a = buf.sample(ids, 32, np.random.default_rng(7))
     b = buf.sample(ids, 32, np.random.default_rng(7))
     c = buf.sample(ids, 32, np.random.default_rng(8))
-    for f in ("obs", "action", "reward", "next_obs", "terminated", "truncated", "log_prob"):
+    for f in ("obs", "action", "reward", "next_obs", "terminated", "truncated", "log_prob", "pre_tanh"):
         np.testing.assert_array_equal(getattr(a, f), getattr(b, f))
     assert not np.array_equal(a.obs, c.obs)
     ea, ma = buf.sample_episodes(ids, np.random.default_rng(5))
@@ -234,7 +237,7 @@ def test_sample_episodes_exact_contiguous_episodes_with_early_termination() -> N
         # Terminal flags at the last valid step; padding is zero everywhere.
         assert batch.terminated[i, n - 1] == float(n < 6) and batch.truncated[i, n - 1] == float(n == 6)
         assert batch.terminated[i, : n - 1].sum() == 0
-        for f in ("obs", "action", "next_obs", "reward", "terminated", "truncated", "log_prob"):
+        for f in ("obs", "action", "next_obs", "reward", "terminated", "truncated", "log_prob", "pre_tanh"):
             assert not np.any(getattr(batch, f)[i, n:])
     assert seen == {0: {0, 6}, 1: {0, 2}}  # uniform choice reaches every whole episode
     # max_len pads or truncates.
