@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from metarelabel.envs.rand_params import RandParamsMixin
+from metarelabel.envs.mixins import RandParamsMixin
 
 
 def contact_states(

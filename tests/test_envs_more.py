@@ -13,12 +13,11 @@ import pytest
 import torch
 from gymnasium.utils.env_checker import check_env
 
-from metarelabel import make_config
-from metarelabel.config import validate
+from metarelabel import make_config, validate
 from metarelabel.envs import make_family
-from metarelabel.envs.humanoid_goal import HumanoidGoalParamsSparse
+from metarelabel.envs.humanoid import HumanoidGoalParamsSparse
+from metarelabel.envs.mixins import RAND_PARAM_BASES, RandParamsMixin
 from metarelabel.envs.mujoco_base import MujocoFamily
-from metarelabel.envs.rand_params import RAND_PARAM_BASES, RandParamsMixin
 from metarelabel.envs.reacher3d import Reacher3DGoalParams
 from metarelabel.envs.registry import GYM_ENVS
 from metarelabel.envs.wheeled import WheeledGoal

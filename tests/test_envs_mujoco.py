@@ -17,8 +17,7 @@ import pytest
 import torch
 from gymnasium.utils.env_checker import check_env
 
-from metarelabel import apply_overrides, make_config, train
-from metarelabel.config import validate
+from metarelabel import apply_overrides, make_config, train, validate
 from metarelabel.envs import make_family
 from metarelabel.envs.ant import AntDir, AntGoal, AntNegatedJoints
 from metarelabel.envs.cheetah import CHEETAH_VEL_SPLITS, HalfCheetahNegatedJoints, HalfCheetahVel

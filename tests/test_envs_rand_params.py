@@ -13,16 +13,11 @@ import pytest
 import torch
 from gymnasium.utils.env_checker import check_env
 
-from metarelabel import apply_overrides, make_config, train
-from metarelabel.config import validate
+from metarelabel import apply_overrides, make_config, train, validate
 from metarelabel.envs import make_family
-from metarelabel.envs.rand_params import (
-    RAND_PARAM_BASES,
-    AntGoalParamsSparse,
-    HopperParams,
-    PointRobotParams,
-    RandParamsMixin,
-)
+from metarelabel.envs.ant import AntGoalParamsSparse
+from metarelabel.envs.mixins import RAND_PARAM_BASES, RandParamsMixin
+from metarelabel.envs.rand_params import HopperParams, PointRobotParams
 from metarelabel.envs.registry import GYM_ENVS
 from tests.mujoco_helpers import contact_states, step_state
 from tests.test_config_cli import TINY as BASE_TINY

@@ -1,6 +1,7 @@
 """Ant task families: direction (PEARL ``ant-dir``, MIER's OOD split), goal in a disk (PEARL ``ant-goal``), goal on
-a semicircle (MAESN/HTR, dense and sparse), and MIER's negated joints. All run on Gymnasium's ``ant.xml`` (gear
-150, RK4, ``timestep = 0.01``) with ``frame_skip=5`` (``dt = 0.05`` s).
+a semicircle (MAESN/HTR, dense and sparse), DRaT's goal on a semicircle under randomised dynamics, and MIER's negated
+joints. All run on Gymnasium's ``ant.xml`` (gear 150, RK4, ``timestep = 0.01``) with ``frame_skip=5``
+(``dt = 0.05`` s).
 
 **Observation** (113-D, oyster ``ant-goal``): ``qpos`` (15: torso xyz, torso quaternion, 8 joint angles), ``qvel``
 (14), then ``clip(cfrc_ext, -1, 1)`` of all 14 bodies (84, world body included). Every ant family uses this one
@@ -24,27 +25,24 @@ from typing import TYPE_CHECKING, Any, ClassVar
 import numpy as np
 
 from metarelabel.envs.base import TaskSplit
-from metarelabel.envs.cheetah import NegatedJointsMixin, negated_joint_masks
-from metarelabel.envs.mujoco_base import (
-    HealthyTerminationMixin,
-    MujocoFamily,
-    _check_bool,
-    _check_finite,
-    _check_positive_int,
-    _count,
+from metarelabel.envs.helpers import (
     along_direction,
+    check_bool,
+    check_finite,
+    check_positive_int,
+    goal_reward,
+    last_dim,
+    task_count,
+    wrap_angle,
 )
+from metarelabel.envs.mixins import NegatedJointsMixin, RandParamsMixin, negated_joint_masks
+from metarelabel.envs.mujoco_base import HealthyTerminationMixin, MujocoFamily
 
 if TYPE_CHECKING:
     import mujoco
 
 _NQ, _NV = 15, 14
 _CFRC = slice(_NQ + _NV, None)
-
-
-def _wrap_angle(angle: np.ndarray) -> np.ndarray:
-    """Angles in ``[0, 2 pi)``."""
-    return np.mod(angle, 2.0 * np.pi)
 
 
 class _AntFamily(HealthyTerminationMixin, MujocoFamily):
@@ -69,7 +67,7 @@ class _AntFamily(HealthyTerminationMixin, MujocoFamily):
 
     def torso_xy(self, obs: np.ndarray) -> np.ndarray:
         """``[..., 2]`` float64 torso position in the plane (``qpos[:2]``)."""
-        return self._last_dim(obs, self.obs_dim, "obs")[..., :2].astype(np.float64)
+        return last_dim(obs, self.obs_dim, "obs")[..., :2].astype(np.float64)
 
     def torso_velocity(self, obs: np.ndarray, next_obs: np.ndarray) -> np.ndarray:
         """``[..., 2]`` float64 planar torso velocity ``(xy' - xy) / dt`` (oyster's finite difference)."""
@@ -77,7 +75,7 @@ class _AntFamily(HealthyTerminationMixin, MujocoFamily):
 
     def contact_cost(self, next_obs: np.ndarray) -> np.ndarray:
         """``[...]`` float64 ``contact_cost_weight * ||clip(cfrc_ext', -1, 1)||^2``."""
-        next_obs = self._last_dim(next_obs, self.obs_dim, "next_obs").astype(np.float64)
+        next_obs = last_dim(next_obs, self.obs_dim, "next_obs").astype(np.float64)
         return self.contact_cost_weight * np.square(next_obs[..., _CFRC]).sum(-1)
 
     @staticmethod
@@ -105,6 +103,7 @@ class AntDir(_AntFamily):
     """
 
     name: ClassVar[str] = "ant-dir"
+    capabilities: ClassVar[frozenset[str]] = frozenset({"reward_fn", "termination_fn", "hindsight_task"})
     task_dim: int = 1
     reward_kinds: tuple[str, ...] = ("dense",)
 
@@ -135,12 +134,12 @@ class AntDir(_AntFamily):
         self.split = split
         self.default_n_train = ANT_DIR_SPLITS[split]["n_train"]
         self.default_n_test = ANT_DIR_SPLITS[split]["n_test"]
-        self.ctrl_cost_weight = _check_finite(ctrl_cost_weight, "ctrl_cost_weight", non_negative=True)
-        self.survive_reward = _check_finite(survive_reward, "survive_reward")
-        self.terminate_when_unhealthy = _check_bool(terminate_when_unhealthy, "terminate_when_unhealthy")
-        self.success_speed = _check_finite(success_speed, "success_speed", non_negative=True)
-        self.angle_tol = _check_finite(angle_tol, "angle_tol", positive=True)
-        self.horizon = _check_positive_int(horizon, "horizon")
+        self.ctrl_cost_weight = check_finite(ctrl_cost_weight, "ctrl_cost_weight", non_negative=True)
+        self.survive_reward = check_finite(survive_reward, "survive_reward")
+        self.terminate_when_unhealthy = check_bool(terminate_when_unhealthy, "terminate_when_unhealthy")
+        self.success_speed = check_finite(success_speed, "success_speed", non_negative=True)
+        self.angle_tol = check_finite(angle_tol, "angle_tol", positive=True)
+        self.horizon = check_positive_int(horizon, "horizon")
 
     def sample_tasks(
         self, rng: np.random.Generator, n_train: int | None = None, n_test: int | None = None
@@ -152,14 +151,14 @@ class AntDir(_AntFamily):
                     raise ValueError(f"ant-dir split 'pearl' has exactly 2 tasks; {what} must be 2, got {value}")
             tasks = np.array([[0.0], [np.pi]])
             return TaskSplit(train=tasks.copy(), test=tasks.copy())
-        n_tr = _count(n_train, self.default_n_train, "n_train")
-        n_te = _count(n_test, self.default_n_test, "n_test")
+        n_tr = task_count(n_train, self.default_n_train, "n_train")
+        n_te = task_count(n_test, self.default_n_test, "n_test")
         train = rng.uniform(0.0, 1.5 * np.pi, size=n_tr)
         test = np.linspace(1.5 * np.pi, 2.0 * np.pi, n_te) if n_te > 1 else np.array([1.5 * np.pi])
         return TaskSplit(train=train[:, None], test=test[:, None].astype(np.float64))
 
     def _along(self, tasks: np.ndarray, obs: np.ndarray, next_obs: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        tasks = self._last_dim(tasks, 1, "tasks").astype(np.float64)
+        tasks = last_dim(tasks, 1, "tasks").astype(np.float64)
         return along_direction(tasks[..., 0], self.torso_velocity(obs, next_obs))
 
     def reward(
@@ -167,7 +166,7 @@ class AntDir(_AntFamily):
     ) -> np.ndarray:
         """See the class docstring; ``[...]`` float32."""
         self.check_reward_kind(kind)
-        tasks, obs, action, next_obs = self._check_transition(tasks, obs, action, next_obs)
+        tasks, obs, action, next_obs = self.check_transition(tasks, obs, action, next_obs)
         along, _ = self._along(tasks, obs, next_obs)
         r = along - self.ctrl_cost_weight * self._sq(action) - self.contact_cost(next_obs) + self.survive_reward
         return r.astype(np.float32)
@@ -180,7 +179,7 @@ class AntDir(_AntFamily):
     def hindsight_task(self, obs: np.ndarray, action: np.ndarray, next_obs: np.ndarray) -> np.ndarray:
         """``[..., 1]`` float64 direction of the torso's motion in ``[0, 2 pi)``."""
         v = self.torso_velocity(obs, next_obs)
-        return _wrap_angle(np.arctan2(v[..., 1], v[..., 0]))[..., None]
+        return wrap_angle(np.arctan2(v[..., 1], v[..., 0]))[..., None]
 
 
 # --------------------------------------------------------------------------------------------- goals
@@ -191,10 +190,11 @@ class _AntGoalBase(_AntFamily):
 
     task_dim: int = 2
     success_radius: float
+    capabilities: ClassVar[frozenset[str]] = frozenset({"reward_fn", "termination_fn", "hindsight_task"})
 
     def distance(self, tasks: np.ndarray, next_obs: np.ndarray) -> np.ndarray:
         """``[...]`` float64 Euclidean distance of the torso to the goal after the step."""
-        tasks = self._last_dim(tasks, 2, "tasks").astype(np.float64)
+        tasks = last_dim(tasks, 2, "tasks").astype(np.float64)
         return np.linalg.norm(self.torso_xy(next_obs) - tasks, axis=-1)
 
     def success(self, tasks: np.ndarray, obs: np.ndarray, action: np.ndarray, next_obs: np.ndarray) -> np.ndarray:
@@ -237,18 +237,18 @@ class AntGoal(_AntGoalBase):
             terminate_when_unhealthy: end episodes on an unhealthy state (oyster: False).
             horizon: episode length (PEARL: 200).
         """
-        self.goal_radius = _check_finite(goal_radius, "goal_radius", positive=True)
-        self.ctrl_cost_weight = _check_finite(ctrl_cost_weight, "ctrl_cost_weight", non_negative=True)
-        self.success_radius = _check_finite(success_radius, "success_radius", positive=True)
-        self.terminate_when_unhealthy = _check_bool(terminate_when_unhealthy, "terminate_when_unhealthy")
-        self.horizon = _check_positive_int(horizon, "horizon")
+        self.goal_radius = check_finite(goal_radius, "goal_radius", positive=True)
+        self.ctrl_cost_weight = check_finite(ctrl_cost_weight, "ctrl_cost_weight", non_negative=True)
+        self.success_radius = check_finite(success_radius, "success_radius", positive=True)
+        self.terminate_when_unhealthy = check_bool(terminate_when_unhealthy, "terminate_when_unhealthy")
+        self.horizon = check_positive_int(horizon, "horizon")
 
     def sample_tasks(
         self, rng: np.random.Generator, n_train: int | None = None, n_test: int | None = None
     ) -> TaskSplit:
         """``n_train + n_test`` goals uniform in the disk (angle first, then radius, as oyster), train first."""
-        n_tr = _count(n_train, self.default_n_train, "n_train")
-        n_te = _count(n_test, self.default_n_test, "n_test")
+        n_tr = task_count(n_train, self.default_n_train, "n_train")
+        n_te = task_count(n_test, self.default_n_test, "n_test")
         n = n_tr + n_te
         a = rng.uniform(0.0, 2.0 * np.pi, size=n)
         r = self.goal_radius * np.sqrt(rng.uniform(0.0, 1.0, size=n))
@@ -260,7 +260,7 @@ class AntGoal(_AntGoalBase):
     ) -> np.ndarray:
         """See the class docstring; ``[...]`` float32."""
         self.check_reward_kind(kind)
-        tasks, obs, action, next_obs = self._check_transition(tasks, obs, action, next_obs)
+        tasks, obs, action, next_obs = self.check_transition(tasks, obs, action, next_obs)
         l1 = np.abs(self.torso_xy(next_obs) - tasks).sum(-1)
         return (-l1 - self.ctrl_cost_weight * self._sq(action) - self.contact_cost(next_obs)).astype(np.float32)
 
@@ -305,19 +305,19 @@ class AntGoalSemicircle(_AntGoalBase):
             terminate_when_unhealthy: end episodes on an unhealthy state (MAESN: True; oyster port: False).
             horizon: episode length (200).
         """
-        self.goal_radius = _check_finite(goal_radius, "goal_radius", positive=True)
-        self.success_radius = _check_finite(success_radius, "success_radius", positive=True)
-        self.ctrl_cost_weight = _check_finite(ctrl_cost_weight, "ctrl_cost_weight", non_negative=True)
-        self.survive_reward = _check_finite(survive_reward, "survive_reward")
-        self.terminate_when_unhealthy = _check_bool(terminate_when_unhealthy, "terminate_when_unhealthy")
-        self.horizon = _check_positive_int(horizon, "horizon")
+        self.goal_radius = check_finite(goal_radius, "goal_radius", positive=True)
+        self.success_radius = check_finite(success_radius, "success_radius", positive=True)
+        self.ctrl_cost_weight = check_finite(ctrl_cost_weight, "ctrl_cost_weight", non_negative=True)
+        self.survive_reward = check_finite(survive_reward, "survive_reward")
+        self.terminate_when_unhealthy = check_bool(terminate_when_unhealthy, "terminate_when_unhealthy")
+        self.horizon = check_positive_int(horizon, "horizon")
 
     def sample_tasks(
         self, rng: np.random.Generator, n_train: int | None = None, n_test: int | None = None
     ) -> TaskSplit:
         """``n_train + n_test`` goals at angles ~ U(0, pi) on the semicircle, train first."""
-        n_tr = _count(n_train, self.default_n_train, "n_train")
-        n_te = _count(n_test, self.default_n_test, "n_test")
+        n_tr = task_count(n_train, self.default_n_train, "n_train")
+        n_te = task_count(n_test, self.default_n_test, "n_test")
         phi = rng.uniform(0.0, np.pi, size=n_tr + n_te)
         goals = self.goal_radius * np.stack([np.cos(phi), np.sin(phi)], axis=-1)
         return TaskSplit(train=goals[:n_tr].copy(), test=goals[n_tr:].copy())
@@ -326,12 +326,62 @@ class AntGoalSemicircle(_AntGoalBase):
         self, tasks: np.ndarray, obs: np.ndarray, action: np.ndarray, next_obs: np.ndarray, kind: str = "dense"
     ) -> np.ndarray:
         """See the class docstring; ``[...]`` float32."""
-        self.check_reward_kind(kind)
-        tasks, obs, action, next_obs = self._check_transition(tasks, obs, action, next_obs)
-        d = self.distance(tasks, next_obs)
-        goal = -d if kind == "dense" else np.where(d <= self.success_radius, 1.0 - d, 0.0)
+        goal = goal_reward(self, kind, self.distance, tasks, next_obs)
+        tasks, obs, action, next_obs = self.check_transition(tasks, obs, action, next_obs)
         extra = -self.ctrl_cost_weight * self._sq(action) - self.contact_cost(next_obs) + self.survive_reward
         return (goal + extra).astype(np.float32)
+
+
+# --------------------------------------------------------------------------------------------- goal + params
+
+
+class AntGoalParamsSparse(RandParamsMixin, AntGoalSemicircle):
+    """DRaT's ``Ant-Goal-Params-Sparse``: :class:`AntGoalSemicircle` (goal at radius 2 on the upper semicircle, HTR's
+    sparse reward ``1 - d`` inside ``success_radius`` plus control, contact and survive terms) under randomised
+    dynamics (:class:`~metarelabel.envs.mixins.RandParamsMixin`).
+
+    Task: ``[g_x, g_y, u...]`` with 70 exponents (13 body masses, 39 inertia elements, 8 joint dampings, 10 sliding
+    frictions: the floor's, the torso's and the 8 leg segments'; the four ``aux_*_geom`` hip capsules lie inside the
+    torso sphere and never touch the floor, so their friction is not randomised), ``u ~ U(-L, L)``.
+    ``log_scale_limit`` defaults to 1 [decision]: DRaT gives none; 1 is rand_param_envs' default (its PR2), milder
+    than Hopper/Walker's 3 so that the sparse goal stays reachable (not measured). Rewards
+    ``sparse`` (the family's) and ``dense`` (``-d`` plus the same terms) on the goal part. No hindsight task.
+    """
+
+    name: ClassVar[str] = "ant-goal-params-sparse"
+    capabilities: ClassVar[frozenset[str]] = frozenset({"reward_fn", "termination_fn"})
+    n_params: ClassVar[int] = 70
+    param_offset: ClassVar[int] = 2
+    frictionless_geoms: ClassVar[tuple[str, ...]] = ("aux_1_geom", "aux_2_geom", "aux_3_geom", "aux_4_geom")
+    task_dim: int = 2 + 70
+    reward_kinds: tuple[str, ...] = ("sparse", "dense")
+
+    def __init__(self, *, log_scale_limit: float = 1.0, **params: Any) -> None:
+        """Build the family.
+
+        Args:
+            log_scale_limit: ``L`` of the multipliers ``base ** U(-L, L)`` (default 1, see the class docstring).
+            **params: :class:`AntGoalSemicircle` parameters (``goal_radius``, ``success_radius``,
+                ``ctrl_cost_weight``, ``survive_reward``, ``terminate_when_unhealthy``, ``horizon``).
+        """
+        super().__init__(**params)
+        self.log_scale_limit = check_finite(log_scale_limit, "log_scale_limit", non_negative=True)
+
+    def distance(self, tasks: np.ndarray, next_obs: np.ndarray) -> np.ndarray:
+        """``[...]`` float64 distance of the torso to the task's goal (``tasks[..., :2]``) after the step."""
+        tasks = last_dim(tasks, self.task_dim, "tasks").astype(np.float64)
+        return np.linalg.norm(self.torso_xy(next_obs) - tasks[..., :2], axis=-1)
+
+    def sample_tasks(
+        self, rng: np.random.Generator, n_train: int | None = None, n_test: int | None = None
+    ) -> TaskSplit:
+        """Semicircle goals (as ``ant-goal-semicircle``, 100 / 30), then exponents ``~ U(-L, L)``, train first."""
+        goals = super().sample_tasks(rng, n_train, n_test)
+        n_tr, n_te = len(goals.train), len(goals.test)
+        u = self.sample_params(rng, n_tr + n_te)
+        return TaskSplit(
+            train=np.concatenate([goals.train, u[:n_tr]], axis=1), test=np.concatenate([goals.test, u[n_tr:]], axis=1)
+        )
 
 
 # --------------------------------------------------------------------------------------------- negated joints
@@ -371,28 +421,28 @@ class AntNegatedJoints(NegatedJointsMixin, _AntFamily):
             success_speed: forward speed above which a step counts as a success.
             horizon: episode length (200).
         """
-        self.ctrl_cost_weight = _check_finite(ctrl_cost_weight, "ctrl_cost_weight", non_negative=True)
-        self.survive_reward = _check_finite(survive_reward, "survive_reward")
-        self.terminate_when_unhealthy = _check_bool(terminate_when_unhealthy, "terminate_when_unhealthy")
-        self.success_speed = _check_finite(success_speed, "success_speed")
-        self.horizon = _check_positive_int(horizon, "horizon")
-        self._train_masks, self._test_masks = negated_joint_masks(8, 4, 3, n_test=15)
+        self.ctrl_cost_weight = check_finite(ctrl_cost_weight, "ctrl_cost_weight", non_negative=True)
+        self.survive_reward = check_finite(survive_reward, "survive_reward")
+        self.terminate_when_unhealthy = check_bool(terminate_when_unhealthy, "terminate_when_unhealthy")
+        self.success_speed = check_finite(success_speed, "success_speed")
+        self.horizon = check_positive_int(horizon, "horizon")
+        self.train_masks, self.test_masks = negated_joint_masks(8, 4, 3, n_test=15)
 
     def reward(
         self, tasks: np.ndarray, obs: np.ndarray, action: np.ndarray, next_obs: np.ndarray, kind: str = "dense"
     ) -> np.ndarray:
         """See the class docstring; ``[...]`` float32 (the mask does not change ``||a||^2``)."""
         self.check_reward_kind(kind)
-        tasks, obs, action, next_obs = self._check_transition(tasks, obs, action, next_obs)
+        tasks, obs, action, next_obs = self.check_transition(tasks, obs, action, next_obs)
         vx = self.torso_velocity(obs, next_obs)[..., 0]
         r = vx - self.ctrl_cost_weight * self._sq(action) - self.contact_cost(next_obs) + self.survive_reward
         return np.broadcast_to(r, np.broadcast_shapes(r.shape, tasks.shape[:-1])).astype(np.float32)
 
     def success(self, tasks: np.ndarray, obs: np.ndarray, action: np.ndarray, next_obs: np.ndarray) -> np.ndarray:
         """``[...]`` bool ``v_x > success_speed``."""
-        tasks = self._last_dim(tasks, self.task_dim, "tasks")
+        tasks = last_dim(tasks, self.task_dim, "tasks")
         ok = self.torso_velocity(obs, next_obs)[..., 0] > self.success_speed
         return np.broadcast_to(ok, np.broadcast_shapes(ok.shape, tasks.shape[:-1])).copy()
 
 
-__all__ = ["ANT_DIR_SPLITS", "AntDir", "AntGoal", "AntGoalSemicircle", "AntNegatedJoints"]
+__all__ = ["ANT_DIR_SPLITS", "AntDir", "AntGoal", "AntGoalParamsSparse", "AntGoalSemicircle", "AntNegatedJoints"]

@@ -9,7 +9,13 @@ relabeling strategy needs from an environment goes through this interface:
 * :meth:`TaskFamily.reward` is the reward as a *pure*, vectorised function of ``(task, obs, action, next_obs)``.
   The batched env's ``step`` calls this very function, so relabeling never needs an env instance;
 * :meth:`TaskFamily.hindsight_task` maps an achieved transition to the task it solved (for hindsight relabeling);
-* :meth:`TaskFamily.success` says whether a transition is inside the task's success region.
+* :meth:`TaskFamily.success` says whether a transition is inside the task's success region;
+* :meth:`TaskFamily.terminated` is the env's termination as a pure function of the transition, where one exists.
+
+What a family really provides beyond the abstract methods is declared in :attr:`TaskFamily.capabilities`, a subset
+of :data:`CAPABILITIES` (``tests/test_family_contract.py`` checks every declaration of every registered family):
+a family without ``"hindsight_task"`` raises ``NotImplementedError`` from :meth:`~TaskFamily.hindsight_task`, one
+without ``"termination_fn"`` from :meth:`~TaskFamily.terminated`.
 
 Tasks are plain ``float64`` arrays ``[n, task_dim]``; observations and actions are ``float32`` arrays. Actions are
 always normalised to ``[-1, 1]`` per dimension; the env scales them to its physical range.
@@ -26,6 +32,13 @@ import numpy as np
 
 REWARD_KINDS: tuple[str, ...] = ("dense", "sparse")
 """Reward variants a family may provide. ``dense`` is the shaped reward, ``sparse`` the goal-only reward."""
+
+CAPABILITIES: dict[str, str] = {
+    "hindsight_task": "``hindsight_task`` maps an achieved transition to the task it solved",
+    "termination_fn": "a pure ``terminated(tasks, obs, action, next_obs)`` that equals the env's own termination",
+    "reward_fn": "the pure ``reward`` function; every family has it",
+}
+"""Capability name -> one-line meaning; :attr:`TaskFamily.capabilities` is a subset of these names."""
 
 
 @dataclass(frozen=True)
@@ -102,6 +115,8 @@ class TaskFamily(ABC):
     reward_kinds: tuple[str, ...] = REWARD_KINDS
     default_n_train: int
     default_n_test: int
+    capabilities: ClassVar[frozenset[str]] = frozenset({"reward_fn"})
+    """What the family really provides, a subset of :data:`CAPABILITIES` (``"reward_fn"`` always)."""
 
     @abstractmethod
     def sample_tasks(
@@ -140,7 +155,22 @@ class TaskFamily(ABC):
 
     @abstractmethod
     def hindsight_task(self, obs: np.ndarray, action: np.ndarray, next_obs: np.ndarray) -> np.ndarray:
-        """``[..., task_dim]``: the task that each transition achieved (its success region contains ``next_obs``)."""
+        """``[..., task_dim]``: the task that each transition achieved (its success region contains ``next_obs``).
+
+        Raises:
+            NotImplementedError: if the family does not declare the ``"hindsight_task"`` capability.
+        """
+
+    def terminated(self, tasks: np.ndarray, obs: np.ndarray, action: np.ndarray, next_obs: np.ndarray) -> np.ndarray:
+        """``[...]`` bool: whether each transition ends in a terminal state, exactly as the env's ``step`` reports it.
+
+        Pure (no state, no RNG) and broadcasting over leading dimensions like :meth:`reward`. Only families that
+        declare the ``"termination_fn"`` capability implement it.
+
+        Raises:
+            NotImplementedError: if the family has no pure termination function (this default).
+        """
+        raise NotImplementedError(f"{self.name} has no pure termination function")
 
     def __repr__(self) -> str:
         """``Name(arg=value, ...)`` for every constructor argument stored under its own name.

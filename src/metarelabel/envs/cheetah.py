@@ -13,13 +13,14 @@ so the forward velocity of a transition is ``(next_obs[17] - obs[17]) / dt``, th
 
 from __future__ import annotations
 
-import itertools
 from typing import TYPE_CHECKING, Any, ClassVar
 
 import numpy as np
 
 from metarelabel.envs.base import TaskSplit
-from metarelabel.envs.mujoco_base import MujocoFamily, _check_finite, _check_positive_int, _count
+from metarelabel.envs.helpers import check_finite, check_positive_int, goal_reward, last_dim, task_count
+from metarelabel.envs.mixins import NegatedJointsMixin, negated_joint_masks
+from metarelabel.envs.mujoco_base import MujocoFamily
 
 if TYPE_CHECKING:
     import mujoco
@@ -50,8 +51,8 @@ class _HalfCheetahFamily(MujocoFamily):
 
     def forward_velocity(self, obs: np.ndarray, next_obs: np.ndarray) -> np.ndarray:
         """``[...]`` float64 torso x-velocity of transitions, ``(next_obs[17] - obs[17]) / dt``."""
-        obs = self._last_dim(obs, self.obs_dim, "obs").astype(np.float64)
-        next_obs = self._last_dim(next_obs, self.obs_dim, "next_obs").astype(np.float64)
+        obs = last_dim(obs, self.obs_dim, "obs").astype(np.float64)
+        next_obs = last_dim(next_obs, self.obs_dim, "next_obs").astype(np.float64)
         return (next_obs[..., _TORSO_X] - obs[..., _TORSO_X]) / self.dt
 
     @staticmethod
@@ -84,6 +85,7 @@ class HalfCheetahVel(_HalfCheetahFamily):
     """
 
     name: ClassVar[str] = "cheetah-vel"
+    capabilities: ClassVar[frozenset[str]] = frozenset({"reward_fn", "termination_fn", "hindsight_task"})
     task_dim: int = 1
     reward_kinds: tuple[str, ...] = ("dense", "sparse")
 
@@ -111,9 +113,9 @@ class HalfCheetahVel(_HalfCheetahFamily):
         self.split = split
         self.default_n_train = CHEETAH_VEL_SPLITS[split]["n_train"]
         self.default_n_test = CHEETAH_VEL_SPLITS[split]["n_test"]
-        self.ctrl_cost_weight = _check_finite(ctrl_cost_weight, "ctrl_cost_weight", non_negative=True)
-        self.success_radius = _check_finite(success_radius, "success_radius", positive=True)
-        self.horizon = _check_positive_int(horizon, "horizon")
+        self.ctrl_cost_weight = check_finite(ctrl_cost_weight, "ctrl_cost_weight", non_negative=True)
+        self.success_radius = check_finite(success_radius, "success_radius", positive=True)
+        self.horizon = check_positive_int(horizon, "horizon")
 
     def sample_tasks(
         self, rng: np.random.Generator, n_train: int | None = None, n_test: int | None = None
@@ -124,8 +126,8 @@ class HalfCheetahVel(_HalfCheetahFamily):
             ``train`` ``[n_train, 1]`` and ``test`` ``[n_test, 1]`` float64 velocities.
         """
         spec = CHEETAH_VEL_SPLITS[self.split]
-        n_tr = _count(n_train, self.default_n_train, "n_train")
-        n_te = _count(n_test, self.default_n_test, "n_test")
+        n_tr = task_count(n_train, self.default_n_train, "n_train")
+        n_te = task_count(n_test, self.default_n_test, "n_test")
         lo, hi = spec["train"]
         train = rng.uniform(float(lo), float(hi), size=n_tr)
         if spec["test"] == "grid":
@@ -137,18 +139,16 @@ class HalfCheetahVel(_HalfCheetahFamily):
 
     def velocity_error(self, tasks: np.ndarray, obs: np.ndarray, next_obs: np.ndarray) -> np.ndarray:
         """``[...]`` float64 ``|v - v*|``."""
-        tasks = self._last_dim(tasks, 1, "tasks").astype(np.float64)
+        tasks = last_dim(tasks, 1, "tasks").astype(np.float64)
         return np.abs(self.forward_velocity(obs, next_obs) - tasks[..., 0])
 
     def reward(
         self, tasks: np.ndarray, obs: np.ndarray, action: np.ndarray, next_obs: np.ndarray, kind: str = "dense"
     ) -> np.ndarray:
         """See the class docstring; ``[...]`` float32, broadcasting over leading dims."""
-        self.check_reward_kind(kind)
-        tasks, obs, action, next_obs = self._check_transition(tasks, obs, action, next_obs)
-        d = self.velocity_error(tasks, obs, next_obs)
+        goal = goal_reward(self, kind, self.velocity_error, tasks, obs, next_obs, bonus=2.0)
+        tasks, obs, action, next_obs = self.check_transition(tasks, obs, action, next_obs)
         c = self._ctrl_cost(self.ctrl_cost_weight, action)
-        goal = -d if kind == "dense" else np.where(d <= self.success_radius, 2.0 - d, 0.0)
         return (goal - c).astype(np.float32)
 
     def success(self, tasks: np.ndarray, obs: np.ndarray, action: np.ndarray, next_obs: np.ndarray) -> np.ndarray:
@@ -172,6 +172,7 @@ class HalfCheetahDir(_HalfCheetahFamily):
     """
 
     name: ClassVar[str] = "cheetah-dir"
+    capabilities: ClassVar[frozenset[str]] = frozenset({"reward_fn", "termination_fn", "hindsight_task"})
     task_dim: int = 1
     reward_kinds: tuple[str, ...] = ("dense",)
     default_n_train: int = 2
@@ -185,9 +186,9 @@ class HalfCheetahDir(_HalfCheetahFamily):
             success_speed: speed in the task's direction above which a step counts as a success.
             horizon: episode length (PEARL: 200).
         """
-        self.ctrl_cost_weight = _check_finite(ctrl_cost_weight, "ctrl_cost_weight", non_negative=True)
-        self.success_speed = _check_finite(success_speed, "success_speed", non_negative=True)
-        self.horizon = _check_positive_int(horizon, "horizon")
+        self.ctrl_cost_weight = check_finite(ctrl_cost_weight, "ctrl_cost_weight", non_negative=True)
+        self.success_speed = check_finite(success_speed, "success_speed", non_negative=True)
+        self.horizon = check_positive_int(horizon, "horizon")
 
     def sample_tasks(
         self, rng: np.random.Generator, n_train: int | None = None, n_test: int | None = None
@@ -204,13 +205,13 @@ class HalfCheetahDir(_HalfCheetahFamily):
     ) -> np.ndarray:
         """``direction * v - c`` as float32 ``[...]``."""
         self.check_reward_kind(kind)
-        tasks, obs, action, next_obs = self._check_transition(tasks, obs, action, next_obs)
+        tasks, obs, action, next_obs = self.check_transition(tasks, obs, action, next_obs)
         v = self.forward_velocity(obs, next_obs)
         return (tasks[..., 0] * v - self._ctrl_cost(self.ctrl_cost_weight, action)).astype(np.float32)
 
     def success(self, tasks: np.ndarray, obs: np.ndarray, action: np.ndarray, next_obs: np.ndarray) -> np.ndarray:
         """``[...]`` bool ``direction * v > success_speed``."""
-        tasks = self._last_dim(tasks, 1, "tasks").astype(np.float64)
+        tasks = last_dim(tasks, 1, "tasks").astype(np.float64)
         return tasks[..., 0] * self.forward_velocity(obs, next_obs) > self.success_speed
 
     def hindsight_task(self, obs: np.ndarray, action: np.ndarray, next_obs: np.ndarray) -> np.ndarray:
@@ -220,74 +221,6 @@ class HalfCheetahDir(_HalfCheetahFamily):
 
 
 # --------------------------------------------------------------------------------------------- negated joints
-
-
-def negated_joint_masks(
-    n_joints: int, n_train_negated: int, n_test_negated: int, n_test: int | None = None
-) -> tuple[np.ndarray, np.ndarray]:
-    """MIER's sign masks: train negates ``n_train_negated`` of the first ``n_joints - 1`` joints; test negates the
-    last joint plus ``n_test_negated`` of the others (in ``itertools.combinations`` order).
-
-    Args:
-        n_joints: action dimension.
-        n_train_negated: joints negated per train task (among the first ``n_joints - 1``).
-        n_test_negated: joints negated per test task besides the last joint.
-        n_test: keep only the first ``n_test`` test masks (MIER's ant keeps 15); None keeps all.
-
-    Returns:
-        ``(train [C(n-1, k_train), n], test [.., n])`` float64 masks of ``+1``/``-1``.
-    """
-    train = []
-    for idx in itertools.combinations(range(n_joints - 1), n_train_negated):
-        mask = np.ones(n_joints)
-        mask[list(idx)] = -1.0
-        train.append(mask)
-    test = []
-    for idx in itertools.combinations(range(n_joints - 1), n_test_negated):
-        mask = np.ones(n_joints)
-        mask[-1] = -1.0
-        mask[list(idx)] = -1.0
-        test.append(mask)
-    if n_test is not None:
-        test = test[:n_test]
-    return np.stack(train), np.stack(test)
-
-
-class NegatedJointsMixin:
-    """Fixed sign-mask task sets: ``sample_tasks`` picks (seeded) subsets, ``controls`` applies the mask."""
-
-    _train_masks: np.ndarray
-    _test_masks: np.ndarray
-    default_n_train: int
-    default_n_test: int
-
-    def sample_tasks(
-        self, rng: np.random.Generator, n_train: int | None = None, n_test: int | None = None
-    ) -> TaskSplit:
-        """All masks in MIER's order by default; fewer tasks are a sorted ``rng`` subset of them.
-
-        Raises:
-            ValueError: if more tasks are asked for than the set has.
-        """
-        out = []
-        for masks, value, what in ((self._train_masks, n_train, "n_train"), (self._test_masks, n_test, "n_test")):
-            n = _count(value, len(masks), what)
-            if n > len(masks):
-                raise ValueError(f"{what} must be <= {len(masks)} (the number of such masks), got {n}")
-            idx = np.arange(len(masks)) if n == len(masks) else np.sort(rng.choice(len(masks), n, replace=False))
-            out.append(masks[idx].copy())
-        return TaskSplit(train=out[0], test=out[1])
-
-    def controls(self, tasks: np.ndarray, action: np.ndarray, ctrl_range: np.ndarray) -> np.ndarray:
-        """The task's sign mask times the normal control (``ctrl = mask * scale(a)``; symmetric ``ctrlrange``)."""
-        base = MujocoFamily.controls(self, tasks, action, ctrl_range)  # type: ignore[arg-type]
-        return np.asarray(tasks, dtype=np.float64) * base
-
-    def hindsight_task(self, obs: np.ndarray, action: np.ndarray, next_obs: np.ndarray) -> np.ndarray:
-        """Not defined: a negated-joint task changes the dynamics, not a goal, so no transition "achieves" one."""
-        raise NotImplementedError(
-            "negated-joint families vary the dynamics; there is no hindsight task (relabel with a model instead)"
-        )
 
 
 class HalfCheetahNegatedJoints(NegatedJointsMixin, _HalfCheetahFamily):
@@ -314,32 +247,25 @@ class HalfCheetahNegatedJoints(NegatedJointsMixin, _HalfCheetahFamily):
             success_speed: forward speed above which a step counts as a success.
             horizon: episode length (200).
         """
-        self.ctrl_cost_weight = _check_finite(ctrl_cost_weight, "ctrl_cost_weight", non_negative=True)
-        self.success_speed = _check_finite(success_speed, "success_speed")
-        self.horizon = _check_positive_int(horizon, "horizon")
-        self._train_masks, self._test_masks = negated_joint_masks(6, 3, 2)
+        self.ctrl_cost_weight = check_finite(ctrl_cost_weight, "ctrl_cost_weight", non_negative=True)
+        self.success_speed = check_finite(success_speed, "success_speed")
+        self.horizon = check_positive_int(horizon, "horizon")
+        self.train_masks, self.test_masks = negated_joint_masks(6, 3, 2)
 
     def reward(
         self, tasks: np.ndarray, obs: np.ndarray, action: np.ndarray, next_obs: np.ndarray, kind: str = "dense"
     ) -> np.ndarray:
         """``v - c`` as float32 ``[...]`` (the mask does not change ``||a||^2``)."""
         self.check_reward_kind(kind)
-        tasks, obs, action, next_obs = self._check_transition(tasks, obs, action, next_obs)
+        tasks, obs, action, next_obs = self.check_transition(tasks, obs, action, next_obs)
         r = self.forward_velocity(obs, next_obs) - self._ctrl_cost(self.ctrl_cost_weight, action)
         return np.broadcast_to(r, np.broadcast_shapes(r.shape, tasks.shape[:-1])).astype(np.float32)
 
     def success(self, tasks: np.ndarray, obs: np.ndarray, action: np.ndarray, next_obs: np.ndarray) -> np.ndarray:
         """``[...]`` bool ``v > success_speed``."""
-        tasks = self._last_dim(tasks, self.task_dim, "tasks")
+        tasks = last_dim(tasks, self.task_dim, "tasks")
         ok = self.forward_velocity(obs, next_obs) > self.success_speed
         return np.broadcast_to(ok, np.broadcast_shapes(ok.shape, tasks.shape[:-1])).copy()
 
 
-__all__ = [
-    "CHEETAH_VEL_SPLITS",
-    "HalfCheetahDir",
-    "HalfCheetahNegatedJoints",
-    "HalfCheetahVel",
-    "NegatedJointsMixin",
-    "negated_joint_masks",
-]
+__all__ = ["CHEETAH_VEL_SPLITS", "HalfCheetahDir", "HalfCheetahNegatedJoints", "HalfCheetahVel"]

@@ -19,13 +19,16 @@ centre of mass, clipped contact forces) is therefore part of the observation.
 
 Extension points for a subclass (a new task family):
 
-* class attributes ``xml`` (a file in Gymnasium's MuJoCo assets, or an absolute path), ``frame_skip``,
+* class attributes ``xml`` (a file in Gymnasium's MuJoCo assets, or an absolute path; or, with ``xml_string`` set to
+  an MJCF string, a label for messages), ``frame_skip``,
   ``timestep`` (checked against the model), ``obs_dim``/``action_dim``/``task_dim``/``horizon``,
   ``reset_noise_qpos``/``reset_noise_qvel``/``qvel_noise`` (initial-state noise as Gymnasium's envs),
   ``uses_contact_forces`` (observation needs ``cfrc_ext``);
 * :meth:`MujocoFamily.observe` (one episode's observation) and, if needed, :meth:`MujocoFamily.refresh`;
 * :meth:`MujocoFamily.reward`, :meth:`~MujocoFamily.success`, :meth:`~MujocoFamily.hindsight_task`,
-  :meth:`~MujocoFamily.sample_tasks` as any family, plus :meth:`MujocoFamily.terminated` (pure; default never);
+  :meth:`~MujocoFamily.sample_tasks` as any family, plus :meth:`MujocoFamily.terminated` (pure; default never;
+  :class:`HealthyTerminationMixin` gives Gymnasium's health check). ``step`` reports exactly what ``terminated``
+  returns, so every MuJoCo family has the ``"termination_fn"`` capability;
 * :meth:`MujocoFamily.controls` maps normalised actions to ``data.ctrl`` (default: scale to the actuators'
   ``ctrlrange``; negated-joint families multiply by the task's sign mask here);
 * **per-task dynamics**: set ``dynamics_vary = True`` and override :meth:`MujocoFamily.build_model`, which gets a
@@ -56,11 +59,13 @@ from typing import TYPE_CHECKING, Any, ClassVar, Literal
 import numpy as np
 
 from metarelabel.envs.base import BatchedEnv, StepResult, TaskFamily
+from metarelabel.envs.helpers import check_positive_int, last_dim, never_terminates
 
 if TYPE_CHECKING:
     import mujoco
 
 __all__ = [
+    "HealthyTerminationMixin",
     "MujocoBatchedEnv",
     "MujocoEnvState",
     "MujocoFamily",
@@ -71,7 +76,8 @@ __all__ = [
 
 logger = logging.getLogger("metarelabel.mujoco")
 
-_MODEL_CACHE: dict[str, mujoco.MjModel] = {}
+_MODEL_CACHE: dict[tuple[str, str], mujoco.MjModel] = {}
+"""``("file", path)`` or ``("string", mjcf)`` -> the compiled model (once per process)."""
 
 
 def _log_mujoco_warning(message: str) -> None:
@@ -95,36 +101,6 @@ def gymnasium_asset(name: str) -> str:
     return str(importlib.resources.files("gymnasium") / "envs" / "mujoco" / "assets" / name)
 
 
-def _check_positive_int(value: Any, what: str) -> int:
-    if isinstance(value, bool) or not isinstance(value, int | np.integer) or value < 1:
-        raise ValueError(f"{what} must be a positive integer, got {value!r}")
-    return int(value)
-
-
-def _check_finite(value: Any, what: str, positive: bool = False, non_negative: bool = False) -> float:
-    try:
-        out = float(value)
-    except (TypeError, ValueError):
-        raise ValueError(f"{what} must be a finite number, got {value!r}") from None
-    if isinstance(value, bool) or not math.isfinite(out):
-        raise ValueError(f"{what} must be a finite number, got {value!r}")
-    if positive and out <= 0.0:
-        raise ValueError(f"{what} must be > 0, got {value!r}")
-    if non_negative and out < 0.0:
-        raise ValueError(f"{what} must be >= 0, got {value!r}")
-    return out
-
-
-def _check_bool(value: Any, what: str) -> bool:
-    if not isinstance(value, bool | np.bool_):
-        raise ValueError(f"{what} must be a bool, got {value!r}")
-    return bool(value)
-
-
-def _count(value: int | None, default: int, what: str) -> int:
-    return _check_positive_int(default if value is None else value, what)
-
-
 class MujocoFamily(TaskFamily):
     """A task family simulated by MuJoCo; see the module docstring for the extension points.
 
@@ -133,7 +109,9 @@ class MujocoFamily(TaskFamily):
     """
 
     xml: ClassVar[str]
-    """Model file: a name in Gymnasium's MuJoCo assets, or an absolute path."""
+    """Model file: a name in Gymnasium's MuJoCo assets, or an absolute path (a label where ``xml_string`` is set)."""
+    xml_string: ClassVar[str | None] = None
+    """The model as an MJCF string (our own robots); None: load :attr:`xml`."""
     frame_skip: ClassVar[int]
     """Physics substeps per env step (as the Gymnasium env of the same robot)."""
     timestep: ClassVar[float]
@@ -149,6 +127,7 @@ class MujocoFamily(TaskFamily):
     """Each task has its own model (:meth:`build_model`); otherwise all episodes share :meth:`base_model`."""
     model_cache_size: ClassVar[int] = 512
     """Most per-task models kept by :meth:`model_for_task` (least recently used are dropped)."""
+    capabilities: ClassVar[frozenset[str]] = frozenset({"reward_fn", "termination_fn"})
 
     horizon: int = 200
 
@@ -160,23 +139,30 @@ class MujocoFamily(TaskFamily):
         return self.timestep * self.frame_skip
 
     def base_model(self) -> mujoco.MjModel:
-        """The family's compiled model, shared by every episode (compiled once per process and file).
+        """The family's compiled model, shared by every episode (compiled once per process and file or string).
 
         Raises:
             RuntimeError: if the model's sizes or timestep differ from the family's declared ones.
         """
         import mujoco
 
-        path = self.xml if os.path.isabs(self.xml) else gymnasium_asset(self.xml)
-        model = _MODEL_CACHE.get(path)
+        if self.xml_string is not None:
+            key, where = ("string", self.xml_string), self.xml
+        else:
+            where = self.xml if os.path.isabs(self.xml) else gymnasium_asset(self.xml)
+            key = ("file", where)
+        model = _MODEL_CACHE.get(key)
         if model is None:
             install_warning_handler()
-            model = mujoco.MjModel.from_xml_path(path)
+            if self.xml_string is not None:
+                model = mujoco.MjModel.from_xml_string(self.xml_string)
+            else:
+                model = mujoco.MjModel.from_xml_path(where)
             if not math.isclose(model.opt.timestep, self.timestep):
-                raise RuntimeError(f"{path}: timestep {model.opt.timestep} != declared {self.timestep}")
+                raise RuntimeError(f"{where}: timestep {model.opt.timestep} != declared {self.timestep}")
             if model.nu != self.action_dim:
-                raise RuntimeError(f"{path}: {model.nu} actuators != action_dim {self.action_dim}")
-            _MODEL_CACHE[path] = model
+                raise RuntimeError(f"{where}: {model.nu} actuators != action_dim {self.action_dim}")
+            _MODEL_CACHE[key] = model
         return model
 
     def build_model(self, task: np.ndarray) -> mujoco.MjModel:
@@ -255,9 +241,11 @@ class MujocoFamily(TaskFamily):
         raise NotImplementedError
 
     def terminated(self, tasks: np.ndarray, obs: np.ndarray, action: np.ndarray, next_obs: np.ndarray) -> np.ndarray:
-        """``[...]`` bool: the transition ends in a terminal state (pure, like :meth:`reward`). Default: never."""
-        next_obs = np.asarray(next_obs)
-        return np.zeros(next_obs.shape[:-1], dtype=bool)
+        """``[...]`` bool: the transition ends in a terminal state (pure, like :meth:`reward`). Default: never.
+
+        :meth:`MujocoBatchedEnv.step` reports exactly this (for episodes that did not terminate before).
+        """
+        return never_terminates(tasks, next_obs, self.task_dim)
 
     def make_env(self, n: int) -> MujocoBatchedEnv:
         """A batched environment of ``n`` parallel episodes."""
@@ -265,21 +253,15 @@ class MujocoFamily(TaskFamily):
 
     # ---------------------------------------------------------------- helpers
 
-    def _last_dim(self, array: np.ndarray, dim: int, name: str) -> np.ndarray:
-        array = np.asarray(array)
-        if array.ndim < 1 or array.shape[-1] != dim:
-            raise ValueError(f"{name} must have shape [..., {dim}], got {array.shape}")
-        return array
-
-    def _check_transition(
+    def check_transition(
         self, tasks: np.ndarray, obs: np.ndarray, action: np.ndarray, next_obs: np.ndarray
     ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
         """Shape-check and convert a transition batch to float64 arrays."""
         return (
-            self._last_dim(tasks, self.task_dim, "tasks").astype(np.float64),
-            self._last_dim(obs, self.obs_dim, "obs").astype(np.float64),
-            self._last_dim(action, self.action_dim, "action").astype(np.float64),
-            self._last_dim(next_obs, self.obs_dim, "next_obs").astype(np.float64),
+            last_dim(tasks, self.task_dim, "tasks").astype(np.float64),
+            last_dim(obs, self.obs_dim, "obs").astype(np.float64),
+            last_dim(action, self.action_dim, "action").astype(np.float64),
+            last_dim(next_obs, self.obs_dim, "next_obs").astype(np.float64),
         )
 
 
@@ -321,7 +303,7 @@ class MujocoBatchedEnv(BatchedEnv):
 
         self._mj = mujoco
         self.family = family
-        self.n = _check_positive_int(n, "n")
+        self.n = check_positive_int(n, "n")
         base = family.base_model()
         self.models: list[mujoco.MjModel] = [base] * self.n
         self.datas: list[mujoco.MjData] = [mujoco.MjData(base) for _ in range(self.n)]
@@ -500,8 +482,10 @@ def copy_model(model: mujoco.MjModel) -> mujoco.MjModel:
 class HealthyTerminationMixin:
     """Gymnasium-style health check: a finite state whose torso height lies in ``healthy_z_range``.
 
-    A family using it sets ``healthy_z_index`` (where the torso height is in the observation), ``healthy_z_range``
-    and ``terminate_when_unhealthy``; episodes then terminate on the first unhealthy state (if enabled).
+    A family using it puts it before :class:`MujocoFamily` among its bases and sets ``healthy_z_index`` (where the
+    torso height is in the observation), ``healthy_z_range`` and ``terminate_when_unhealthy``, or overrides
+    :meth:`healthy` with its own check on the observation; episodes then terminate on the first unhealthy state (if
+    enabled). The check reads ``next_obs`` only, so :meth:`terminated` is the env's termination as a pure function.
     """
 
     healthy_z_index: int
@@ -512,25 +496,15 @@ class HealthyTerminationMixin:
 
     def healthy(self, next_obs: np.ndarray) -> np.ndarray:
         """``[...]`` bool: finite state and torso height in :attr:`healthy_z_range`."""
-        next_obs = self._last_dim(next_obs, self.obs_dim, "next_obs")  # type: ignore[attr-defined]
+        next_obs = last_dim(next_obs, self.obs_dim, "next_obs")
         z = next_obs[..., self.healthy_z_index]
         lo, hi = self.healthy_z_range
         return np.isfinite(next_obs).all(-1) & (z >= lo) & (z <= hi)
 
     def terminated(self, tasks: np.ndarray, obs: np.ndarray, action: np.ndarray, next_obs: np.ndarray) -> np.ndarray:
         """``[...]`` bool: unhealthy, if ``terminate_when_unhealthy`` (else never)."""
-        tasks = self._last_dim(tasks, self.task_dim, "tasks")  # type: ignore[attr-defined]
-        shape = np.broadcast_shapes(tasks.shape[:-1], np.shape(next_obs)[:-1])
         if not self.terminate_when_unhealthy:
-            return np.zeros(shape, dtype=bool)
-        return np.broadcast_to(~self.healthy(next_obs), shape).copy()
-
-
-def along_direction(theta: np.ndarray, velocity: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """Split planar velocities ``[..., 2]`` against directions ``theta`` ``[...]``.
-
-    Returns:
-        ``(speed along (cos theta, sin theta), total speed)``, both ``[...]``.
-    """
-    u = np.stack([np.cos(theta), np.sin(theta)], axis=-1)
-    return (velocity * u).sum(-1), np.linalg.norm(velocity, axis=-1)
+            return never_terminates(tasks, next_obs, self.task_dim)
+        tasks = last_dim(tasks, self.task_dim, "tasks")
+        shape = np.broadcast_shapes(tasks.shape[:-1], np.shape(next_obs)[:-1])
+        return np.broadcast_to(~self.healthy(np.asarray(next_obs)), shape).copy()

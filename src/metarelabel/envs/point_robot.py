@@ -13,37 +13,21 @@ start, uniform in ``[-1, 1]^2``), never terminate, and are truncated after ``hor
 
 from __future__ import annotations
 
-import math
 from typing import Any, ClassVar
 
 import numpy as np
 
 from metarelabel.envs.base import BatchedEnv, StepResult, TaskFamily, TaskSplit
+from metarelabel.envs.helpers import (
+    check_positive_float,
+    check_positive_int,
+    goal_reward,
+    last_dim,
+    never_terminates,
+    task_count,
+)
 
 _DIM = 2
-
-
-def _check_positive_int(value: Any, what: str) -> int:
-    """Return ``value`` as an ``int`` or raise ``ValueError`` if it is not a positive integer."""
-    if isinstance(value, bool) or not isinstance(value, int | np.integer) or value < 1:
-        raise ValueError(f"{what} must be a positive integer, got {value!r}")
-    return int(value)
-
-
-def _check_positive_float(value: Any, what: str) -> float:
-    """Return ``value`` as a ``float`` or raise ``ValueError`` if it is not a finite positive number."""
-    try:
-        out = float(value)
-    except (TypeError, ValueError):
-        raise ValueError(f"{what} must be a finite positive number, got {value!r}") from None
-    if isinstance(value, bool) or not math.isfinite(out) or out <= 0.0:
-        raise ValueError(f"{what} must be a finite positive number, got {value!r}")
-    return out
-
-
-def _check_last_dim(array: np.ndarray, name: str) -> None:
-    if array.ndim < 1 or array.shape[-1] != _DIM:
-        raise ValueError(f"{name} must have shape [..., {_DIM}], got {array.shape}")
 
 
 class PointRobot(TaskFamily):
@@ -58,6 +42,7 @@ class PointRobot(TaskFamily):
     """
 
     name: ClassVar[str] = "point-robot"
+    capabilities: ClassVar[frozenset[str]] = frozenset({"reward_fn", "termination_fn", "hindsight_task"})
     obs_dim: int = _DIM
     action_dim: int = _DIM
     task_dim: int = _DIM
@@ -86,10 +71,10 @@ class PointRobot(TaskFamily):
         Raises:
             ValueError: on a non-positive radius, horizon or action scale.
         """
-        self.goal_radius = _check_positive_float(goal_radius, "goal_radius")
-        self.success_radius = _check_positive_float(success_radius, "success_radius")
-        self.horizon = _check_positive_int(horizon, "horizon")
-        self.max_action = _check_positive_float(max_action, "max_action")
+        self.goal_radius = check_positive_float(goal_radius, "goal_radius")
+        self.success_radius = check_positive_float(success_radius, "success_radius")
+        self.horizon = check_positive_int(horizon, "horizon")
+        self.max_action = check_positive_float(max_action, "max_action")
         if not isinstance(dense_start, bool | np.bool_):
             raise ValueError(f"dense_start must be a bool, got {dense_start!r}")
         self.dense_start = bool(dense_start)
@@ -116,7 +101,7 @@ class PointRobot(TaskFamily):
         Returns:
             ``[n, 2]`` float64 goals at angles ``linspace(0, pi, n)``.
         """
-        n = _check_positive_int(n, "number of goals")
+        n = check_positive_int(n, "number of goals")
         angles = np.linspace(0.0, np.pi, n)
         return self.goal_radius * np.stack([np.cos(angles), np.sin(angles)], axis=-1)
 
@@ -133,25 +118,21 @@ class PointRobot(TaskFamily):
         Returns:
             A split with ``train`` ``[n_train, 2]`` and ``test`` ``[n_test, 2]`` float64 goals (disjoint).
         """
-        n_train = _check_positive_int(self.default_n_train if n_train is None else n_train, "n_train")
-        n_test = _check_positive_int(self.default_n_test if n_test is None else n_test, "n_test")
+        n_train = task_count(n_train, self.default_n_train, "n_train")
+        n_test = task_count(n_test, self.default_n_test, "n_test")
         goals = self.goals(n_train + n_test)[rng.permutation(n_train + n_test)]
         return TaskSplit(train=goals[:n_train].copy(), test=goals[n_train:].copy())
 
     def hindsight_task(self, obs: np.ndarray, action: np.ndarray, next_obs: np.ndarray) -> np.ndarray:
         """``[..., 2]`` float64: the goal reached by each transition, i.e. its ``next_obs``."""
-        next_obs = np.asarray(next_obs)
-        _check_last_dim(next_obs, "next_obs")
-        return next_obs.astype(np.float64, copy=True)
+        return last_dim(next_obs, _DIM, "next_obs").astype(np.float64, copy=True)
 
     # --------------------------------------------------------------- rewards
 
     def distance(self, tasks: np.ndarray, next_obs: np.ndarray) -> np.ndarray:
         """``[...]`` float64 Euclidean distance from each new position to its goal (broadcasts)."""
-        tasks = np.asarray(tasks, dtype=np.float64)
-        next_obs = np.asarray(next_obs, dtype=np.float64)
-        _check_last_dim(tasks, "tasks")
-        _check_last_dim(next_obs, "next_obs")
+        tasks = last_dim(tasks, _DIM, "tasks", np.float64)
+        next_obs = last_dim(next_obs, _DIM, "next_obs", np.float64)
         return np.linalg.norm(next_obs - tasks, axis=-1)
 
     def reward(
@@ -174,15 +155,15 @@ class PointRobot(TaskFamily):
         Returns:
             ``[...]`` float32 rewards, the broadcast of the leading dims of ``tasks`` and ``next_obs``.
         """
-        self.check_reward_kind(kind)
-        d = self.distance(tasks, next_obs)
-        if kind == "dense":
-            return (-d).astype(np.float32)
-        return np.where(d <= self.success_radius, 1.0 - d, 0.0).astype(np.float32)
+        return goal_reward(self, kind, self.distance, tasks, next_obs).astype(np.float32)
 
     def success(self, tasks: np.ndarray, obs: np.ndarray, action: np.ndarray, next_obs: np.ndarray) -> np.ndarray:
         """``[...]`` bool: ``||next_obs - goal|| <= success_radius`` (broadcasts like :meth:`reward`)."""
         return self.distance(tasks, next_obs) <= self.success_radius
+
+    def terminated(self, tasks: np.ndarray, obs: np.ndarray, action: np.ndarray, next_obs: np.ndarray) -> np.ndarray:
+        """``[...]`` bool: never (episodes end at the horizon only)."""
+        return never_terminates(tasks, next_obs, _DIM)
 
     # ------------------------------------------------------------------- env
 
@@ -206,7 +187,7 @@ class PointRobotEnv(BatchedEnv):
             n: number of parallel episodes (``>= 1``).
         """
         self.family = family
-        self.n = _check_positive_int(n, "n")
+        self.n = check_positive_int(n, "n")
         self._tasks: np.ndarray | None = None
         self._state: np.ndarray | None = None
         self._t = 0

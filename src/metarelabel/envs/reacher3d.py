@@ -15,7 +15,7 @@ our own MJCF (:data:`REACHER3D_XML`). Every choice the paper leaves open is mark
   ``timestep = 0.01`` (``implicitfast``), ``frame_skip = 2`` (``dt = 0.02`` s).
 * **Goal**: ``U((0.2, -0.4, 0.5), (0.5, 0.4, 1.5))`` (PR2's box, taken in the arm's frame with the shoulder at
   height 1): every goal lies 0.2-0.81 m from the shoulder, inside the reach.
-* **Dynamics** (rand_param_envs multipliers, :class:`~metarelabel.envs.rand_params.RandParamsMixin`): the 3 link
+* **Dynamics** (rand_param_envs multipliers, :class:`~metarelabel.envs.mixins.RandParamsMixin`): the 3 link
   masses (x 1.5^u), the 6 principal moments the joints turn the links about at ``qpos0`` (y and z of each link;
   x 1.5^u) and the 4 joint dampings (x 1.3^u), ``u ~ U(-L, L)``, ``L = 1`` (PR2's default). Task
   ``[g_x, g_y, g_z, u (13)]``.
@@ -37,9 +37,8 @@ from typing import TYPE_CHECKING, ClassVar
 import numpy as np
 
 from metarelabel.envs.base import TaskSplit
-from metarelabel.envs.mujoco_base import MujocoFamily, _check_finite, _check_positive_int, _count
-from metarelabel.envs.rand_params import RandParamsMixin
-from metarelabel.envs.wheeled import StringModelMixin
+from metarelabel.envs.helpers import check_finite, check_positive_int, goal_reward, last_dim, task_count
+from metarelabel.envs.mixins import RandParamsMixin
 
 if TYPE_CHECKING:
     import mujoco
@@ -84,13 +83,14 @@ GOAL_HIGH = (0.5, 0.4, 1.5)
 """Corners of the goal box (rand_param_envs' PR2 reach task)."""
 
 
-class Reacher3DGoalParams(RandParamsMixin, StringModelMixin, MujocoFamily):
+class Reacher3DGoalParams(RandParamsMixin):
     """Reach a 3-D goal with the fingertip of a 4-joint arm whose masses, inertias and dampings vary per task.
 
     See the module docstring for the arm, the task ``[g (3), u (13)]``, observation and rewards.
     """
 
     name: ClassVar[str] = "reacher3d-goal-params"
+    capabilities: ClassVar[frozenset[str]] = frozenset({"reward_fn", "termination_fn"})
     xml: ClassVar[str] = "<REACHER3D_XML>"
     xml_string: ClassVar[str] = REACHER3D_XML
     frame_skip: ClassVar[int] = 2
@@ -121,10 +121,10 @@ class Reacher3DGoalParams(RandParamsMixin, StringModelMixin, MujocoFamily):
             log_scale_limit: ``L`` of the multipliers ``base ** U(-L, L)`` (PR2: 1).
             horizon: episode length (200).
         """
-        self.success_radius = _check_finite(success_radius, "success_radius", positive=True)
-        self.ctrl_cost_weight = _check_finite(ctrl_cost_weight, "ctrl_cost_weight", non_negative=True)
-        self.log_scale_limit = _check_finite(log_scale_limit, "log_scale_limit", non_negative=True)
-        self.horizon = _check_positive_int(horizon, "horizon")
+        self.success_radius = check_finite(success_radius, "success_radius", positive=True)
+        self.ctrl_cost_weight = check_finite(ctrl_cost_weight, "ctrl_cost_weight", non_negative=True)
+        self.log_scale_limit = check_finite(log_scale_limit, "log_scale_limit", non_negative=True)
+        self.horizon = check_positive_int(horizon, "horizon")
 
     # -------------------------------------------------------------- simulator
 
@@ -146,8 +146,8 @@ class Reacher3DGoalParams(RandParamsMixin, StringModelMixin, MujocoFamily):
         self, rng: np.random.Generator, n_train: int | None = None, n_test: int | None = None
     ) -> TaskSplit:
         """``n_train + n_test`` goals uniform in the box, then exponents ``~ U(-L, L)``, train first."""
-        n_tr = _count(n_train, self.default_n_train, "n_train")
-        n_te = _count(n_test, self.default_n_test, "n_test")
+        n_tr = task_count(n_train, self.default_n_train, "n_train")
+        n_te = task_count(n_test, self.default_n_test, "n_test")
         n = n_tr + n_te
         goals = rng.uniform(GOAL_LOW, GOAL_HIGH, size=(n, 3))
         tasks = np.concatenate([goals, self.sample_params(rng, n)], axis=1)
@@ -157,22 +157,19 @@ class Reacher3DGoalParams(RandParamsMixin, StringModelMixin, MujocoFamily):
 
     def fingertip(self, obs: np.ndarray) -> np.ndarray:
         """``[..., 3]`` float64 fingertip position."""
-        return self._last_dim(obs, self.obs_dim, "obs")[..., 8:11].astype(np.float64)
+        return last_dim(obs, self.obs_dim, "obs")[..., 8:11].astype(np.float64)
 
     def distance(self, tasks: np.ndarray, next_obs: np.ndarray) -> np.ndarray:
         """``[...]`` float64 distance of the fingertip to the goal (``tasks[..., :3]``) after the step."""
-        tasks = self._last_dim(tasks, self.task_dim, "tasks").astype(np.float64)
+        tasks = last_dim(tasks, self.task_dim, "tasks").astype(np.float64)
         return np.linalg.norm(self.fingertip(next_obs) - tasks[..., :3], axis=-1)
 
     def reward(
         self, tasks: np.ndarray, obs: np.ndarray, action: np.ndarray, next_obs: np.ndarray, kind: str = "sparse"
     ) -> np.ndarray:
         """See the module docstring; ``[...]`` float32."""
-        self.check_reward_kind(kind)
-        tasks, obs, action, next_obs = self._check_transition(tasks, obs, action, next_obs)
-        d = self.distance(tasks, next_obs)
-        r = self.success_radius
-        goal = -d if kind == "dense" else np.where(d <= r, 1.0 - d / r, 0.0)
+        goal = goal_reward(self, kind, self.distance, tasks, next_obs, scale=self.success_radius)
+        tasks, obs, action, next_obs = self.check_transition(tasks, obs, action, next_obs)
         return (goal - self.ctrl_cost_weight * np.square(action).sum(-1)).astype(np.float32)
 
     def success(self, tasks: np.ndarray, obs: np.ndarray, action: np.ndarray, next_obs: np.ndarray) -> np.ndarray:

@@ -1,4 +1,8 @@
-"""Name -> task-family registry, and the Gymnasium ids of the library's environments."""
+"""Name -> task-family registry, and the Gymnasium ids of the library's environments.
+
+The one module that imports every family module. A new family is one entry of :data:`FAMILIES`, or, from outside
+the library, one call of :func:`register_family` (see ``docs/envs.md``, "Adding a family").
+"""
 
 from __future__ import annotations
 
@@ -9,14 +13,13 @@ from typing import Any
 import gymnasium as gym
 import numpy as np
 
-from metarelabel.envs.ant import AntDir, AntGoal, AntGoalSemicircle, AntNegatedJoints
+from metarelabel.envs.ant import AntDir, AntGoal, AntGoalParamsSparse, AntGoalSemicircle, AntNegatedJoints
 from metarelabel.envs.base import TaskFamily
 from metarelabel.envs.cheetah import HalfCheetahDir, HalfCheetahNegatedJoints, HalfCheetahVel
 from metarelabel.envs.gym_env import FamilyEnv
-from metarelabel.envs.humanoid import HumanoidDir
-from metarelabel.envs.humanoid_goal import HumanoidGoalParamsSparse
+from metarelabel.envs.humanoid import HumanoidDir, HumanoidGoalParamsSparse
 from metarelabel.envs.point_robot import PointRobot
-from metarelabel.envs.rand_params import AntGoalParamsSparse, HopperParams, PointRobotParams, Walker2dParams
+from metarelabel.envs.rand_params import HopperParams, PointRobotParams, Walker2dParams
 from metarelabel.envs.reacher3d import Reacher3DGoalParams
 from metarelabel.envs.wheeled import WheeledGoal
 
@@ -70,6 +73,27 @@ GYM_ENVS: dict[str, tuple[str, str]] = {
     "metarelabel/HumanoidGoalParamsSparse-v0": ("humanoid-goal-params-sparse", "sparse"),
 }
 """Gymnasium id -> (family name, reward kind)."""
+
+
+def register_family(name: str, factory: Callable[..., TaskFamily], *, replace: bool = False) -> None:
+    """Add a task family to :data:`FAMILIES` at run time, so that :func:`make_family` (and configs) accept ``name``.
+
+    Args:
+        name: the family's registry name (a non-empty string; by convention the family's ``name``).
+        factory: the family class, or any callable taking the family's keyword parameters and returning it.
+        replace: allow replacing a family registered under ``name`` before.
+
+    Raises:
+        ValueError: on an empty name, or a name already registered (unless ``replace``).
+        TypeError: if ``factory`` is not callable.
+    """
+    if not isinstance(name, str) or not name:
+        raise ValueError(f"family name must be a non-empty string, got {name!r}")
+    if not callable(factory):
+        raise TypeError(f"factory for {name!r} must be callable, got {factory!r}")
+    if name in FAMILIES and not replace:
+        raise ValueError(f"task family {name!r} is already registered (pass replace=True to replace it)")
+    FAMILIES[name] = factory
 
 
 def family_names() -> list[str]:

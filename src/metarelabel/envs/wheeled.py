@@ -26,48 +26,11 @@ from typing import TYPE_CHECKING, ClassVar
 import numpy as np
 
 from metarelabel.envs.base import TaskSplit
-from metarelabel.envs.mujoco_base import (
-    MujocoFamily,
-    _check_finite,
-    _check_positive_int,
-    _count,
-    install_warning_handler,
-)
+from metarelabel.envs.helpers import check_finite, check_positive_int, goal_reward, last_dim, task_count
+from metarelabel.envs.mujoco_base import MujocoFamily
 
 if TYPE_CHECKING:
     import mujoco
-
-_STRING_MODELS: dict[str, mujoco.MjModel] = {}
-
-
-class StringModelMixin(MujocoFamily):
-    """A family whose model is an MJCF string (``xml_string``) instead of a file; put it first among the bases.
-
-    The model is compiled once per process and string; its timestep and actuator count are checked as in
-    :meth:`MujocoFamily.base_model`.
-    """
-
-    xml_string: ClassVar[str]
-
-    def base_model(self) -> mujoco.MjModel:
-        """The family's compiled model (shared by every episode; compiled once per process).
-
-        Raises:
-            RuntimeError: if the model's timestep or actuator count differ from the family's declared ones.
-        """
-        import mujoco
-
-        model = _STRING_MODELS.get(self.xml_string)
-        if model is None:
-            install_warning_handler()
-            model = mujoco.MjModel.from_xml_string(self.xml_string)
-            if not math.isclose(model.opt.timestep, self.timestep):
-                raise RuntimeError(f"{self.xml}: timestep {model.opt.timestep} != declared {self.timestep}")
-            if model.nu != self.action_dim:
-                raise RuntimeError(f"{self.xml}: {model.nu} actuators != action_dim {self.action_dim}")
-            _STRING_MODELS[self.xml_string] = model
-        return model
-
 
 WHEELED_XML = """
 <mujoco model="metarelabel-wheeled">
@@ -102,7 +65,7 @@ WHEELED_XML = """
 """The wheeled robot (see the module docstring). qpos: ``[x, y, z, qw, qx, qy, qz, left, right]``."""
 
 
-class WheeledGoal(StringModelMixin, MujocoFamily):
+class WheeledGoal(MujocoFamily):
     """Drive to a goal on the upper semicircle (MAESN's wheeled locomotion as used by HTR).
 
     Task: ``[g_x, g_y] = goal_radius (cos phi, sin phi)``, ``phi ~ U(0, pi)``; 100 train / 100 test (HTR §5: 100
@@ -124,6 +87,7 @@ class WheeledGoal(StringModelMixin, MujocoFamily):
     """
 
     name: ClassVar[str] = "wheeled-goal"
+    capabilities: ClassVar[frozenset[str]] = frozenset({"reward_fn", "termination_fn", "hindsight_task"})
     xml: ClassVar[str] = "<WHEELED_XML>"
     xml_string: ClassVar[str] = WHEELED_XML
     frame_skip: ClassVar[int] = 5
@@ -153,11 +117,11 @@ class WheeledGoal(StringModelMixin, MujocoFamily):
             survive_reward: per-step bonus (0; the robot never terminates).
             horizon: episode length (200).
         """
-        self.goal_radius = _check_finite(goal_radius, "goal_radius", positive=True)
-        self.success_radius = _check_finite(success_radius, "success_radius", positive=True)
-        self.ctrl_cost_weight = _check_finite(ctrl_cost_weight, "ctrl_cost_weight", non_negative=True)
-        self.survive_reward = _check_finite(survive_reward, "survive_reward")
-        self.horizon = _check_positive_int(horizon, "horizon")
+        self.goal_radius = check_finite(goal_radius, "goal_radius", positive=True)
+        self.success_radius = check_finite(success_radius, "success_radius", positive=True)
+        self.ctrl_cost_weight = check_finite(ctrl_cost_weight, "ctrl_cost_weight", non_negative=True)
+        self.survive_reward = check_finite(survive_reward, "survive_reward")
+        self.horizon = check_positive_int(horizon, "horizon")
 
     # -------------------------------------------------------------- simulator
 
@@ -192,8 +156,8 @@ class WheeledGoal(StringModelMixin, MujocoFamily):
         self, rng: np.random.Generator, n_train: int | None = None, n_test: int | None = None
     ) -> TaskSplit:
         """``n_train + n_test`` goals at angles ~ U(0, pi) on the semicircle, train first."""
-        n_tr = _count(n_train, self.default_n_train, "n_train")
-        n_te = _count(n_test, self.default_n_test, "n_test")
+        n_tr = task_count(n_train, self.default_n_train, "n_train")
+        n_te = task_count(n_test, self.default_n_test, "n_test")
         phi = rng.uniform(0.0, np.pi, size=n_tr + n_te)
         goals = self.goal_radius * np.stack([np.cos(phi), np.sin(phi)], axis=-1)
         return TaskSplit(train=goals[:n_tr].copy(), test=goals[n_tr:].copy())
@@ -202,22 +166,19 @@ class WheeledGoal(StringModelMixin, MujocoFamily):
 
     def chassis_xy(self, obs: np.ndarray) -> np.ndarray:
         """``[..., 2]`` float64 chassis position in the plane."""
-        return self._last_dim(obs, self.obs_dim, "obs")[..., :2].astype(np.float64)
+        return last_dim(obs, self.obs_dim, "obs")[..., :2].astype(np.float64)
 
     def distance(self, tasks: np.ndarray, next_obs: np.ndarray) -> np.ndarray:
         """``[...]`` float64 distance of the chassis to the goal after the step."""
-        tasks = self._last_dim(tasks, self.task_dim, "tasks").astype(np.float64)
+        tasks = last_dim(tasks, self.task_dim, "tasks").astype(np.float64)
         return np.linalg.norm(self.chassis_xy(next_obs) - tasks[..., :2], axis=-1)
 
     def reward(
         self, tasks: np.ndarray, obs: np.ndarray, action: np.ndarray, next_obs: np.ndarray, kind: str = "dense"
     ) -> np.ndarray:
         """See the class docstring; ``[...]`` float32."""
-        self.check_reward_kind(kind)
-        tasks, obs, action, next_obs = self._check_transition(tasks, obs, action, next_obs)
-        d = self.distance(tasks, next_obs)
-        r = self.success_radius
-        goal = -d if kind == "dense" else np.where(d <= r, 1.0 - d / r, 0.0)
+        goal = goal_reward(self, kind, self.distance, tasks, next_obs, scale=self.success_radius)
+        tasks, obs, action, next_obs = self.check_transition(tasks, obs, action, next_obs)
         extra = -self.ctrl_cost_weight * np.square(action).sum(-1) + self.survive_reward
         return (goal + extra).astype(np.float32)
 
@@ -230,4 +191,4 @@ class WheeledGoal(StringModelMixin, MujocoFamily):
         return self.chassis_xy(next_obs)
 
 
-__all__ = ["WHEELED_XML", "StringModelMixin", "WheeledGoal"]
+__all__ = ["WHEELED_XML", "WheeledGoal"]
