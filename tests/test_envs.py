@@ -1,4 +1,8 @@
-"""Oracle tests for the point-robot task family, its batched env, the Gymnasium wrapper and the registry."""
+"""Oracle tests for the point-robot task family, its batched env, the Gymnasium wrapper and the registry.
+
+The contract every family shares (splits, step rewards equal to the pure reward, capabilities, Gymnasium checks) is
+tested once for all registered families in ``tests/test_family_contract.py``.
+"""
 
 from __future__ import annotations
 
@@ -114,25 +118,19 @@ def test_hindsight_task_is_solved_by_its_transition() -> None:
 # ------------------------------------------------------------------------------------------- batched env
 
 
-def test_step_rewards_equal_family_reward_and_dynamics() -> None:
+def test_step_dynamics() -> None:
     fam = PointRobot()
     n = 64
     rng = np.random.default_rng(2)
     tasks = fam.sample_tasks(rng).train[rng.integers(80, size=n)]
     env = fam.make_env(n)
     obs = env.reset(tasks, rng)
-    assert obs.dtype == np.float32 and obs.shape == (n, 2)
     np.testing.assert_array_equal(obs, 0.0)
     for _ in range(fam.horizon):
         action = rng.uniform(-1.5, 1.5, size=(n, 2)).astype(np.float32)  # partly out of range: clipped
         res = env.step(action)
         expected = obs.astype(np.float64) + 0.1 * np.clip(action, -1, 1)
         np.testing.assert_allclose(res.next_obs, expected, atol=1e-6)
-        assert res.next_obs.dtype == np.float32
-        for kind in ("dense", "sparse"):
-            assert res.rewards[kind].dtype == np.float32 and res.rewards[kind].shape == (n,)
-            np.testing.assert_array_equal(res.rewards[kind], fam.reward(tasks, obs, action, res.next_obs, kind))
-        np.testing.assert_array_equal(res.success, fam.success(tasks, obs, action, res.next_obs))
         obs = res.next_obs
 
 
@@ -201,20 +199,6 @@ def test_goals_on_upper_semicircle_with_both_endpoints() -> None:
     np.testing.assert_allclose(np.diff(angles), math.pi / 99, atol=1e-9)
 
 
-def test_split_disjoint_deterministic_and_seed_dependent() -> None:
-    fam = PointRobot()
-    a = fam.sample_tasks(np.random.default_rng(5))
-    b = fam.sample_tasks(np.random.default_rng(5))
-    c = fam.sample_tasks(np.random.default_rng(6))
-    np.testing.assert_array_equal(a.train, b.train)
-    np.testing.assert_array_equal(a.test, b.test)
-    assert not np.array_equal(a.train, c.train)
-    dists = np.linalg.norm(a.train[:, None] - a.test[None], axis=-1)
-    assert dists.min() > 1e-3
-    small = fam.sample_tasks(np.random.default_rng(0), n_train=3, n_test=2)
-    assert small.train.shape == (3, 2) and small.test.shape == (2, 2)
-
-
 def test_far_goal_preset() -> None:
     far = PointRobot.far_goal()
     assert far.goal_radius == 1.5 and far.success_radius == 0.2 and far.horizon == 20
@@ -270,26 +254,12 @@ def test_bad_env_size() -> None:
 # --------------------------------------------------------------------------------------------- gymnasium
 
 
-def test_family_env_passes_check_env() -> None:
-    _check_env_clean(FamilyEnv(PointRobot()))
-    _check_env_clean(FamilyEnv(PointRobot(), task=np.array([0.0, 1.0]), reward_kind="sparse"))
-
-
 def test_gym_make_registered_ids() -> None:
-    for env_id, kind in [
-        ("metarelabel/PointRobot-v0", "dense"),
-        ("metarelabel/SparsePointRobot-v0", "sparse"),
-        ("metarelabel/PointRobotFar-v0", "sparse"),
-    ]:
-        env = gym.make(env_id)
-        assert env.spec is not None and env.spec.max_episode_steps == 20
-        assert env.unwrapped.reward_kind == kind
-        env.close()
     far = gym.make("metarelabel/PointRobotFar-v0")
     far.reset(seed=0)
     assert np.linalg.norm(far.unwrapped.get_task()) == pytest.approx(1.5)
-    _check_env_clean(gym.make("metarelabel/SparsePointRobot-v0").unwrapped)
-    _check_env_clean(gym.make("metarelabel/SparsePointRobot-v0"))
+    _check_env_clean(FamilyEnv(PointRobot(), task=np.array([0.0, 1.0]), reward_kind="sparse"))
+    _check_env_clean(gym.make("metarelabel/SparsePointRobot-v0"))  # with Gymnasium's wrappers
 
 
 def test_register_is_idempotent() -> None:

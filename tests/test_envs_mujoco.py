@@ -1,5 +1,8 @@
-"""MuJoCo locomotion families: pure rewards vs the env, Gymnasium checks, splits, exact save/restore, termination,
-negated joints, warning routing, presets, and one PEARL run end to end on HalfCheetah-Vel."""
+"""MuJoCo locomotion families: hand-computed rewards, hindsight scores, task distributions, termination, negated
+joints, warning routing, presets, and one PEARL run end to end on HalfCheetah-Vel.
+
+The contract every family shares (step rewards equal to the pure reward, capabilities, splits, save/restore,
+Gymnasium checks) is tested once for all registered families in ``tests/test_family_contract.py``."""
 
 from __future__ import annotations
 
@@ -7,15 +10,12 @@ import logging
 import math
 import subprocess
 import sys
-import warnings
 from dataclasses import replace
 from pathlib import Path
 
-import gymnasium as gym
 import numpy as np
 import pytest
 import torch
-from gymnasium.utils.env_checker import check_env
 
 from metarelabel import apply_overrides, make_config, train, validate
 from metarelabel.envs import make_family
@@ -23,24 +23,12 @@ from metarelabel.envs.ant import AntDir, AntGoal, AntNegatedJoints
 from metarelabel.envs.cheetah import CHEETAH_VEL_SPLITS, HalfCheetahNegatedJoints, HalfCheetahVel
 from metarelabel.envs.humanoid import CTRL_SCALE, HumanoidDir
 from metarelabel.envs.mujoco_base import MujocoBatchedEnv, MujocoFamily
-from metarelabel.envs.registry import GYM_ENVS
+from metarelabel.envs.registry import family_names
 from tests.test_config_cli import TINY as BASE_TINY
 
 torch.set_num_threads(1)
 
-FAMILIES = (
-    "cheetah-vel",
-    "cheetah-dir",
-    "cheetah-negated-joints",
-    "ant-dir",
-    "ant-goal",
-    "ant-goal-semicircle",
-    "ant-negated-joints",
-    "humanoid-dir",
-)
-TWO_TASK = ("cheetah-dir", "ant-dir")  # oyster trains and tests on the same two tasks
-NO_HINDSIGHT = ("cheetah-negated-joints", "ant-negated-joints")
-_BENIGN = ("infinity", "different from the unwrapped", "alternative render modes")
+NEGATED_JOINTS = ("cheetah-negated-joints", "ant-negated-joints")
 
 
 def _family(name: str, **params: object) -> MujocoFamily:
@@ -65,55 +53,6 @@ def _rollout(fam: MujocoFamily, n: int, steps: int, seed: int = 0) -> tuple[Mujo
 
 
 # ----------------------------------------------------------------------------------------------- rewards
-
-
-@pytest.mark.parametrize("name", FAMILIES)
-def test_step_reward_equals_pure_reward(name: str) -> None:
-    fam = _family(name)
-    env, tasks, out = _rollout(fam, n=3, steps=25)
-    assert set(out[0][2].rewards) == set(fam.reward_kinds)
-    for obs, a, res in out:
-        assert res.next_obs.dtype == np.float32 and res.next_obs.shape == (3, fam.obs_dim)
-        for kind in fam.reward_kinds:
-            r = fam.reward(tasks, obs, a, res.next_obs, kind)
-            assert r.dtype == np.float32
-            np.testing.assert_array_equal(res.rewards[kind], r)
-        np.testing.assert_array_equal(res.success, fam.success(tasks, obs, a, res.next_obs))
-    # the stored observation is the one the simulator state gives
-    np.testing.assert_array_equal(env.current_observation(), out[-1][2].next_obs)
-    # rewards broadcast: every transition under every task at once (what relabeling does)
-    obs = np.stack([o for o, _, _ in out]).reshape(-1, fam.obs_dim)
-    act = np.stack([a for _, a, _ in out]).reshape(-1, fam.action_dim)
-    nxt = np.stack([r.next_obs for _, _, r in out]).reshape(-1, fam.obs_dim)
-    all_r = fam.reward(tasks[:, None, :], obs[None], act[None], nxt[None], fam.reward_kinds[0])
-    assert all_r.shape == (3, obs.shape[0])
-    np.testing.assert_array_equal(all_r[0], fam.reward(tasks[0], obs, act, nxt, fam.reward_kinds[0]))
-
-
-@pytest.mark.parametrize("name", [n for n in FAMILIES if n not in NO_HINDSIGHT])
-def test_hindsight_task_is_achieved(name: str) -> None:
-    fam = _family(name)
-    _, _, out = _rollout(fam, n=2, steps=20, seed=1)
-    obs = np.concatenate([o for o, _, _ in out])
-    act = np.concatenate([a for _, a, _ in out])
-    nxt = np.concatenate([r.next_obs for _, _, r in out])
-    moved = (obs != nxt).any(1)  # frozen steps after a termination did not move (the collector masks them)
-    obs, act, nxt = obs[moved], act[moved], nxt[moved]
-    hind = fam.hindsight_task(obs, act, nxt)
-    assert hind.shape == (len(obs), fam.task_dim) and hind.dtype == np.float64
-    assert fam.success(hind, obs, act, nxt).all()
-    # the achieved task scores at least as well as the episode's own goal term for goal/velocity families
-    if name in ("cheetah-vel", "ant-goal-semicircle"):
-        tasks = fam.sample_tasks(np.random.default_rng(0)).train[:1]
-        assert (fam.reward(hind, obs, act, nxt) >= fam.reward(tasks, obs, act, nxt)).all()
-
-
-@pytest.mark.parametrize("name", NO_HINDSIGHT)
-def test_negated_joints_have_no_hindsight_task(name: str) -> None:
-    fam = _family(name)
-    z = np.zeros((1, fam.obs_dim))
-    with pytest.raises(NotImplementedError, match="dynamics"):
-        fam.hindsight_task(z, np.zeros((1, fam.action_dim)), z)
 
 
 def test_hand_computed_rewards() -> None:
@@ -141,55 +80,12 @@ def test_hand_computed_rewards() -> None:
     assert hum.reward([math.pi], obs, np.zeros(17), nxt) == pytest.approx(-1.25 + 5.0, abs=1e-5)
 
 
-def test_declared_constants_match_the_models() -> None:
-    for name in FAMILIES:
-        fam = _family(name)
-        model = fam.base_model()
-        assert model.nu == fam.action_dim and model.opt.timestep == pytest.approx(fam.timestep)
+def test_humanoid_ctrl_range() -> None:
     hum = HumanoidDir().base_model()
     np.testing.assert_allclose(hum.actuator_ctrlrange, [[-CTRL_SCALE, CTRL_SCALE]] * 17)
 
 
-# ---------------------------------------------------------------------------------------------- gymnasium
-
-
-@pytest.mark.parametrize("env_id", [i for i, (fam, _) in GYM_ENVS.items() if fam in FAMILIES])
-def test_gymnasium_check_env(env_id: str) -> None:
-    env = gym.make(env_id)
-    assert env.spec is not None and env.spec.max_episode_steps == 200
-    with warnings.catch_warnings(record=True) as caught:
-        warnings.simplefilter("always")
-        check_env(env.unwrapped)
-    bad = [str(w.message) for w in caught if not any(b in str(w.message) for b in _BENIGN)]
-    assert not bad, bad
-    obs, info = env.reset(seed=0)
-    obs2, r, term, trunc, info = env.step(env.action_space.sample())
-    assert obs2.shape == env.observation_space.shape and f"reward_{GYM_ENVS[env_id][1]}" in info
-    env.close()
-
-
 # ----------------------------------------------------------------------------------------------- splits
-
-
-@pytest.mark.parametrize("name", FAMILIES)
-def test_splits_are_seeded_and_disjoint(name: str) -> None:
-    fam = _family(name)
-    a = fam.sample_tasks(np.random.default_rng(7))
-    b = fam.sample_tasks(np.random.default_rng(7))
-    np.testing.assert_array_equal(a.train, b.train)
-    np.testing.assert_array_equal(a.test, b.test)
-    assert a.train.shape == (fam.default_n_train, fam.task_dim) and a.test.shape == (fam.default_n_test, fam.task_dim)
-    assert a.train.dtype == np.float64
-    train_rows = {row.tobytes() for row in a.train}
-    test_rows = {row.tobytes() for row in a.test}
-    assert len(train_rows) == len(a.train) and len(test_rows) == len(a.test)  # no duplicates
-    if name in TWO_TASK:
-        np.testing.assert_array_equal(a.train, a.test)
-    else:
-        assert not train_rows & test_rows
-    if name not in TWO_TASK + NO_HINDSIGHT:
-        c = fam.sample_tasks(np.random.default_rng(8))
-        assert not np.array_equal(a.train, c.train)
 
 
 def test_paper_task_distributions() -> None:
@@ -223,35 +119,6 @@ def test_paper_task_distributions() -> None:
     assert sub.train.shape == (4, 6) and {r.tobytes() for r in sub.train} <= {r.tobytes() for r in cheetah_masks.train}
     with pytest.raises(ValueError, match="exactly 2"):
         make_family("cheetah-dir").sample_tasks(rng, n_train=5)
-
-
-# ----------------------------------------------------------------------------------------------- state
-
-
-@pytest.mark.parametrize("name", FAMILIES)
-def test_state_save_restore_is_exact(name: str) -> None:
-    fam = _family(name)
-    rng = np.random.default_rng(3)
-    tasks = fam.sample_tasks(rng).train[:2]
-    env = fam.make_env(2)
-    env.reset(tasks, rng)
-    for _ in range(5):
-        env.step(rng.uniform(-1, 1, (2, fam.action_dim)).astype(np.float32))
-    state = env.get_state()
-    actions = rng.uniform(-1, 1, (6, 2, fam.action_dim)).astype(np.float32)
-    first = [env.step(a) for a in actions]
-    # restore into the same env and into a fresh one
-    for target in (env, fam.make_env(2)):
-        obs = target.set_state(state)
-        np.testing.assert_array_equal(obs, state.obs)
-        np.testing.assert_array_equal(target.current_observation(), state.obs)
-        for a, ref in zip(actions, first, strict=True):
-            res = target.step(a)
-            np.testing.assert_array_equal(res.next_obs, ref.next_obs)
-            for kind in fam.reward_kinds:
-                np.testing.assert_array_equal(res.rewards[kind], ref.rewards[kind])
-            np.testing.assert_array_equal(res.terminated, ref.terminated)
-        assert target.t == env.t
 
 
 # ----------------------------------------------------------------------------------------------- termination
@@ -295,7 +162,7 @@ def test_termination_functions_are_pure() -> None:
 # ----------------------------------------------------------------------------------------------- negated joints
 
 
-@pytest.mark.parametrize("name", NO_HINDSIGHT)
+@pytest.mark.parametrize("name", NEGATED_JOINTS)
 def test_negated_joints_really_negate(name: str) -> None:
     fam = _family(name)
     masks = fam.sample_tasks(np.random.default_rng(0))
@@ -361,9 +228,10 @@ def test_presets() -> None:
     assert (ant.collect.meta_batch, ant.collect.num_train_steps_per_itr, ant.agent.kl_lambda) == (10, 4000, 1.0)
     assert make_config("cheetah-negated-joints", preset="paper").agent.use_next_obs_in_context
     assert make_config("ant-goal-semicircle", preset="paper").reward.rl == "sparse"
-    for name in FAMILIES:
-        for preset in ("paper", "fast"):
-            validate(make_config(name, preset=preset))
+    for name in family_names():
+        if isinstance(make_family(name), MujocoFamily):
+            for preset in ("paper", "fast"):
+                validate(make_config(name, preset=preset))
 
 
 # the CLI tests' tiny budget, with a horizon short enough for MuJoCo

@@ -1,52 +1,48 @@
-"""Randomised-dynamics families: every parameter takes effect, derived constants follow, pure rewards vs the env,
-Gymnasium checks, splits, exact save/restore, presets, and a tiny PEARL run on hopper-params."""
+"""Randomised-dynamics families: every parameter of every family built on ``RandParamsMixin`` takes effect and
+derived constants follow, the point robot's mass and damping, hand-computed rewards, presets, and a tiny PEARL run on
+hopper-params.
+
+The contract every family shares (step rewards equal to the pure reward, capabilities, splits, save/restore,
+Gymnasium checks) is tested once for all registered families in ``tests/test_family_contract.py``."""
 
 from __future__ import annotations
 
-import pickle
-import warnings
 from pathlib import Path
 
-import gymnasium as gym
 import numpy as np
 import pytest
 import torch
-from gymnasium.utils.env_checker import check_env
 
 from metarelabel import apply_overrides, make_config, train, validate
 from metarelabel.envs import make_family
 from metarelabel.envs.ant import AntGoalParamsSparse
 from metarelabel.envs.mixins import RAND_PARAM_BASES, RandParamsMixin
 from metarelabel.envs.rand_params import HopperParams, PointRobotParams
-from metarelabel.envs.registry import GYM_ENVS
+from metarelabel.envs.registry import family_names
 from tests.mujoco_helpers import contact_states, step_state
 from tests.test_config_cli import TINY as BASE_TINY
 
 torch.set_num_threads(1)
 
-MUJOCO = ("hopper-params", "walker2d-params", "ant-goal-params-sparse")
-FAMILIES = (*MUJOCO, "point-robot-params")
-_BENIGN = ("infinity", "different from the unwrapped", "alternative render modes")
-
-
-def _mj_family(name: str) -> RandParamsMixin:
-    fam = make_family(name)
-    assert isinstance(fam, RandParamsMixin)
-    return fam
+RAND_PARAMS = [n for n in family_names() if isinstance(make_family(n), RandParamsMixin)]
+"""Every registered family whose dynamics are rand_param_envs multipliers (MuJoCo)."""
+FAMILIES = ("hopper-params", "walker2d-params", "ant-goal-params-sparse", "point-robot-params")
 
 
 # ----------------------------------------------------------------------------------------------- parameters
 
 
-@pytest.mark.parametrize("name", MUJOCO)
+@pytest.mark.parametrize("name", RAND_PARAMS)
 def test_every_randomised_parameter_takes_effect(name: str) -> None:
     import mujoco
 
-    fam = _mj_family(name)
+    fam = make_family(name)
+    assert isinstance(fam, RandParamsMixin)
     base = fam.base_model()
     layout = fam.param_layout()
-    assert [b.field for b in layout] == list(RAND_PARAM_BASES) and layout[-1].stop == fam.n_params
-    contacts = contact_states(fam, fall_flat=True)
+    assert [b.field for b in layout] == [f for f in RAND_PARAM_BASES if f in fam.rand_fields]
+    assert layout[-1].stop == fam.n_params == fam.task_dim - fam.param_offset
+    contacts = contact_states(fam, fall_flat=True) if "geom_friction" in fam.rand_fields else {}
     rng = np.random.default_rng(1)
     qpos0, qvel0 = fam.initial_state(base, rng, 1)
     qvel0 = qvel0[0] + rng.normal(0.0, 1.0, base.nv)  # moving, so damping acts on every dof
@@ -81,18 +77,21 @@ def test_every_randomised_parameter_takes_effect(name: str) -> None:
     assert stale.body_subtreemass[1] == pytest.approx(base.body_subtreemass[1])  # without mj_setConst: stale
     mujoco.mj_setConst(stale, mujoco.MjData(stale))
     assert stale.body_subtreemass[1] == pytest.approx(model.body_subtreemass[1])
+    np.testing.assert_allclose(stale.dof_invweight0, model.dof_invweight0, rtol=1e-12)
+    assert not np.allclose(model.dof_invweight0, base.dof_invweight0)
     for f, before in base_before.items():
         np.testing.assert_array_equal(getattr(base, f), before)
     # and through the batched env: same start, same action, different next state
     env = fam.make_env(2)
-    tasks = np.stack([nominal, task])
-    env.reset(tasks, np.random.default_rng(2))
-    env.set_state(type(env.get_state())(**{**env.get_state().__dict__, "physics": env.get_state().physics[[0, 0]]}))
+    env.reset(np.stack([nominal, task]), np.random.default_rng(2))
+    state = env.get_state()
+    env.set_state(type(state)(**{**state.__dict__, "physics": state.physics[[0, 0]], "obs": state.obs[[0, 0]]}))
     res = env.step(np.full((2, fam.action_dim), 0.5, np.float32))
     assert not np.array_equal(res.next_obs[0], res.next_obs[1])
     m = fam.multipliers(task)
-    np.testing.assert_allclose(m["body_mass"][1:], 2.25)
-    assert m["body_mass"][0] == 1.0
+    mass = layout[0].index
+    np.testing.assert_allclose(m["body_mass"].flat[mass], 2.25)
+    assert (np.delete(m["body_mass"].reshape(-1), mass) == 1.0).all() and m["body_mass"][0] == 1.0
 
 
 def test_point_robot_params_dynamics() -> None:
@@ -114,33 +113,6 @@ def test_point_robot_params_dynamics() -> None:
 
 
 # ----------------------------------------------------------------------------------------------- rewards
-
-
-@pytest.mark.parametrize("name", FAMILIES)
-def test_step_reward_equals_pure_reward(name: str) -> None:
-    fam = make_family(name)
-    rng = np.random.default_rng(0)
-    tasks = fam.sample_tasks(rng).train[:3]
-    env = fam.make_env(3)
-    obs = env.reset(tasks, rng)
-    seen = []
-    for _ in range(15):
-        a = rng.uniform(-1.2, 1.2, (3, fam.action_dim)).astype(np.float32)
-        res = env.step(a)
-        a = np.clip(a, -1, 1)
-        assert set(res.rewards) == set(fam.reward_kinds)
-        for kind in fam.reward_kinds:
-            r = fam.reward(tasks, obs, a, res.next_obs, kind)
-            assert r.dtype == np.float32
-            np.testing.assert_array_equal(res.rewards[kind], r)
-        np.testing.assert_array_equal(res.success, fam.success(tasks, obs, a, res.next_obs))
-        seen.append((obs, a, res.next_obs))
-        obs = res.next_obs
-    o, a, n = (np.concatenate(x) for x in zip(*seen, strict=True))
-    all_r = fam.reward(tasks[:, None], o[None], a[None], n[None], fam.reward_kinds[0])
-    assert all_r.shape == (3, len(o))
-    with pytest.raises(NotImplementedError, match="dynamics"):
-        fam.hindsight_task(o, a, n)
 
 
 def test_hand_computed_rewards() -> None:
@@ -165,71 +137,20 @@ def test_hand_computed_rewards() -> None:
     assert pr.reward([0.0, 1.0, 2.0, -1.0], None, None, [0.0, 0.5, 0, 0], "sparse") == 0.0
 
 
-# ---------------------------------------------------------------------------------------------- gymnasium
-
-
-@pytest.mark.parametrize("env_id", [i for i, (fam, _) in GYM_ENVS.items() if fam in FAMILIES])
-def test_gymnasium_check_env(env_id: str) -> None:
-    env = gym.make(env_id)
-    with warnings.catch_warnings(record=True) as caught:
-        warnings.simplefilter("always")
-        check_env(env.unwrapped)
-    bad = [str(w.message) for w in caught if not any(b in str(w.message) for b in _BENIGN)]
-    assert not bad, bad
-    env.reset(seed=0)
-    obs, r, term, trunc, info = env.step(env.action_space.sample())
-    assert obs.shape == env.observation_space.shape and f"reward_{GYM_ENVS[env_id][1]}" in info
-    env.close()
-
-
 # ----------------------------------------------------------------------------------------------- splits
 
 
-@pytest.mark.parametrize("name", FAMILIES)
-def test_splits_are_seeded_and_disjoint(name: str) -> None:
-    fam = make_family(name)
-    a, b = fam.sample_tasks(np.random.default_rng(7)), fam.sample_tasks(np.random.default_rng(7))
-    np.testing.assert_array_equal(a.train, b.train)
-    np.testing.assert_array_equal(a.test, b.test)
-    assert a.train.shape == (fam.default_n_train, fam.task_dim) and a.test.shape == (fam.default_n_test, fam.task_dim)
-    assert a.train.dtype == np.float64
-    train_rows, test_rows = {r.tobytes() for r in a.train}, {r.tobytes() for r in a.test}
-    assert len(train_rows) == len(a.train) and len(test_rows) == len(a.test) and not train_rows & test_rows
-    assert not np.array_equal(a.train, fam.sample_tasks(np.random.default_rng(8)).train)
-    off = getattr(fam, "param_offset", 2)
-    u = np.concatenate([a.train, a.test])[:, off:]
-    limit = fam.log_scale_limit  # type: ignore[attr-defined]
-    assert np.abs(u).max() <= limit and np.abs(u).max() > 0.8 * limit
-    assert (len(a.train), len(a.test)) == {"hopper-params": (40, 10), "walker2d-params": (40, 10)}.get(
-        name, (len(a.train), len(a.test))
-    )
-
-
-# ----------------------------------------------------------------------------------------------- state
-
-
-@pytest.mark.parametrize("name", FAMILIES)
-def test_state_save_restore_is_exact(name: str) -> None:
-    fam = make_family(name, horizon=40)
-    rng = np.random.default_rng(3)
-    tasks = fam.sample_tasks(rng).train[:2]
-    env = fam.make_env(2)
-    env.reset(tasks, rng)
-    for _ in range(4):
-        env.step(rng.uniform(-1, 1, (2, fam.action_dim)).astype(np.float32))
-    state = env.get_state()  # type: ignore[attr-defined]
-    actions = rng.uniform(-1, 1, (6, 2, fam.action_dim)).astype(np.float32)
-    first = [env.step(a) for a in actions]
-    for target in (env, fam.make_env(2)):
-        target.set_state(state)  # type: ignore[attr-defined]
-        for a, ref in zip(actions, first, strict=True):
-            res = target.step(a)
-            np.testing.assert_array_equal(res.next_obs, ref.next_obs)
-            for kind in fam.reward_kinds:
-                np.testing.assert_array_equal(res.rewards[kind], ref.rewards[kind])
-            np.testing.assert_array_equal(res.terminated, ref.terminated)
-    clone = pickle.loads(pickle.dumps(fam))  # per-task models and the layout are rebuilt on demand
-    assert repr(clone) == repr(fam)
+def test_split_sizes_and_point_robot_exponents() -> None:
+    assert make_family("hopper-params").default_n_train == 40 and make_family("walker2d-params").default_n_test == 10
+    fam = PointRobotParams()
+    split = fam.sample_tasks(np.random.default_rng(7))
+    assert (len(split.train), len(split.test)) == (80, 20)
+    u = np.concatenate([split.train, split.test])[:, 2:]
+    assert np.abs(u).max() <= fam.log_scale_limit and np.abs(u).max() > 0.8 * fam.log_scale_limit
+    goals = split.train[:, :2]
+    np.testing.assert_allclose(np.linalg.norm(goals, axis=1), 1.0)
+    fixed = PointRobotParams(fixed_goal=(0.5, 0.5)).sample_tasks(np.random.default_rng(7))
+    assert (fixed.train[:, :2] == 0.5).all() and (fixed.test[:, :2] == 0.5).all()
 
 
 # ----------------------------------------------------------------------------------------------- presets and PEARL
