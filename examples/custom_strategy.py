@@ -21,8 +21,8 @@ from metarelabel.agents.pearl import PearlAgent
 from metarelabel.config import ConfigError
 from metarelabel.data import MetaBatch
 from metarelabel.relabel import (
-    RelabelProbabilityConfig,
     Relabeler,
+    RelabelProbabilityConfig,
     relabel_rewards,
     replace_slots,
     reward_diagnostics,

@@ -323,8 +323,12 @@ def test_online_belief_equals_batch_inference_on_the_same_context():
     with torch.no_grad():
         belief.observe(a, torch.ones(3, 5, dtype=torch.bool))
         belief.observe(b, torch.ones(3, 7, dtype=torch.bool))
-        both = TorchTransitions(**{f: torch.cat([getattr(a, f), getattr(b, f)], 1) for f in ("obs", "action",
-            "reward", "next_obs", "terminated", "truncated", "log_prob", "pre_tanh")})
+        both = TorchTransitions(
+            **{
+                f: torch.cat([getattr(a, f), getattr(b, f)], 1)
+                for f in ("obs", "action", "reward", "next_obs", "terminated", "truncated", "log_prob", "pre_tanh")
+            }
+        )
         batch = agent.infer(both)
     torch.testing.assert_close(belief.current().mean, batch.mean, rtol=1e-5, atol=1e-6)
     torch.testing.assert_close(belief.current().var, batch.var, rtol=1e-5, atol=1e-7)

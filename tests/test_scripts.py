@@ -60,3 +60,23 @@ def test_profile_step_shares_sum_to_one(capsys):
     assert set(shares) == {"matmul", "relu_forward", "relu_backward", "copy", "reduction", "optimizer", "other"}
     assert sum(shares.values()) == pytest.approx(1.0, abs=1e-3) and shares["matmul"] > 0
     assert res["ms_per_step_in_aten_ops"] > 0
+
+
+def test_compare_progress_sees_identical_runs_and_one_changed_cell(tiny_runs, tmp_path, capsys):
+    compare = _script("compare_progress")
+    src = tiny_runs / "s0" / "progress.csv"
+    assert compare.main([str(tiny_runs / "s0"), str(src)]) == 0
+    assert capsys.readouterr().out.startswith("identical: 2 rows")
+    header, first, *rest = src.read_text().splitlines()
+    cells = first.split(",")
+    i = header.split(",").index("train/qf_loss")
+    cells[i] = "123.0"
+    changed = tmp_path / "progress.csv"
+    changed.write_text("\n".join([header, ",".join(cells), *rest]) + "\n")
+    assert compare.main([str(src), str(changed)]) == 1
+    assert "row 0 train/qf_loss" in capsys.readouterr().out
+    t = header.split(",").index("time/total_s")  # timings are ignored
+    cells = first.split(",")
+    cells[t] = "0.0"
+    changed.write_text("\n".join([header, ",".join(cells), *rest]) + "\n")
+    assert compare.main([str(src), str(changed)]) == 0

@@ -87,11 +87,18 @@ def _whose_setting(cfg: RunConfig, key: str) -> str | None:
     head = rest.split(".")[0]
     if head in mine:
         return None
-    owners = [a.name for a in ALGORITHMS.values() if head in {f.name for f in fields(_section_classes(a.name)[section])}]
+    owners = [a.name for a in ALGORITHMS.values() if head in _field_names(_section_classes(a.name)[section])]
     if not owners:
         return None
     have = ", ".join(f"{section}.{n}" for n in sorted(mine)) or "none"
-    return f"{key} is not a setting of {cfg.algo} (it belongs to {', '.join(owners)}); {cfg.algo}'s {section} settings: {have}"
+    return (
+        f"{key} is not a setting of {cfg.algo} (it belongs to {', '.join(owners)}); "
+        f"{cfg.algo}'s {section} settings: {have}"
+    )
+
+
+def _field_names(cls: type) -> set[str]:
+    return {f.name for f in fields(cls)}
 
 
 def from_dict(d: Mapping[str, Any]) -> RunConfig:

@@ -30,9 +30,7 @@ import numpy as np
 from metarelabel.data.types import STEP_FIELDS, Episodes, Transitions
 
 _INDEX_FIELDS = ("ep_start", "ep_len", "ep_id")
-TRANSITION_FIELDS: tuple[str, ...] = tuple(
-    f.name for f in fields(Transitions) if f.name in STEP_FIELDS
-)
+TRANSITION_FIELDS: tuple[str, ...] = tuple(f.name for f in fields(Transitions) if f.name in STEP_FIELDS)
 """Stored per-step fields that a sampled :class:`Transitions` carries (``reward`` is chosen by kind)."""
 _INITIAL_LOG = 64
 
@@ -266,8 +264,7 @@ class TaskReplay:
         rew = self._reward_array(reward_kind)
         flat, shape = self._flat_index(task_ids, slots)
         stored = {
-            name: self._take(self._data[name], flat, shape).astype(np.float32, copy=False)
-            for name in TRANSITION_FIELDS
+            name: self._take(self._data[name], flat, shape).astype(np.float32, copy=False) for name in TRANSITION_FIELDS
         }
         return Transitions(reward=self._take(rew, flat, shape), **stored)
 

@@ -1,8 +1,8 @@
-"""Relabeling and transfer strategies: ``relabel/base.py`` holds the contract; ``metarelabel/algorithms.py`` the names."""
+"""Relabeling and transfer strategies: the contract is in ``relabel/base.py``, the names in ``algorithms.py``."""
 
 from metarelabel.relabel.base import (
-    RelabelProbabilityConfig,
     Relabeler,
+    RelabelProbabilityConfig,
     RewardFn,
     StrategyContext,
     relabel_rewards,

@@ -28,8 +28,8 @@ from metarelabel.config.schema import ConfigError, StrategyConfig, non_negative
 from metarelabel.data.replay import TaskReplay
 from metarelabel.data.types import Episodes, MetaBatch
 from metarelabel.relabel.base import (
-    RelabelProbabilityConfig,
     Relabeler,
+    RelabelProbabilityConfig,
     StrategyContext,
     replace_slots,
     reward_diagnostics,
@@ -125,7 +125,8 @@ class EpisodeClustering(Relabeler):
         tasks = self.cell_tasks[d][:, None, :]
         obs, act, nxt = episodes.obs[s], episodes.action[s], episodes.next_obs[s]
         valid = episodes.valid[s]
-        rewards = {k: (self.ctx.reward_fn(tasks, obs, act, nxt, k) * valid).astype(np.float32) for k in fam.reward_kinds}
+        reward = self.ctx.reward_fn
+        rewards = {k: (reward(tasks, obs, act, nxt, k) * valid).astype(np.float32) for k in fam.reward_kinds}
         succ = fam.success(tasks, obs, act, nxt) & valid
         relabelled = Episodes(
             obs=obs,

@@ -27,8 +27,8 @@ import numpy as np
 from metarelabel.config.schema import StrategyConfig
 from metarelabel.data.types import Episodes, MetaBatch
 from metarelabel.relabel.base import (
-    RelabelProbabilityConfig,
     Relabeler,
+    RelabelProbabilityConfig,
     StrategyContext,
     relabel_rewards,
     replace_slots,
