@@ -237,3 +237,16 @@ def test_bare_train_is_the_main_job_and_family_alone_means_pearl():
     assert (dense.algo, type(dense.relabel).__name__) == ("pearl", "StrategyConfig")
     ser = _build_config(parse(["train", "--algo", "htr-ser"]))
     assert (ser.env.family, ser.relabel.k) == ("point-robot", 0.8)
+
+
+def test_config_json_of_the_flat_relabel_format_still_loads():
+    """config.json of checkpoint format 2 had one flat relabel section for every strategy plus its name."""
+    new = make_config("point-robot-far", algo="htr-ec", **{"relabel.k": "0.3"})
+    old = to_dict(new)
+    old["relabel"] = {
+        "strategy": "htr-ec",
+        **old["relabel"],
+        "hindsight_state": "final",  # an HTR-SER setting, which HTR-EC ignored
+        "only_unrewarded": False,
+    }
+    assert from_dict(old) == new
