@@ -1,8 +1,9 @@
-"""PEARL meta-training, top to bottom: collect -> store -> sample -> update -> evaluate -> log -> checkpoint.
+"""Meta-training, top to bottom: collect -> store -> sample -> update -> evaluate -> log -> checkpoint.
 
-:func:`train` is the one entry point; the CLI is a thin layer over it. The schedule is the reference's
-(oyster ``rl_algorithm.py::train``); the differences are that all tasks of a phase are collected together and that
-the evaluation is batched over tasks and runs (see ``docs/pearl.md``).
+:func:`train` is the one entry point; the CLI is a thin layer over it. The algorithm (``algorithms.py``) supplies the
+agent (``agents/base.py``) and the relabel/transfer strategy (``relabel/base.py``); this loop is the same for every
+method. The schedule is the reference's (oyster ``rl_algorithm.py::train``); the differences are that all tasks of
+a phase are collected together and that the evaluation is batched over tasks and runs (see ``docs/pearl.md``).
 """
 
 from __future__ import annotations

@@ -16,9 +16,9 @@ import torch
 StepDim = Literal["obs", "action", "scalar"]
 
 
-def _step(dim: StepDim, dtype: type) -> Any:
-    """A per-step field of :class:`Episodes` that the replay stores: trailing size and storage dtype."""
-    return field(metadata={"step": dim, "dtype": dtype})
+def _step(dim: StepDim, dtype: type) -> dict[str, Any]:
+    """Metadata of a per-step field of :class:`Episodes` that the replay stores: trailing size, storage dtype."""
+    return {"step": dim, "dtype": dtype}
 
 
 @dataclass(frozen=True)
@@ -39,15 +39,15 @@ class Episodes:
         valid: ``[n, L]`` bool, the step happened (False after an early termination). Valid steps form a prefix.
     """
 
-    obs: np.ndarray = _step("obs", np.float32)
-    action: np.ndarray = _step("action", np.float32)
-    pre_tanh: np.ndarray = _step("action", np.float32)
+    obs: np.ndarray = field(metadata=_step("obs", np.float32))
+    action: np.ndarray = field(metadata=_step("action", np.float32))
+    pre_tanh: np.ndarray = field(metadata=_step("action", np.float32))
     rewards: dict[str, np.ndarray] = field()
-    next_obs: np.ndarray = _step("obs", np.float32)
-    terminated: np.ndarray = _step("scalar", np.bool_)
-    truncated: np.ndarray = _step("scalar", np.bool_)
-    log_prob: np.ndarray = _step("scalar", np.float32)
-    success: np.ndarray = _step("scalar", np.bool_)
+    next_obs: np.ndarray = field(metadata=_step("obs", np.float32))
+    terminated: np.ndarray = field(metadata=_step("scalar", np.bool_))
+    truncated: np.ndarray = field(metadata=_step("scalar", np.bool_))
+    log_prob: np.ndarray = field(metadata=_step("scalar", np.float32))
+    success: np.ndarray = field(metadata=_step("scalar", np.bool_))
     valid: np.ndarray = field()
 
     @property
