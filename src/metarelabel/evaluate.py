@@ -107,7 +107,7 @@ def adapt_online(
             z = prior.sample(rng.torch)
         eps = rollout(env, agent, slot_tasks, z, family.horizon, rng, deterministic=cfg.deterministic)
         returns[:, k] = (eps.rewards[eval_reward] * eps.valid).sum(1)
-        success[:, k] = (eps.success & eps.valid).any(1)
+        success[:, k] = family.episode_success(eps.success, eps.valid)
         pending.append(eps)
     shape = (n_tasks, cfg.num_evals, n_traj)
     return AdaptationResult(returns.reshape(shape), success.reshape(shape))

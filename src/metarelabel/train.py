@@ -174,7 +174,7 @@ class Trainer:
                 self.enc_buffer.add(task_ids, eps)
             self.relabeler.observe(task_ids, eps)
             self.env_steps += int(eps.valid.sum())
-            hit = (eps.success & eps.valid).any(1)
+            hit = self.family.episode_success(eps.success, eps.valid)
             self.collect_hits[0] += int(hit.sum())
             self.collect_hits[1] += len(task_ids)
             self.found[task_ids[hit]] = True

@@ -153,6 +153,18 @@ class TaskFamily(ABC):
     def success(self, tasks: np.ndarray, obs: np.ndarray, action: np.ndarray, next_obs: np.ndarray) -> np.ndarray:
         """``[...]`` bool: whether each transition ends inside its task's success region."""
 
+    def episode_success(self, step_success: np.ndarray, valid: np.ndarray) -> np.ndarray:
+        """``[n]`` bool: whether each of ``n`` episodes solved its task, from its per-step :meth:`success`.
+
+        Args:
+            step_success: ``[n, L]`` bool, :meth:`success` of every step (False on padded steps).
+            valid: ``[n, L]`` bool prefix mask of the steps that happened.
+
+        The default, "some step entered the success region", is the goal-reaching papers' definition. A family
+        whose task is to *keep* a state (tracking a velocity) overrides this (``docs/envs.md``).
+        """
+        return (np.asarray(step_success, bool) & np.asarray(valid, bool)).any(axis=-1)
+
     @abstractmethod
     def hindsight_task(self, obs: np.ndarray, action: np.ndarray, next_obs: np.ndarray) -> np.ndarray:
         """``[..., task_dim]``: the task that each transition achieved (its success region contains ``next_obs``).
