@@ -71,7 +71,7 @@ class RandomTaskRelabeling(Relabeler):
         else:
             relabel[:] = False
         tasks = c.train_tasks[task_ids]  # the slot's task is its own: only the data is borrowed
-        info = reward_diagnostics(rl, relabel, tasks)
+        info = reward_diagnostics(self.ctx, rl, relabel, tasks)
         info["relabel/k"] = self.cfg.k_at(iteration)
         return MetaBatch(task_ids, tasks, relabel, rl, context), info
 

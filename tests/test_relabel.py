@@ -52,7 +52,7 @@ def straight_episodes(ends: np.ndarray, length: int = 4) -> Episodes:
         terminated=z,
         truncated=trunc,
         log_prob=zf,
-        success=z,
+        success=FAM.success(tasks, obs, act, nxt),
         valid=~z,
     )
 
@@ -102,7 +102,7 @@ def test_ser_k1_relabels_every_slot_under_the_final_state():
         np.testing.assert_allclose(part.reward, np.where(d <= 0.2, 1 - d, 0.0), atol=1e-6)
     # the final transition reaches the hindsight goal exactly: some reward 1.0 appears in a batch of 16 of 4 steps
     assert np.isclose(batch.rl.reward, 1.0).any()
-    assert info["relabel/hindsight_reward_share"] == 1.0
+    assert info["relabel/hindsight_success_share"] == 1.0
     np.testing.assert_allclose(info["relabel/task_distance"], np.mean([0.4, 0.8, 0.8, 0.4]), atol=1e-6)
 
 
@@ -228,3 +228,25 @@ def test_collect_metrics_count_episodes_that_reach_their_true_goal(success_radiu
     assert tr.collect_hits[1] == 4 * 2 + 2 * 3
     assert m["collect/success_episodes"] == expected
     assert m["collect/train_tasks_found"] == expected
+
+
+@pytest.mark.parametrize("family", ["ant-goal-semicircle", "wheeled-goal", "cheetah-vel"])
+def test_rewarded_means_success_not_nonzero_reward(family):
+    """On these families the sparse reward is non-zero on (nearly) every step (a survive bonus or a control cost),
+    so `reward != 0` would call every task rewarded after one episode and HTR-SER's only_unrewarded would never
+    relabel. "Rewarded" is the family's success test instead, for the flag and for the Fig. 10 diagnostics."""
+    from metarelabel.train import Trainer
+
+    overrides = {**TINY, "reward.rl": "sparse", "reward.context": "sparse", "reward.eval": "sparse"}
+    cfg = apply_overrides(make_config(family, algo="htr-ser"), {**overrides, "relabel.only_unrewarded": "true"})
+    tr = Trainer.create(cfg)
+    tr.collect_iteration()
+    rl = tr.rl_buffer.sample(np.arange(4), 64, np.random.default_rng(0), "sparse")
+    assert (rl.reward != 0).mean() > 0.9, "the premise: sparse rewards are non-zero almost everywhere"
+    np.testing.assert_array_equal(tr.relabeler.true_rewarded, tr.found)  # both from the success test
+    assert not tr.relabeler.true_rewarded.all()
+    batch, info = tr.relabeler.sample(np.arange(4), np.random.default_rng(1), 0)
+    true_slots = ~batch.relabeled
+    success = tr.family.success(batch.tasks[:, None], batch.rl.obs, batch.rl.action, batch.rl.next_obs)
+    assert info["relabel/success_true"] == pytest.approx(success[true_slots].sum() / success.size)
+    assert info["relabel/success_true"] < 0.5 < (batch.rl.reward[true_slots] != 0).mean()

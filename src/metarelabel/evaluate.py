@@ -1,19 +1,21 @@
 """PEARL's online-adaptation evaluation protocol (oyster ``collect_paths``), all tasks and runs in parallel.
 
-For each task and each of ``num_evals`` runs: start from the prior and an empty context; play
-``ceil(num_steps_per_eval / horizon)`` trajectories; z is redrawn before every trajectory; the first
-``num_exp_traj_eval`` trajectories draw z from the prior (posterior-sampling exploration), every later one from the
-posterior of all the context gathered so far in that run. Returns are in the ``eval`` reward kind, the context
-carries the ``context`` reward kind.
+For each task and each of ``num_evals`` runs: start from the prior and an empty context; play whole trajectories
+until the run has at least ``num_steps_per_eval`` transitions (as oyster: a run on a family whose episodes end
+early plays more trajectories; on a family without early termination it plays ``ceil(num_steps_per_eval /
+horizon)``); z is redrawn before every trajectory; the first ``num_exp_traj_eval`` trajectories draw z from the
+prior (posterior-sampling exploration), every later one from the agent's belief given all the context gathered so
+far in that run. Returns are in the ``eval`` reward kind, the context carries the ``context`` reward kind.
 
 Reported per task set (``test`` = held-out tasks, ``train`` = train tasks drawn with replacement, as the
 reference; reported apart):
 
 * ``AverageReturn_all_{test,train}_tasks``: mean over tasks of the mean over runs of the **last** trajectory's
   return (the reference's column);
-* ``eval_{set}/return_ep{k}``: the same for every adaptation trajectory ``k`` (the online curve);
-* ``eval_{set}/success_last``: share of runs whose last trajectory entered the success region;
-* ``eval_{set}/success_any``: share of runs that entered it in any trajectory.
+* ``eval_{set}/return_ep{k}``: the mean return of adaptation trajectory ``k`` (the online curve), for the
+  ``ceil(num_steps_per_eval / horizon)`` trajectories that every run plays;
+* ``eval_{set}/success_last``: share of runs whose last trajectory succeeded (``TaskFamily.episode_success``);
+* ``eval_{set}/success_any``: share of runs with a successful trajectory.
 """
 
 from __future__ import annotations
@@ -34,21 +36,66 @@ from metarelabel.envs.base import BatchedEnv, TaskFamily, TaskSplit
 
 @dataclass(frozen=True)
 class AdaptationResult:
-    """Raw results of online adaptation: ``[n_tasks, num_evals, n_traj]`` arrays."""
+    """Raw results of online adaptation: ``[n_tasks, num_evals, n_traj]`` arrays.
+
+    Runs may play different numbers of trajectories (on families whose episodes end early): ``played`` marks the
+    trajectories a run played; the others have return NaN and success False. ``n_nominal`` trajectories, the
+    protocol's ``ceil(num_steps_per_eval / horizon)``, are played by every run.
+    """
 
     returns: np.ndarray
     success: np.ndarray
+    played: np.ndarray
+    n_nominal: int
+
+    @property
+    def last_return(self) -> np.ndarray:
+        """``[n_tasks, num_evals]`` return of each run's last trajectory."""
+        return np.take_along_axis(self.returns, self._last[..., None], -1)[..., 0]
+
+    @property
+    def last_success(self) -> np.ndarray:
+        """``[n_tasks, num_evals]`` whether each run's last trajectory succeeded."""
+        return np.take_along_axis(self.success, self._last[..., None], -1)[..., 0]
+
+    @property
+    def any_success(self) -> np.ndarray:
+        """``[n_tasks, num_evals]`` whether some trajectory of each run succeeded."""
+        return (self.success & self.played).any(-1)
+
+    @property
+    def curve(self) -> np.ndarray:
+        """``[n_nominal]`` mean return of each of the trajectories every run plays."""
+        return self.returns[..., : self.n_nominal].mean(axis=(0, 1))
+
+    @property
+    def _last(self) -> np.ndarray:
+        return self.played.sum(-1) - 1
 
     def summary(self, prefix: str, legacy_name: str) -> dict[str, float]:
         """Flat scalars (see the module docstring)."""
-        per_traj = self.returns.mean(axis=(0, 1))
-        out = {legacy_name: float(self.returns[..., -1].mean(axis=1).mean())}
+        per_traj = self.curve
+        out = {legacy_name: float(self.last_return.mean(axis=1).mean())}
         for k, r in enumerate(per_traj):
             out[f"{prefix}/return_ep{k + 1:02d}"] = float(r)
         out[f"{prefix}/return_first"] = float(per_traj[0])
-        out[f"{prefix}/success_last"] = float(self.success[..., -1].mean())
-        out[f"{prefix}/success_any"] = float(self.success.any(-1).mean())
+        out[f"{prefix}/success_last"] = float(self.last_success.mean())
+        out[f"{prefix}/success_any"] = float(self.any_success.mean())
         return out
+
+    def to_json(self) -> dict[str, list]:
+        """``returns`` and ``success`` as nested lists, ``None`` where a run played no such trajectory."""
+
+        def nested(a: np.ndarray, cast: type) -> list:
+            return [
+                [
+                    [cast(v) if p else None for v, p in zip(run, prun, strict=True)]
+                    for run, prun in zip(t, pt, strict=True)
+                ]
+                for t, pt in zip(a, self.played, strict=True)
+            ]
+
+        return {"returns": nested(self.returns, float), "success": nested(self.success, bool)}
 
 
 def episode_context(eps: Episodes, reward_kind: str, device: torch.device) -> TorchTransitions:
@@ -89,28 +136,39 @@ def adapt_online(
     if env.n != n:
         raise ValueError(f"env has {env.n} slots, evaluation needs {n}")
     slot_tasks = np.repeat(tasks, cfg.num_evals, axis=0)
-    n_traj = math.ceil(cfg.num_steps_per_eval / family.horizon)
     belief = agent.online_belief(n)
-    returns = np.zeros((n, n_traj))
-    success = np.zeros((n, n_traj), bool)
+    returns: list[np.ndarray] = []
+    success: list[np.ndarray] = []
+    played: list[np.ndarray] = []
+    steps = np.zeros(n, np.int64)  # transitions each run has played
     prior = agent.prior(n)
-    pending: list[Episodes] = []
-    for k in range(n_traj):
+    pending: list[tuple[Episodes, np.ndarray]] = []
+    k = 0
+    while (active := steps < cfg.num_steps_per_eval).any():
         if k >= cfg.num_exp_traj_eval:
             # fold the trajectories gathered since the last inference into the running belief
-            for eps in pending:
-                valid = torch.from_numpy(eps.valid).to(agent.device)
+            for eps, was_active in pending:
+                valid = torch.from_numpy(eps.valid & was_active[:, None]).to(agent.device)
                 belief.observe(episode_context(eps, context_reward, agent.device), valid)
             pending = []
             z = belief.current().sample(rng.torch)
         else:
             z = prior.sample(rng.torch)
+        # every slot steps (one batched env); the trajectories of runs that already have enough are discarded
         eps = rollout(env, agent, slot_tasks, z, family.horizon, rng, deterministic=cfg.deterministic)
-        returns[:, k] = (eps.rewards[eval_reward] * eps.valid).sum(1)
-        success[:, k] = family.episode_success(eps.success, eps.valid)
-        pending.append(eps)
-    shape = (n_tasks, cfg.num_evals, n_traj)
-    return AdaptationResult(returns.reshape(shape), success.reshape(shape))
+        returns.append(np.where(active, (eps.rewards[eval_reward] * eps.valid).sum(1).astype(np.float64), np.nan))
+        success.append(family.episode_success(eps.success, eps.valid) & active)
+        played.append(active)
+        steps += np.where(active, eps.valid.sum(1), 0)
+        pending.append((eps, active))
+        k += 1
+    shape = (n_tasks, cfg.num_evals, k)
+    return AdaptationResult(
+        np.stack(returns, -1).reshape(shape),
+        np.stack(success, -1).reshape(shape),
+        np.stack(played, -1).reshape(shape),
+        math.ceil(cfg.num_steps_per_eval / family.horizon),
+    )
 
 
 def evaluate_train_test(

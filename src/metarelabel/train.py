@@ -156,30 +156,37 @@ class Trainer:
     def collect(self, task_ids: np.ndarray, n_steps: int, use_posterior: bool, add_to_enc: bool) -> None:
         """oyster ``collect_data`` for several tasks at once.
 
-        Collects ``ceil(n_steps / horizon)`` trajectories per task. z is redrawn before every trajectory; the first
-        comes from the prior; with ``use_posterior`` each later one comes from the posterior inferred from a fresh
-        ``embedding_batch_size`` context sample of the task's encoder buffer.
+        Collects whole trajectories of each task until it has at least ``n_steps`` new transitions (oyster's
+        sampler: on a family whose episodes end early, more trajectories than ``ceil(n_steps / horizon)``). The
+        tasks that still need data play together, one trajectory per task per round. z is redrawn before every
+        trajectory; the first comes from the prior; with ``use_posterior`` each later one comes from the posterior
+        inferred from a fresh ``embedding_batch_size`` context sample of the task's encoder buffer.
         """
         if n_steps <= 0:
             return
         h = self.family.horizon
-        env = self.envs.get(len(task_ids))
-        tasks = self.split.train[task_ids]
-        post = self.agent.prior(len(task_ids))
-        for _ in range(math.ceil(n_steps / h)):
-            z = post.sample(self.rngs.act)
-            eps = rollout(env, self.agent, tasks, z, h, self.act_rng)
-            self.rl_buffer.add(task_ids, eps)
+        collected = np.zeros(len(task_ids), np.int64)
+        players = np.arange(len(task_ids))  # positions in task_ids that play the next trajectory
+        belief, belief_rows = self.agent.prior(len(task_ids)), players
+        while players.size:
+            z = belief.sample(self.rngs.act)
+            if belief_rows.size != players.size:  # some tasks have enough: act with the others' latents
+                z = z[torch.as_tensor(np.searchsorted(belief_rows, players), device=z.device)]
+            ids = task_ids[players]
+            eps = rollout(self.envs.get(len(ids)), self.agent, self.split.train[ids], z, h, self.act_rng)
+            self.rl_buffer.add(ids, eps)
             if add_to_enc:
-                self.enc_buffer.add(task_ids, eps)
-            self.relabeler.observe(task_ids, eps)
+                self.enc_buffer.add(ids, eps)
+            self.relabeler.observe(ids, eps)
             self.env_steps += int(eps.valid.sum())
             hit = self.family.episode_success(eps.success, eps.valid)
             self.collect_hits[0] += int(hit.sum())
-            self.collect_hits[1] += len(task_ids)
-            self.found[task_ids[hit]] = True
+            self.collect_hits[1] += len(ids)
+            self.found[ids[hit]] = True
+            collected[players] += eps.lengths
             if use_posterior:
-                post = self.infer_from_buffer(task_ids)
+                belief, belief_rows = self.infer_from_buffer(ids), players
+            players = players[collected[players] < n_steps]
 
     @torch.no_grad()
     def infer_from_buffer(self, task_ids: np.ndarray) -> Belief:
@@ -401,10 +408,9 @@ def format_eval_table(results: dict[str, AdaptationResult]) -> str:
         f"{'tasks':<6} {'n':>3} {'return ep1':>11} {'return last':>12} {'success last':>13} {'success any':>12}",
     ]
     for name, res in results.items():
-        per_traj = res.returns.mean(axis=(0, 1))
         lines.append(
-            f"{name:<6} {res.returns.shape[0]:>3} {per_traj[0]:>11.3f} {per_traj[-1]:>12.3f} "
-            f"{res.success[..., -1].mean():>13.1%} {res.success.any(-1).mean():>12.1%}"
+            f"{name:<6} {res.returns.shape[0]:>3} {res.curve[0]:>11.3f} {res.last_return.mean():>12.3f} "
+            f"{res.last_success.mean():>13.1%} {res.any_success.mean():>12.1%}"
         )
     return "\n".join(lines)
 
@@ -420,8 +426,8 @@ def eval_json(results: dict[str, AdaptationResult], row: dict[str, float], cfg: 
             "eval_reward": cfg.reward.eval,
         },
         "summary": row,
-        "returns": {k: v.returns.tolist() for k, v in results.items()},
-        "success": {k: v.success.tolist() for k, v in results.items()},
+        "returns": {k: v.to_json()["returns"] for k, v in results.items()},
+        "success": {k: v.to_json()["success"] for k, v in results.items()},
     }
 
 

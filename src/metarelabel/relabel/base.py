@@ -193,17 +193,25 @@ def replace_slots(batch: Transitions, mask: np.ndarray, rows: Transitions) -> Tr
     return Transitions(**out)  # type: ignore[arg-type]
 
 
-def reward_diagnostics(rl: Transitions, relabeled: np.ndarray, tasks: np.ndarray) -> dict[str, float]:
-    """Diagnostics of the paper's Figs. 9-10: relabelled-task distance and where non-zero reward comes from."""
-    nonzero = np.asarray(rl.reward) != 0
-    n_hind = float(nonzero[relabeled].sum())
-    n_true = float(nonzero[~relabeled].sum())
+def reward_diagnostics(
+    ctx: StrategyContext, rl: Transitions, relabeled: np.ndarray, tasks: np.ndarray
+) -> dict[str, float]:
+    """Diagnostics of HTR's Figs. 9-10: relabelled-task distance and where the rewarded transitions come from.
+
+    A transition is *rewarded* when it ends inside the success region of its slot's task (``family.success``):
+    that is where the sparse reward pays. Counting ``reward != 0`` instead would count every transition on
+    families whose sparse reward carries a survive bonus or a control cost (ant-goal-semicircle, wheeled-goal,
+    sparse cheetah-vel), and every transition of a dense RL reward.
+    """
+    rewarded = np.asarray(ctx.family.success(tasks[:, None, :], rl.obs, rl.action, rl.next_obs), bool)
+    n_hind = float(rewarded[relabeled].sum())
+    n_true = float(rewarded[~relabeled].sum())
     total = n_hind + n_true
     out = {
         "relabel/fraction": float(relabeled.mean()),
-        "relabel/nonzero_reward_hindsight": n_hind / nonzero.size,
-        "relabel/nonzero_reward_true": n_true / nonzero.size,
-        "relabel/hindsight_reward_share": n_hind / total if total > 0 else 0.0,
+        "relabel/success_hindsight": n_hind / rewarded.size,
+        "relabel/success_true": n_true / rewarded.size,
+        "relabel/hindsight_success_share": n_hind / total if total > 0 else 0.0,
     }
     out["relabel/task_distance"] = (
         float(np.linalg.norm(tasks[relabeled], axis=-1).mean()) if relabeled.any() else float("nan")

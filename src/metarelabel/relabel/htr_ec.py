@@ -158,7 +158,7 @@ class EpisodeClustering(Relabeler):
             rl = replace_slots(rl, relabel, self.buffers.sample(rows, v.batch_size, self.rng, v.rl_reward))
             ctx = replace_slots(ctx, relabel, self.buffers.sample(rows, v.context_size, self.rng, v.context_reward))
             tasks[relabel] = self.cell_tasks[rows]
-        info = reward_diagnostics(rl, relabel, tasks)
+        info = reward_diagnostics(self.ctx, rl, relabel, tasks)
         info["relabel/k"] = k
         info["relabel/ec_cells"] = float(filled.size)
         return MetaBatch(task_ids, tasks, relabel, rl, ctx), info

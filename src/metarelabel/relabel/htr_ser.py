@@ -9,8 +9,9 @@ Settings (:class:`SERConfig`):
 * ``relabel.hindsight_state = "final"``: the task achieved by the episode's last transition;
   ``"future"``: the task achieved by a uniformly random transition of the episode (HER's "future" strategy seen
   from the episode's start).
-* ``relabel.only_unrewarded``: relabel only slots whose task has never received a non-zero true reward in the
-  training data collected so far (paper §4.4).
+* ``relabel.only_unrewarded``: relabel only slots whose task has never been rewarded in the training data collected
+  so far (paper §4.4). "Rewarded" means an episode entered the true task's success region (where the sparse reward
+  pays), not ``reward != 0``, which a survive bonus or a control cost would make true on every step.
 * ``relabel.k_anneal_iterations``: anneal K linearly to 0 over that many iterations (paper §4.4).
 
 Note: the paper's Algorithm 1 writes the test as ``p_h >= K`` (relabel with probability 1 - K) while its text and
@@ -44,7 +45,7 @@ class SERConfig(RelabelProbabilityConfig):
     hindsight_state: Literal["final", "future"] = "final"
     """Hindsight task from the episode's last transition (final) or a uniformly random one (future)."""
     only_unrewarded: bool = False
-    """Relabel only tasks whose collected data never held a non-zero true reward (HTR §4.4)."""
+    """Relabel only tasks none of whose collected episodes entered the true success region yet (HTR §4.4)."""
 
 
 class SingleEpisodeRelabeling(Relabeler):
@@ -58,10 +59,12 @@ class SingleEpisodeRelabeling(Relabeler):
     def __init__(self, cfg: StrategyConfig, ctx: StrategyContext) -> None:
         super().__init__(cfg, ctx)
         self.true_rewarded = np.zeros(len(self.ctx.train_tasks), dtype=bool)
-        """[n_train] the task's collected data contains a non-zero true reward (of the RL reward kind)."""
+        """[n_train] some collected episode of the task entered its true success region."""
 
     def observe(self, task_ids: np.ndarray, episodes: Episodes) -> None:
-        got = ((episodes.rewards[self.ctx.rl_reward] != 0) & episodes.valid).any(axis=1)
+        # "rewarded" = entered the true task's success region, where the sparse reward pays (not reward != 0: a
+        # survive bonus or a control cost makes every sparse reward non-zero on some families)
+        got = (episodes.success & episodes.valid).any(axis=1)
         np.logical_or.at(self.true_rewarded, task_ids, got)
 
     def sample(
@@ -95,7 +98,7 @@ class SingleEpisodeRelabeling(Relabeler):
             rl = replace_slots(rl, relabel, rl_h)
             ctx = replace_slots(ctx, relabel, ctx_h)
             tasks[relabel] = hind
-        info = reward_diagnostics(rl, relabel, tasks)
+        info = reward_diagnostics(self.ctx, rl, relabel, tasks)
         info["relabel/k"] = k
         return MetaBatch(task_ids, tasks, relabel, rl, ctx), info
 
