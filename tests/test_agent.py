@@ -346,3 +346,53 @@ def test_full_state_round_trip_restores_networks_and_optimizers():
     ib = b.update(batch, torch.Generator().manual_seed(1))
     for k in ia:
         torch.testing.assert_close(ia[k], ib[k])
+
+
+@pytest.mark.parametrize(("init", "first_bound"), [("rlkit", 1 / math.sqrt(200)), ("fan_in", 1 / math.sqrt(5))])
+def test_init_hidden_bounds_follow_rlkit_or_fan_in(init, first_bound):
+    """rlkit's fanin_init takes size[0] of an nn.Linear weight ([out, in]): bound 1/sqrt(out) = 0.0707 for a 5-input,
+    200-unit layer; "fan_in" gives 1/sqrt(in) = 0.447. Output layers stay +-3e-3, policy heads +-1e-3, in both."""
+    assert first_bound == pytest.approx({"rlkit": 0.0707, "fan_in": 0.4472}[init], abs=1e-4)
+
+    def near_bound(w: torch.Tensor, bound: float) -> None:  # U(-b, b): max |w| <= b, and close to b for 1000+ draws
+        m = float(w.detach().abs().max())
+        assert 0.98 * bound < m <= bound
+
+    # PEARL's encoder on the point robot: context (s, a, r) = 5 inputs, 3 x 200 hidden units
+    agent = PearlAgent(2, 2, AgentConfig(init=init), torch.device("cpu"), torch.Generator().manual_seed(0))
+    near_bound(agent.encoder.hidden[0].weight, first_bound)
+    near_bound(agent.encoder.hidden[1].weight, 1 / math.sqrt(200))  # 200 -> 200: the same bound in both schemes
+    assert torch.all(agent.encoder.hidden[0].bias == 0.1)
+    assert agent.encoder.out.weight.abs().max() <= 3e-3 and agent.encoder.out.bias.abs().max() <= 3e-3
+    near_bound(agent.encoder.out.weight, 3e-3)
+    # the 300-unit nets: input obs + z = 7 (policy, V) and obs + action + z = 9 (twin Q)
+    policy_bound = {"rlkit": 1 / math.sqrt(300), "fan_in": 1 / math.sqrt(7)}[init]
+    near_bound(agent.policy.net.hidden[0].weight, policy_bound)
+    near_bound(agent.vf.hidden[0].weight, policy_bound)
+    near_bound(agent.qf.weights[0], {"rlkit": 1 / math.sqrt(300), "fan_in": 1 / math.sqrt(9)}[init])
+    assert torch.all(agent.qf.biases[0] == 0.1)
+    for head in (agent.policy.net.out, agent.policy.log_std_head):
+        near_bound(head.weight, 1e-3)
+        assert head.bias.abs().max() <= 1e-3
+    near_bound(agent.qf.weights[-1], 3e-3)
+    near_bound(agent.vf.out.weight, 3e-3)
+    torch.testing.assert_close(agent.target_vf.hidden[0].weight, agent.vf.hidden[0].weight)
+
+    # the building blocks directly: a 5-input 200-unit first layer
+    g = torch.Generator().manual_seed(1)
+    near_bound(MLP(5, 10, [200, 200], g, init=init).hidden[0].weight, first_bound)
+    ens = EnsembleMLP(2, 5, 1, [200, 200], g, init=init)
+    for m in range(2):
+        near_bound(ens.weights[0][m], first_bound)
+    pol = TanhGaussianPolicy(5, 2, [200, 200], g, init=init)
+    near_bound(pol.net.hidden[0].weight, first_bound)
+    assert pol.net.out.weight.abs().max() <= 1e-3 and pol.log_std_head.weight.abs().max() <= 1e-3
+
+
+def test_init_default_is_rlkit_and_schemes_draw_the_same_numbers():
+    """The default is the reference's; the schemes differ only in scale (same draws, same order)."""
+    assert AgentConfig().init == "rlkit"
+    a = MLP(5, 3, [200], torch.Generator().manual_seed(0))
+    b = MLP(5, 3, [200], torch.Generator().manual_seed(0), init="fan_in")
+    torch.testing.assert_close(a.hidden[0].weight * math.sqrt(200), b.hidden[0].weight * math.sqrt(5))
+    torch.testing.assert_close(a.out.weight, b.out.weight)

@@ -1,7 +1,11 @@
 """Networks of PEARL: MLPs, a batched ensemble MLP for the twin Q, the tanh-Gaussian policy.
 
-Initialisation follows the reference (rlkit): hidden layers use fan-in uniform weights ``U(-1/sqrt(fan_in), ...)``
-and bias 0.1; the output layer is ``U(-3e-3, 3e-3)`` (weights and bias), the policy heads ``U(-1e-3, 1e-3)``.
+Initialisation follows the reference (rlkit) by default (``init="rlkit"``, ``agent.init``): hidden layers get
+``U(-b, b)`` weights and bias 0.1; the output layer is ``U(-3e-3, 3e-3)`` (weights and bias), the policy heads
+``U(-1e-3, 1e-3)``. rlkit's ``fanin_init`` takes ``size[0]`` of the weight, which for an ``nn.Linear`` (``[out, in]``)
+is the *output* size: so ``b = 1/sqrt(out_features)``, not ``1/sqrt(in_features)`` as its name suggests (a 5-input,
+200-unit layer gets 0.071, not 0.447). ``init="fan_in"`` gives ``b = 1/sqrt(in_features)``, this library's scheme
+before the option existed. Both schemes draw the same numbers in the same order, only scaled differently.
 All randomness comes from an explicit ``torch.Generator``.
 """
 
@@ -10,6 +14,7 @@ from __future__ import annotations
 import math
 from collections.abc import Sequence
 from dataclasses import dataclass
+from typing import Literal
 
 import torch
 from torch import nn
@@ -17,9 +22,23 @@ from torch.nn import functional as F
 
 LOG_STD_MIN, LOG_STD_MAX = -20.0, 2.0
 
+Init = Literal["rlkit", "fan_in"]
+"""Hidden-layer weight bound: ``rlkit`` 1/sqrt(out_features) (the reference), ``fan_in`` 1/sqrt(in_features)."""
 
-def _fanin_init_(weight: torch.Tensor, fan_in: int, gen: torch.Generator | None) -> None:
-    bound = 1.0 / math.sqrt(fan_in)
+
+def hidden_bound(in_features: int, out_features: int, init: Init) -> float:
+    """The bound ``b`` of a hidden layer's ``U(-b, b)`` weights under ``init`` (see the module docstring)."""
+    if init == "rlkit":
+        return 1.0 / math.sqrt(out_features)
+    if init == "fan_in":
+        return 1.0 / math.sqrt(in_features)
+    raise ValueError(f"init must be 'rlkit' or 'fan_in', got {init!r}")
+
+
+def _hidden_init_(
+    weight: torch.Tensor, in_features: int, out_features: int, init: Init, gen: torch.Generator | None
+) -> None:
+    bound = hidden_bound(in_features, out_features, init)
     with torch.no_grad():
         weight.uniform_(-bound, bound, generator=gen)
 
@@ -30,7 +49,7 @@ def _uniform_(t: torch.Tensor, bound: float, gen: torch.Generator | None) -> Non
 
 
 class MLP(nn.Module):
-    """ReLU MLP ``in -> hidden... -> out`` with rlkit initialisation."""
+    """ReLU MLP ``in -> hidden... -> out``, initialised as rlkit by default (``init``, see the module docstring)."""
 
     def __init__(
         self,
@@ -39,13 +58,14 @@ class MLP(nn.Module):
         hidden: Sequence[int],
         gen: torch.Generator | None = None,
         init_w: float = 3e-3,
+        init: Init = "rlkit",
     ) -> None:
         super().__init__()
         layers: list[nn.Linear] = []
         d = in_dim
         for h in hidden:
             lin = nn.Linear(d, h)
-            _fanin_init_(lin.weight, d, gen)
+            _hidden_init_(lin.weight, d, h, init, gen)
             nn.init.constant_(lin.bias, 0.1)
             layers.append(lin)
             d = h
@@ -67,7 +87,7 @@ class EnsembleMLP(nn.Module):
     """``E`` independent ReLU MLPs evaluated as one batched matmul per layer (used for the twin Q).
 
     Weights are ``[E, in, out]``; the input ``[N, in]`` is shared by all members and the output is ``[E, N, out]``.
-    Each member is initialised exactly as an :class:`MLP` would be.
+    Each member is initialised exactly as an :class:`MLP` would be (the same ``init`` bounds, by layer sizes).
     """
 
     def __init__(
@@ -78,6 +98,7 @@ class EnsembleMLP(nn.Module):
         hidden: Sequence[int],
         gen: torch.Generator | None = None,
         init_w: float = 3e-3,
+        init: Init = "rlkit",
     ) -> None:
         super().__init__()
         self.n_members = n_members
@@ -93,7 +114,7 @@ class EnsembleMLP(nn.Module):
                     _uniform_(w[m], init_w, gen)
                     _uniform_(b[m], init_w, gen)
                 else:
-                    _fanin_init_(w[m], d_in, gen)
+                    _hidden_init_(w[m], d_in, d_out, init, gen)
                     b[m].fill_(0.1)
             self.weights.append(nn.Parameter(w))
             self.biases.append(nn.Parameter(b))
@@ -133,9 +154,16 @@ class PolicyOutput:
 class TanhGaussianPolicy(nn.Module):
     """``pi(a | s, z)``: a Gaussian squashed by tanh, actions in ``[-1, 1]``."""
 
-    def __init__(self, in_dim: int, action_dim: int, hidden: Sequence[int], gen: torch.Generator | None = None):
+    def __init__(
+        self,
+        in_dim: int,
+        action_dim: int,
+        hidden: Sequence[int],
+        gen: torch.Generator | None = None,
+        init: Init = "rlkit",
+    ):
         super().__init__()
-        self.net = MLP(in_dim, action_dim, hidden, gen, init_w=1e-3)
+        self.net = MLP(in_dim, action_dim, hidden, gen, init_w=1e-3, init=init)
         last = hidden[-1] if hidden else in_dim
         self.log_std_head = nn.Linear(last, action_dim)
         _uniform_(self.log_std_head.weight, 1e-3, gen)

@@ -49,11 +49,12 @@ class PearlAgent(Agent):
         z = cfg.latent_dim
         hidden = [cfg.net_size] * cfg.n_layers
         enc_out = 2 * z if cfg.use_information_bottleneck else z
-        self.encoder = MLP(self.ctx_dim, enc_out, cfg.encoder_hidden, generator)
-        self.policy = TanhGaussianPolicy(obs_dim + z, action_dim, hidden, generator)
-        self.qf = EnsembleMLP(2, obs_dim + action_dim + z, 1, hidden, generator)
-        self.vf = MLP(obs_dim + z, 1, hidden, generator)
-        self.target_vf = MLP(obs_dim + z, 1, hidden, generator)
+        init = cfg.init  # hidden-layer weight bounds: rlkit's 1/sqrt(out) or 1/sqrt(in) (agents/networks.py)
+        self.encoder = MLP(self.ctx_dim, enc_out, cfg.encoder_hidden, generator, init=init)
+        self.policy = TanhGaussianPolicy(obs_dim + z, action_dim, hidden, generator, init=init)
+        self.qf = EnsembleMLP(2, obs_dim + action_dim + z, 1, hidden, generator, init=init)
+        self.vf = MLP(obs_dim + z, 1, hidden, generator, init=init)
+        self.target_vf = MLP(obs_dim + z, 1, hidden, generator, init=init)
         self.target_vf.load_state_dict(self.vf.state_dict())
         self.target_vf.requires_grad_(False)
         self.to(device)

@@ -84,6 +84,12 @@ class AgentConfig:
     """Weight of mean(pre-tanh action^2) summed over action dims in the policy loss."""
     precision: Literal["fp32", "bf16"] = "fp32"
     """Gradient-step matmuls in fp32, or bf16 under autocast (weights, losses, optimizer stay fp32; performance.md)."""
+    init: Literal["rlkit", "fan_in"] = "rlkit"
+    """Bound b of the hidden layers' U(-b, b) weights (bias 0.1 in both). ``rlkit`` (the reference's
+    ``ptu.fanin_init``): it takes ``size[0]`` of an ``nn.Linear`` weight, which is ``[out, in]``, so despite its name
+    b = 1/sqrt(out_features) (a 5-input, 200-unit layer gets 0.071). ``fan_in``: b = 1/sqrt(in_features) (0.447
+    there), this library's scheme before the option existed. Output layers U(+-3e-3) and policy heads U(+-1e-3) in
+    both."""
 
     def check(self) -> None:
         """Raise :class:`ConfigError` ``"<field>: <what is wrong>"`` for an out-of-range setting."""
@@ -96,6 +102,8 @@ class AgentConfig:
             raise ConfigError(f"soft_target_tau: must be in (0, 1], got {self.soft_target_tau!r}")
         for i, h in enumerate(self.encoder_hidden):
             positive(f"encoder_hidden[{i}]", h)
+        if self.init not in ("rlkit", "fan_in"):
+            raise ConfigError(f"init: must be 'rlkit' or 'fan_in', got {self.init!r}")
 
 
 @dataclass(frozen=True)
