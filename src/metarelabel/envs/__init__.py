@@ -9,8 +9,8 @@ Importing this package registers the Gymnasium ids of :data:`~metarelabel.envs.r
 * *shared modules*, which define no registered family: :mod:`~metarelabel.envs.base` (the interface and
   :data:`~metarelabel.envs.base.CAPABILITIES`), :mod:`~metarelabel.envs.helpers` (validators, shape checks, the
   goal-reward term and other pure helpers every family uses), :mod:`~metarelabel.envs.mujoco_base` (the batched
-  MuJoCo base, model loading, the health check), :mod:`~metarelabel.envs.mixins` (negated joints, randomised
-  dynamics), :mod:`~metarelabel.envs.gym_env` (the Gymnasium wrapper);
+  MuJoCo base, model loading, the health check), :mod:`~metarelabel.envs.mixins` (sustained episode success,
+  negated joints, randomised dynamics), :mod:`~metarelabel.envs.gym_env` (the Gymnasium wrapper);
 * *family modules*: :mod:`~metarelabel.envs.point_robot`, :mod:`~metarelabel.envs.cheetah`,
   :mod:`~metarelabel.envs.ant`, :mod:`~metarelabel.envs.humanoid`, :mod:`~metarelabel.envs.rand_params`,
   :mod:`~metarelabel.envs.wheeled`, :mod:`~metarelabel.envs.reacher3d`.

@@ -10,6 +10,7 @@ relabeling strategy needs from an environment goes through this interface:
   The batched env's ``step`` calls this very function, so relabeling never needs an env instance;
 * :meth:`TaskFamily.hindsight_task` maps an achieved transition to the task it solved (for hindsight relabeling);
 * :meth:`TaskFamily.success` says whether a transition is inside the task's success region;
+* :meth:`TaskFamily.episode_success` says whether an episode solved its task, from its per-step successes;
 * :meth:`TaskFamily.terminated` is the env's termination as a pure function of the transition, where one exists.
 
 What a family really provides beyond the abstract methods is declared in :attr:`TaskFamily.capabilities`, a subset
@@ -160,14 +161,22 @@ class TaskFamily(ABC):
             step_success: ``[n, L]`` bool, :meth:`success` of every step (False on padded steps).
             valid: ``[n, L]`` bool prefix mask of the steps that happened.
 
-        The default, "some step entered the success region", is the goal-reaching papers' definition. A family
-        whose task is to *keep* a state (tracking a velocity) overrides this (``docs/envs.md``).
+        The default, "some step entered the success region", is the goal-reaching papers' definition (HTR, DRaT).
+        A family whose task is to *keep* something (a velocity, a direction, running forward) overrides it with
+        :class:`~metarelabel.envs.mixins.SustainedSuccessMixin`: the per-step success held on at least
+        ``success_fraction`` of the second half's steps. Any override returns False for an episode without a valid
+        step, True when every step succeeded and False when none did, ignores the flags of padded steps, and
+        never turns a success into a failure when more steps succeed (``tests/test_family_contract.py``). The
+        table of every family is ``docs/envs.md``, "What success means".
         """
         return (np.asarray(step_success, bool) & np.asarray(valid, bool)).any(axis=-1)
 
     @abstractmethod
     def hindsight_task(self, obs: np.ndarray, action: np.ndarray, next_obs: np.ndarray) -> np.ndarray:
         """``[..., task_dim]``: the task that each transition achieved (its success region contains ``next_obs``).
+
+        Where a transition solves any task it solves this one. In a direction family, whose step success needs a
+        minimum speed, a slower transition solves no task and this is only the direction it moved in.
 
         Raises:
             NotImplementedError: if the family does not declare the ``"hindsight_task"`` capability.

@@ -3,7 +3,8 @@
 Every family module takes its argument checks, its shape checks and the goal-reward term from here, so that each
 exists once: the constructor validators (:func:`check_positive_int`, :func:`check_finite`, ...), :func:`last_dim`
 (the ``[..., dim]`` shape check of tasks, observations and actions), :func:`goal_reward` (the dense/sparse goal term
-of the goal families), :func:`never_terminates`, and small geometry (:func:`along_direction`, :func:`wrap_angle`).
+of the goal families), :func:`never_terminates`, the episode-level success of tracking tasks
+(:func:`sustained_success`), and small geometry (:func:`along_direction`, :func:`wrap_angle`).
 """
 
 from __future__ import annotations
@@ -22,11 +23,13 @@ __all__ = [
     "along_direction",
     "check_bool",
     "check_finite",
+    "check_fraction",
     "check_positive_float",
     "check_positive_int",
     "goal_reward",
     "last_dim",
     "never_terminates",
+    "sustained_success",
     "task_count",
     "wrap_angle",
 ]
@@ -76,6 +79,14 @@ def check_positive_float(value: Any, what: str) -> float:
         raise ValueError(f"{what} must be a finite positive number, got {value!r}") from None
     if isinstance(value, bool) or not math.isfinite(out) or out <= 0.0:
         raise ValueError(f"{what} must be a finite positive number, got {value!r}")
+    return out
+
+
+def check_fraction(value: Any, what: str) -> float:
+    """Return ``value`` as a ``float`` or raise ``ValueError`` if it is not a finite number in ``(0, 1]``."""
+    out = check_finite(value, what, positive=True)
+    if out > 1.0:
+        raise ValueError(f"{what} must be in (0, 1], got {value!r}")
     return out
 
 
@@ -140,6 +151,37 @@ def never_terminates(tasks: Any, next_obs: Any, task_dim: int) -> np.ndarray:
     """``[...]`` all-False bool termination of a family that never terminates (broadcast of the leading dims)."""
     tasks = last_dim(tasks, task_dim, "tasks")
     return np.zeros(np.broadcast_shapes(tasks.shape[:-1], np.shape(next_obs)[:-1]), dtype=bool)
+
+
+# ------------------------------------------------------------------------------------------------ episodes
+
+
+def sustained_success(step_success: Any, valid: Any, fraction: float) -> np.ndarray:
+    """``[n]`` bool: the episode kept its per-step success over the second half of its ``L`` steps.
+
+    The second half is steps ``t >= L // 2`` of the ``[n, L]`` arrays (``L`` is the horizon: rollouts pad every
+    episode to it). An episode succeeds when at least ``fraction`` of those ``L - L // 2`` steps are valid and
+    successful. Steps after an early termination count as failed, so an episode that terminated before half the
+    horizon always fails, and one that terminated later fails unless its successful steps still reach
+    ``fraction`` of the window.
+
+    Args:
+        step_success: ``[n, L]`` bool per-step success (:meth:`~metarelabel.envs.base.TaskFamily.success`).
+        valid: ``[n, L]`` bool prefix mask of the steps that happened.
+        fraction: least share of the second half's steps that must succeed, in ``(0, 1]``.
+
+    Raises:
+        ValueError: if the arrays are not ``[n, L]`` of one shape.
+    """
+    step_success, valid = np.asarray(step_success, bool), np.asarray(valid, bool)
+    if step_success.ndim != 2 or step_success.shape != valid.shape:
+        raise ValueError(f"step_success and valid must be [n, L] of one shape, got {step_success.shape}, {valid.shape}")
+    length = step_success.shape[1]
+    window = length - length // 2
+    hits = (step_success & valid)[:, length // 2 :].sum(axis=1)
+    # at least ceil(fraction * window) steps (the tolerance keeps 0.8 * 100 at 80, not 81 by rounding)
+    need = max(1, math.ceil(fraction * window - 1e-9))
+    return hits >= need if window > 0 else np.zeros(len(step_success), dtype=bool)
 
 
 # ------------------------------------------------------------------------------------------------ geometry

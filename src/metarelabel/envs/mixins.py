@@ -1,7 +1,12 @@
-"""Mixins shared by several family modules: MIER's negated joints and rand_param_envs' randomised dynamics.
+"""Mixins shared by several family modules: the episode success of tracking tasks, MIER's negated joints and
+rand_param_envs' randomised dynamics.
 
 A family module never imports a sibling family module (see :mod:`metarelabel.envs`); what two families share lives
 here, in :mod:`~metarelabel.envs.mujoco_base` or in :mod:`~metarelabel.envs.helpers`.
+
+**Sustained success** (:class:`SustainedSuccessMixin`; the velocity, direction and forward-running families): an
+episode succeeds when its per-step success held on at least ``success_fraction`` of the second half's steps, not
+when one step entered the success region (see ``docs/envs.md``, "What success means").
 
 **Negated joints** (:class:`NegatedJointsMixin`, :func:`negated_joint_masks`; ``cheetah-negated-joints``,
 ``ant-negated-joints``): a task is a fixed sign mask over the actuators, applied to the controls.
@@ -47,8 +52,8 @@ from typing import TYPE_CHECKING, Any, ClassVar
 
 import numpy as np
 
-from metarelabel.envs.base import TaskSplit
-from metarelabel.envs.helpers import DYNAMICS_NO_HINDSIGHT, last_dim, task_count
+from metarelabel.envs.base import TaskFamily, TaskSplit
+from metarelabel.envs.helpers import DYNAMICS_NO_HINDSIGHT, last_dim, sustained_success, task_count
 from metarelabel.envs.mujoco_base import MujocoFamily, copy_model
 
 if TYPE_CHECKING:
@@ -59,10 +64,31 @@ __all__ = [
     "NegatedJointsMixin",
     "ParamBlock",
     "RandParamsMixin",
+    "SustainedSuccessMixin",
     "apply_log_multipliers",
     "negated_joint_masks",
     "param_layout",
 ]
+
+# --------------------------------------------------------------------------------------------- sustained success
+
+
+class SustainedSuccessMixin(TaskFamily):
+    """Episode success of a task that is *kept* (run at a velocity, in a direction): sustained, not touched once.
+
+    :meth:`episode_success` is :func:`~metarelabel.envs.helpers.sustained_success`: at least
+    :attr:`success_fraction` of the steps of the episode's second half are valid and pass the family's per-step
+    :meth:`~metarelabel.envs.base.TaskFamily.success`. The family's constructor sets :attr:`success_fraction`
+    (checked with :func:`~metarelabel.envs.helpers.check_fraction`). Put the mixin before the family's other bases.
+    """
+
+    success_fraction: float = 0.8
+    """Least share of the second half's steps whose per-step success must hold (a constructor argument)."""
+
+    def episode_success(self, step_success: np.ndarray, valid: np.ndarray) -> np.ndarray:
+        """``[n]`` bool: the per-step success held on at least ``success_fraction`` of the second half's steps."""
+        return sustained_success(step_success, valid, self.success_fraction)
+
 
 # --------------------------------------------------------------------------------------------- negated joints
 
