@@ -1,9 +1,11 @@
 """The task-family contract, checked on every family of the registry (a newly registered family is covered as is).
 
 Splits (seeded, shapes, disjoint), the batched env (shapes, dtypes, truncation), ``step`` rewards equal to the pure
-``reward`` for every kind, success and termination equal to the env's, the declared capabilities being true (a
-hindsight task is solved by its transition and no other task scores higher on it; the undeclared ones raise
-``NotImplementedError``), repr and pickling, reward-kind checks, exact save/restore where an
+``reward`` for every kind, success and termination equal to the env's, the episode success (``[n]`` bool, False
+without a valid step, True when every step succeeds, False when none does, monotone in the step flags, blind to
+padded steps), the declared capabilities being true (a hindsight task is solved by its transition wherever some
+task is, by every transition outside :data:`MIN_SPEED_HINDSIGHT`, and no other task scores higher on it; the
+undeclared ones raise ``NotImplementedError``), repr and pickling, reward-kind checks, exact save/restore where an
 env offers it, and the Gymnasium wrapper. The example of ``docs/envs.md`` ("Adding a family") passes the same checks.
 
 Family-specific behaviour (hand-computed rewards, dynamics, presets) is tested in ``tests/test_envs*.py``.
@@ -36,6 +38,10 @@ SHARED_TRAIN_TEST = frozenset({"cheetah-dir", "ant-dir"})
 """Families whose test tasks are their train tasks (oyster's two-task setting); every other split is disjoint."""
 FIXED_TASK_SETS = SHARED_TRAIN_TEST | {"cheetah-negated-joints", "ant-negated-joints"}
 """Families whose default split is a fixed task set (the seed picks subsets only); every other split is seeded."""
+MIN_SPEED_HINDSIGHT = frozenset({"cheetah-dir", "ant-dir", "humanoid-dir"})
+"""Families (by class ``name``) whose step success needs a minimum speed: a slower transition solves no task, so its
+hindsight task (the direction it moved in) is a success only where it solves some task; in every other family the
+hindsight task is a success of every transition. ``tests/test_success.py`` checks fast and slow transitions."""
 N_ENVS, STEPS = 3, 25
 EXAMPLE = Path(__file__).resolve().parents[1] / "examples" / "custom_family.py"
 # Warnings check_env emits for any Box(-inf, inf) observation space or for a wrapped env; not errors.
@@ -160,9 +166,14 @@ def check_capabilities(fam: TaskFamily, r: Rollout) -> None:
     if "hindsight_task" in caps:
         hind = fam.hindsight_task(obs, a, nxt)
         assert hind.shape == (len(obs), fam.task_dim) and hind.dtype == np.float64
-        assert fam.success(hind, obs, a, nxt).all()
-        # and it is the best task for its transition: no other task scores higher, under any reward kind
+        hit = fam.success(hind, obs, a, nxt)
         others = fam.sample_tasks(np.random.default_rng(1)).train[:5]
+        by_others = fam.success(others[:, None], obs[None], a[None], nxt[None]).any(0)
+        solves_some = fam.success(tasks, obs, a, nxt) | by_others
+        assert (hit | ~solves_some).all(), "a transition solves some task but not its hindsight task"
+        if type(fam).name not in MIN_SPEED_HINDSIGHT:
+            assert hit.all()
+        # and it is the best task for its transition: no other task scores higher, under any reward kind
         for kind in fam.reward_kinds:
             best = fam.reward(hind, obs, a, nxt, kind)
             rest = fam.reward(others[:, None], obs[None], a[None], nxt[None], kind)
@@ -181,6 +192,36 @@ def check_capabilities(fam: TaskFamily, r: Rollout) -> None:
     else:
         with pytest.raises(NotImplementedError, match="no pure termination function"):
             fam.terminated(tasks, obs, a, nxt)
+
+
+def check_episode_success(fam: TaskFamily, r: Rollout) -> None:
+    """``episode_success`` on hand-made flags (the horizon's length, and empty) and on the rollout's own flags."""
+    n, length = 4, fam.horizon
+
+    def episode(success: np.ndarray, valid: np.ndarray) -> np.ndarray:
+        out = fam.episode_success(success, valid)
+        assert isinstance(out, np.ndarray) and out.dtype == bool and out.shape == (len(success),)
+        return out
+
+    yes, no = np.ones((n, length), bool), np.zeros((n, length), bool)
+    assert not episode(yes, no).any(), "an episode without a valid step cannot succeed"
+    assert not episode(no[:, :0], no[:, :0]).any(), "an empty episode cannot succeed"
+    assert episode(yes, yes).all(), "an episode whose every step succeeded must succeed"
+    assert not episode(no, yes).any(), "an episode without a successful step cannot succeed"
+    rng = np.random.default_rng(0)
+    lengths = rng.integers(0, length + 1, size=64)
+    valid = np.arange(length)[None] < lengths[:, None]
+    for p in (0.1, 0.5, 0.9, 0.99):
+        flags = rng.random((64, length)) < p
+        base = episode(flags & valid, valid)
+        np.testing.assert_array_equal(episode(flags, valid), base)  # flags on padded steps are ignored
+        more = (flags | (rng.random((64, length)) < 0.3)) & valid
+        assert (episode(more, valid) >= base).all(), "more successful steps turned a success into a failure"
+    # the rollout's own flags, with the collector's prefix mask
+    succ = np.stack([res.success for _, _, res in r.steps], axis=1)
+    term = np.stack([res.terminated for _, _, res in r.steps], axis=1)
+    live = np.cumsum(np.concatenate([np.zeros((N_ENVS, 1), bool), term[:, :-1]], axis=1), axis=1) == 0
+    episode(succ & live, live)
 
 
 def check_repr_and_pickle(fam: TaskFamily) -> None:
@@ -250,6 +291,7 @@ def check_family(fam: TaskFamily, name: str, r: Rollout) -> None:
     check_env_and_rewards(fam, r)
     check_reward_kinds(fam, r)
     check_capabilities(fam, r)
+    check_episode_success(fam, r)
     check_repr_and_pickle(fam)
     check_state_restore(fam)
     check_gymnasium(fam)
@@ -276,6 +318,11 @@ def test_reward_kinds_are_checked(name: str) -> None:
 @pytest.mark.parametrize("name", NAMES)
 def test_declared_capabilities_are_true(name: str) -> None:
     check_capabilities(make_family(name), rollout(name))
+
+
+@pytest.mark.parametrize("name", NAMES)
+def test_episode_success_is_consistent_with_step_success(name: str) -> None:
+    check_episode_success(make_family(name), rollout(name))
 
 
 @pytest.mark.parametrize("name", NAMES)

@@ -29,13 +29,14 @@ from metarelabel.envs.helpers import (
     along_direction,
     check_bool,
     check_finite,
+    check_fraction,
     check_positive_int,
     goal_reward,
     last_dim,
     task_count,
     wrap_angle,
 )
-from metarelabel.envs.mixins import NegatedJointsMixin, RandParamsMixin, negated_joint_masks
+from metarelabel.envs.mixins import NegatedJointsMixin, RandParamsMixin, SustainedSuccessMixin, negated_joint_masks
 from metarelabel.envs.mujoco_base import HealthyTerminationMixin, MujocoFamily
 
 if TYPE_CHECKING:
@@ -93,13 +94,16 @@ ANT_DIR_SPLITS: dict[str, dict[str, Any]] = {
 OOD ant-dir, train angles ~ U(0, 1.5 pi), test ``linspace(1.5 pi, 2 pi, n_test)``."""
 
 
-class AntDir(_AntFamily):
+class AntDir(SustainedSuccessMixin, _AntFamily):
     """Run in a direction ``theta`` (PEARL ``ant-dir``; MIER's OOD split via ``split``).
 
     Task: ``[theta]``. With ``v`` the planar torso velocity and ``u = (cos theta, sin theta)``, reward (``dense``,
     oyster): ``v . u - 0.5 ||a||^2 - contact_cost + 1`` (survive bonus). Terminates when unhealthy (oyster).
-    Success: ``v . u > success_speed`` and the angle between ``v`` and ``u`` at most ``angle_tol``. Hindsight task:
-    the direction moved in, ``atan2(v_y, v_x)`` in ``[0, 2 pi)``.
+    Success of a step: ``v . u > success_speed`` (0.5 m/s) and the angle between ``v`` and ``u`` at most
+    ``angle_tol`` (45 degrees); of an episode: on at least ``success_fraction`` of the second half's steps, so the
+    ant kept running that way and did not fall (steps after a termination count as failed). Hindsight task: the
+    direction moved in, ``atan2(v_y, v_x)`` in ``[0, 2 pi)``; it is a success of the transition where the torso
+    moved faster than ``success_speed``.
     """
 
     name: ClassVar[str] = "ant-dir"
@@ -114,8 +118,9 @@ class AntDir(_AntFamily):
         ctrl_cost_weight: float = 0.5,
         survive_reward: float = 1.0,
         terminate_when_unhealthy: bool = True,
-        success_speed: float = 0.0,
-        angle_tol: float = math.pi / 6,
+        success_speed: float = 0.5,
+        angle_tol: float = math.pi / 4,
+        success_fraction: float = 0.8,
         horizon: int = 200,
     ) -> None:
         """Build the family.
@@ -125,8 +130,11 @@ class AntDir(_AntFamily):
             ctrl_cost_weight: weight of ``||a||^2`` (oyster: 0.5).
             survive_reward: per-step bonus (oyster: 1.0).
             terminate_when_unhealthy: end episodes on an unhealthy state (oyster: True).
-            success_speed: speed along the direction above which a step can count as a success.
-            angle_tol: largest angle (radians) between the motion and the direction for a success.
+            success_speed: speed (m/s) along the direction above which a step can count as a success (0.5: the
+                torso's per-step speed swings by about 0.4 m/s with the gait; a 1 m/s gait stays above it).
+            angle_tol: largest angle (radians) between the motion and the direction for a success (45 degrees:
+                the torso's per-step heading wobbles by about 15 degrees at 1 m/s).
+            success_fraction: least share of the second half's steps that must succeed for an episode to succeed.
             horizon: episode length (PEARL: 200).
         """
         if split not in ANT_DIR_SPLITS:
@@ -139,6 +147,7 @@ class AntDir(_AntFamily):
         self.terminate_when_unhealthy = check_bool(terminate_when_unhealthy, "terminate_when_unhealthy")
         self.success_speed = check_finite(success_speed, "success_speed", non_negative=True)
         self.angle_tol = check_finite(angle_tol, "angle_tol", positive=True)
+        self.success_fraction = check_fraction(success_fraction, "success_fraction")
         self.horizon = check_positive_int(horizon, "horizon")
 
     def sample_tasks(
@@ -387,14 +396,16 @@ class AntGoalParamsSparse(RandParamsMixin, AntGoalSemicircle):
 # --------------------------------------------------------------------------------------------- negated joints
 
 
-class AntNegatedJoints(NegatedJointsMixin, _AntFamily):
+class AntNegatedJoints(SustainedSuccessMixin, NegatedJointsMixin, _AntFamily):
     """MIER's ``ant-negated-joints``: run forward (+x) with some joints' controls negated.
 
     Task: a sign mask ``m`` over the 8 actuators (Gymnasium order hip_4, ankle_4, hip_1, ankle_1, hip_2, ankle_2,
     hip_3, ankle_3); the simulator receives ``m * a``. Train: 4 of joints 0-6 negated (C(7, 4) = 35 tasks); test:
     joint 7 plus 3 of joints 0-6, the first 15 of C(7, 3) (MIER's code asserts 50 tasks = 35 + 15; its config's
     35 validation tasks cannot be built). Reward (``dense``, MIER): ``v_x - 0.5 ||a||^2 - contact_cost + 1``.
-    Terminates when unhealthy (MIER). Success: ``v_x > success_speed`` (default 1 m/s). No hindsight task.
+    Terminates when unhealthy (MIER). Success of a step: ``v_x > success_speed`` (0.5 m/s); of an episode: on at
+    least ``success_fraction`` of the second half's steps (steps after a termination count as failed). No hindsight
+    task.
     """
 
     name: ClassVar[str] = "ant-negated-joints"
@@ -409,7 +420,8 @@ class AntNegatedJoints(NegatedJointsMixin, _AntFamily):
         ctrl_cost_weight: float = 0.5,
         survive_reward: float = 1.0,
         terminate_when_unhealthy: bool = True,
-        success_speed: float = 1.0,
+        success_speed: float = 0.5,
+        success_fraction: float = 0.8,
         horizon: int = 200,
     ) -> None:
         """Build the family.
@@ -418,13 +430,15 @@ class AntNegatedJoints(NegatedJointsMixin, _AntFamily):
             ctrl_cost_weight: weight of ``||a||^2`` (MIER: 0.5).
             survive_reward: per-step bonus (MIER: 1.0).
             terminate_when_unhealthy: end episodes on an unhealthy state (MIER: True).
-            success_speed: forward speed above which a step counts as a success.
+            success_speed: forward speed (m/s) above which a step counts as a success (as ``ant-dir``).
+            success_fraction: least share of the second half's steps that must succeed for an episode to succeed.
             horizon: episode length (200).
         """
         self.ctrl_cost_weight = check_finite(ctrl_cost_weight, "ctrl_cost_weight", non_negative=True)
         self.survive_reward = check_finite(survive_reward, "survive_reward")
         self.terminate_when_unhealthy = check_bool(terminate_when_unhealthy, "terminate_when_unhealthy")
         self.success_speed = check_finite(success_speed, "success_speed")
+        self.success_fraction = check_fraction(success_fraction, "success_fraction")
         self.horizon = check_positive_int(horizon, "horizon")
         self.train_masks, self.test_masks = negated_joint_masks(8, 4, 3, n_test=15)
 

@@ -9,6 +9,10 @@ so the forward velocity of a transition is ``(next_obs[17] - obs[17]) / dt``, th
 **Action**: 6 joint torques, normalised ``[-1, 1]`` = the model's ``ctrlrange`` (gear 120/90/60/120/60/30).
 
 **Initial state**: ``qpos0 + U(-0.1, 0.1)``, ``qvel = 0.1 N(0, 1)``. Episodes never terminate; horizon 200.
+
+**Success**: every task here is kept, not reached (run at a velocity, in a direction, forward), so an episode
+succeeds when its per-step success holds on at least ``success_fraction`` (0.8) of the steps of its second half
+(:class:`~metarelabel.envs.mixins.SustainedSuccessMixin`), not when a single step passes (``docs/envs.md``).
 """
 
 from __future__ import annotations
@@ -18,8 +22,15 @@ from typing import TYPE_CHECKING, Any, ClassVar
 import numpy as np
 
 from metarelabel.envs.base import TaskSplit
-from metarelabel.envs.helpers import check_finite, check_positive_int, goal_reward, last_dim, task_count
-from metarelabel.envs.mixins import NegatedJointsMixin, negated_joint_masks
+from metarelabel.envs.helpers import (
+    check_finite,
+    check_fraction,
+    check_positive_int,
+    goal_reward,
+    last_dim,
+    task_count,
+)
+from metarelabel.envs.mixins import NegatedJointsMixin, SustainedSuccessMixin, negated_joint_masks
 from metarelabel.envs.mujoco_base import MujocoFamily
 
 if TYPE_CHECKING:
@@ -28,8 +39,8 @@ if TYPE_CHECKING:
 _TORSO_X = 17
 
 
-class _HalfCheetahFamily(MujocoFamily):
-    """Shared HalfCheetah model, observation and forward velocity."""
+class _HalfCheetahFamily(SustainedSuccessMixin, MujocoFamily):
+    """Shared HalfCheetah model, observation, forward velocity and sustained episode success."""
 
     xml: ClassVar[str] = "half_cheetah.xml"
     frame_skip: ClassVar[int] = 5
@@ -81,7 +92,9 @@ class HalfCheetahVel(_HalfCheetahFamily):
     * ``dense`` (oyster/MIER): ``-d - c``;
     * ``sparse`` (HFR ``cheetah-vel-sparse``): ``2 - d`` if ``d <= success_radius`` else ``0``, minus ``c``.
 
-    Success: ``d <= success_radius``. Hindsight task: the achieved velocity ``[v]``. Never terminates.
+    Success of a step: ``d <= success_radius`` (HFR's sparse band). Success of an episode: the velocity is tracked,
+    ``d <= success_radius`` on at least ``success_fraction`` of the second half's steps (passing through ``v*``
+    while accelerating is not tracking it). Hindsight task: the achieved velocity ``[v]``. Never terminates.
     """
 
     name: ClassVar[str] = "cheetah-vel"
@@ -95,6 +108,7 @@ class HalfCheetahVel(_HalfCheetahFamily):
         split: str = "pearl",
         ctrl_cost_weight: float = 0.05,
         success_radius: float = 0.3,
+        success_fraction: float = 0.8,
         horizon: int = 200,
     ) -> None:
         """Build the family.
@@ -102,7 +116,9 @@ class HalfCheetahVel(_HalfCheetahFamily):
         Args:
             split: one of :data:`CHEETAH_VEL_SPLITS` (``pearl``, ``mier``, ``medium``, ``hard``).
             ctrl_cost_weight: weight of ``||a||^2`` (oyster: ``0.5 * 1e-1``).
-            success_radius: velocity tolerance of success and of the sparse reward (HFR: 0.3).
+            success_radius: velocity tolerance (m/s) of a step's success and of the sparse reward (HFR: 0.3).
+            success_fraction: least share of the second half's steps within ``success_radius`` for an episode to
+                succeed, in ``(0, 1]``.
             horizon: episode length (PEARL: 200).
 
         Raises:
@@ -115,6 +131,7 @@ class HalfCheetahVel(_HalfCheetahFamily):
         self.default_n_test = CHEETAH_VEL_SPLITS[split]["n_test"]
         self.ctrl_cost_weight = check_finite(ctrl_cost_weight, "ctrl_cost_weight", non_negative=True)
         self.success_radius = check_finite(success_radius, "success_radius", positive=True)
+        self.success_fraction = check_fraction(success_fraction, "success_fraction")
         self.horizon = check_positive_int(horizon, "horizon")
 
     def sample_tasks(
@@ -166,9 +183,11 @@ class HalfCheetahVel(_HalfCheetahFamily):
 class HalfCheetahDir(_HalfCheetahFamily):
     """Run forward or backward (PEARL/oyster ``cheetah-dir``): two tasks, ``[+1]`` and ``[-1]``.
 
-    Reward (``dense``): ``direction * v - ctrl_cost_weight * ||a||^2``. Success: ``direction * v > success_speed``.
-    Hindsight task: ``[sign(v)]`` (``+1`` for ``v = 0``). The split uses both tasks for training *and* testing, as
-    oyster does (``n_train = n_eval = 2``); it is the one family whose test tasks are not held out.
+    Reward (``dense``): ``direction * v - ctrl_cost_weight * ||a||^2``. Success of a step: ``direction * v >
+    success_speed`` (1 m/s); of an episode: on at least ``success_fraction`` of the second half's steps (it kept
+    running that way). Hindsight task: ``[sign(v)]`` (``+1`` for ``v = 0``); it is a success of the transition
+    where ``|v| > success_speed`` (a slower transition solves neither task). The split uses both tasks for training
+    *and* testing, as oyster does (``n_train = n_eval = 2``); it is the one family whose test tasks are not held out.
     """
 
     name: ClassVar[str] = "cheetah-dir"
@@ -178,16 +197,26 @@ class HalfCheetahDir(_HalfCheetahFamily):
     default_n_train: int = 2
     default_n_test: int = 2
 
-    def __init__(self, *, ctrl_cost_weight: float = 0.05, success_speed: float = 0.0, horizon: int = 200) -> None:
+    def __init__(
+        self,
+        *,
+        ctrl_cost_weight: float = 0.05,
+        success_speed: float = 1.0,
+        success_fraction: float = 0.8,
+        horizon: int = 200,
+    ) -> None:
         """Build the family.
 
         Args:
             ctrl_cost_weight: weight of ``||a||^2`` (oyster: 0.05).
-            success_speed: speed in the task's direction above which a step counts as a success.
+            success_speed: speed (m/s) in the task's direction above which a step counts as a success (1: a slow
+                trot; random actions reach it on a few isolated steps, trained cheetahs run several times faster).
+            success_fraction: least share of the second half's steps that must succeed for an episode to succeed.
             horizon: episode length (PEARL: 200).
         """
         self.ctrl_cost_weight = check_finite(ctrl_cost_weight, "ctrl_cost_weight", non_negative=True)
         self.success_speed = check_finite(success_speed, "success_speed", non_negative=True)
+        self.success_fraction = check_fraction(success_fraction, "success_fraction")
         self.horizon = check_positive_int(horizon, "horizon")
 
     def sample_tasks(
@@ -228,8 +257,9 @@ class HalfCheetahNegatedJoints(NegatedJointsMixin, _HalfCheetahFamily):
 
     Task: a sign mask ``m`` over the 6 actuators; the simulator receives ``m * a``. Train: 3 of joints 0-4 negated
     (C(5, 3) = 10 tasks); test: joint 5 plus 2 of joints 0-4 (C(5, 2) = 10 tasks), so test tasks negate a joint
-    never negated in training. Reward (``dense``, MIER): ``v - ctrl_cost_weight * ||a||^2``. Success:
-    ``v > success_speed`` (default 1 m/s). No hindsight task. Never terminates. Dynamics vary, so PEARL needs
+    never negated in training. Reward (``dense``, MIER): ``v - ctrl_cost_weight * ||a||^2``. Success of a step:
+    ``v > success_speed`` (default 1 m/s); of an episode: on at least ``success_fraction`` of the second half's
+    steps. No hindsight task. Never terminates. Dynamics vary, so PEARL needs
     ``s'`` in its context (the presets set ``use_next_obs_in_context``).
     """
 
@@ -239,16 +269,25 @@ class HalfCheetahNegatedJoints(NegatedJointsMixin, _HalfCheetahFamily):
     default_n_train: int = 10
     default_n_test: int = 10
 
-    def __init__(self, *, ctrl_cost_weight: float = 0.1, success_speed: float = 1.0, horizon: int = 200) -> None:
+    def __init__(
+        self,
+        *,
+        ctrl_cost_weight: float = 0.1,
+        success_speed: float = 1.0,
+        success_fraction: float = 0.8,
+        horizon: int = 200,
+    ) -> None:
         """Build the family.
 
         Args:
             ctrl_cost_weight: weight of ``||a||^2`` (MIER: 0.1).
-            success_speed: forward speed above which a step counts as a success.
+            success_speed: forward speed (m/s) above which a step counts as a success (as ``cheetah-dir``).
+            success_fraction: least share of the second half's steps that must succeed for an episode to succeed.
             horizon: episode length (200).
         """
         self.ctrl_cost_weight = check_finite(ctrl_cost_weight, "ctrl_cost_weight", non_negative=True)
         self.success_speed = check_finite(success_speed, "success_speed")
+        self.success_fraction = check_fraction(success_fraction, "success_fraction")
         self.horizon = check_positive_int(horizon, "horizon")
         self.train_masks, self.test_masks = negated_joint_masks(6, 3, 2)
 

@@ -21,18 +21,19 @@ from typing import TYPE_CHECKING, ClassVar, Literal
 
 import numpy as np
 
-from metarelabel.envs.base import TaskSplit
+from metarelabel.envs.base import TaskFamily, TaskSplit
 from metarelabel.envs.helpers import (
     along_direction,
     check_bool,
     check_finite,
+    check_fraction,
     check_positive_int,
     goal_reward,
     last_dim,
     task_count,
     wrap_angle,
 )
-from metarelabel.envs.mixins import RandParamsMixin
+from metarelabel.envs.mixins import RandParamsMixin, SustainedSuccessMixin
 from metarelabel.envs.mujoco_base import HealthyTerminationMixin, MujocoFamily
 
 if TYPE_CHECKING:
@@ -44,7 +45,7 @@ CTRL_SCALE = 0.4
 """Half-width of the humanoid's ``ctrlrange`` (``ctrl = CTRL_SCALE * a``)."""
 
 
-class HumanoidDir(HealthyTerminationMixin, MujocoFamily):
+class HumanoidDir(SustainedSuccessMixin, HealthyTerminationMixin, MujocoFamily):
     """Run in a direction ``theta`` (PEARL/MIER ``humanoid-dir``).
 
     Task: ``[theta]``, ~ U(0, 2 pi). With ``c`` the centre of mass, ``u = (cos theta, sin theta)`` and
@@ -52,8 +53,11 @@ class HumanoidDir(HealthyTerminationMixin, MujocoFamily):
     - min(5e-7 ||cfrc_ext'||^2, 10) + 5``. The velocity term divides by the physics ``timestep`` (0.003 s), not
     ``dt``: it is ``1.25`` times the velocity along ``u`` (Gymnasium v5's ``forward_reward_weight``).
     Terminates when the torso height ``qpos[2] = obs[0]`` leaves ``[1, 2]`` (or the state is not finite).
-    Success: speed along ``u`` above ``success_speed`` within ``angle_tol`` of ``u``. Hindsight task: the direction
-    of the centre of mass's motion, in ``[0, 2 pi)``.
+    Success of a step: the centre of mass moves along ``u`` faster than ``success_speed`` (0.3 m/s), within
+    ``angle_tol`` (30 degrees) of ``u``; of an episode: on at least ``success_fraction`` of the second half's steps, so
+    the humanoid walked that way and did not fall (steps after a termination count as failed). Hindsight task: the
+    direction of the centre of mass's motion, in ``[0, 2 pi)``; it is a success of the transition where the centre
+    of mass moved faster than ``success_speed``.
     """
 
     healthy_z_index = 0  # torso height qpos[2] (oyster drops the root xy from the observation)
@@ -84,8 +88,9 @@ class HumanoidDir(HealthyTerminationMixin, MujocoFamily):
         alive_bonus: float = 5.0,
         healthy_z_range: tuple[float, float] = (1.0, 2.0),
         terminate_when_unhealthy: bool = True,
-        success_speed: float = 0.0,
+        success_speed: float = 0.3,
         angle_tol: float = math.pi / 6,
+        success_fraction: float = 0.8,
         horizon: int = 200,
     ) -> None:
         """Build the family.
@@ -98,8 +103,10 @@ class HumanoidDir(HealthyTerminationMixin, MujocoFamily):
             alive_bonus: per-step bonus (5).
             healthy_z_range: torso heights that are healthy (``(1, 2)``).
             terminate_when_unhealthy: end episodes on an unhealthy state (oyster: True).
-            success_speed: speed along the direction (m/s) above which a step can count as a success.
+            success_speed: speed along the direction (m/s) above which a step can count as a success (0.3: a slow
+                walk; standing, swaying or falling over does not keep it up).
             angle_tol: largest angle (radians) between the motion and the direction for a success.
+            success_fraction: least share of the second half's steps that must succeed for an episode to succeed.
             horizon: episode length (PEARL: 200).
         """
         self.lin_vel_factor = check_finite(lin_vel_factor, "lin_vel_factor")
@@ -114,6 +121,7 @@ class HumanoidDir(HealthyTerminationMixin, MujocoFamily):
         self.terminate_when_unhealthy = check_bool(terminate_when_unhealthy, "terminate_when_unhealthy")
         self.success_speed = check_finite(success_speed, "success_speed", non_negative=True)
         self.angle_tol = check_finite(angle_tol, "angle_tol", positive=True)
+        self.success_fraction = check_fraction(success_fraction, "success_fraction")
         self.horizon = check_positive_int(horizon, "horizon")
 
     # -------------------------------------------------------------- simulator
@@ -196,7 +204,9 @@ class HumanoidGoalParamsSparse(RandParamsMixin, HumanoidDir):
       policy needs only about 0.35 m/s to get there within the 200-step (3 s) horizon.
     * **Reward** with ``d = ||c' - g||``: goal term ``sparse`` ``1 - d / r`` if ``d <= r`` else 0 (``r =
       success_radius``), ``dense`` ``-d``; plus the humanoid's terms ``-0.1 ||ctrl||^2 - min(5e-7 ||cfrc_ext'||^2, 10)
-      + 5`` (alive bonus), as ``humanoid-dir`` without its velocity term. Success ``d <= r``.
+      + 5`` (alive bonus), as ``humanoid-dir`` without its velocity term. Success of a step ``d <= r``; of an
+      episode, some step reached the goal (the goal-reaching papers' definition, not ``humanoid-dir``'s sustained
+      one).
     * **Dynamics**: ``body_mass`` (13 bodies), ``body_inertia`` (all 39 principal moments: the free root turns every
       body about every axis) and ``dof_damping`` (the 17 hinge dofs), ``u ~ U(-L, L)`` with ``L = 1`` (as
       ``ant-goal-params-sparse``). ``geom_friction`` is **not** randomised: the humanoid's geoms have the floor's
@@ -291,6 +301,10 @@ class HumanoidGoalParamsSparse(RandParamsMixin, HumanoidDir):
     def success(self, tasks: np.ndarray, obs: np.ndarray, action: np.ndarray, next_obs: np.ndarray) -> np.ndarray:
         """``[...]`` bool ``d <= success_radius``."""
         return self.distance(tasks, next_obs) <= self.success_radius
+
+    def episode_success(self, step_success: np.ndarray, valid: np.ndarray) -> np.ndarray:
+        """``[n]`` bool: some valid step reached the goal (a goal task: :meth:`TaskFamily.episode_success`)."""
+        return TaskFamily.episode_success(self, step_success, valid)
 
 
 __all__ = ["CTRL_SCALE", "HumanoidDir", "HumanoidGoalParamsSparse"]

@@ -25,13 +25,14 @@ from metarelabel.envs.helpers import (
     DYNAMICS_NO_HINDSIGHT,
     check_bool,
     check_finite,
+    check_fraction,
     check_positive_int,
     goal_reward,
     last_dim,
     never_terminates,
     task_count,
 )
-from metarelabel.envs.mixins import RandParamsMixin
+from metarelabel.envs.mixins import RandParamsMixin, SustainedSuccessMixin
 from metarelabel.envs.mujoco_base import HealthyTerminationMixin
 
 if TYPE_CHECKING:
@@ -40,13 +41,15 @@ if TYPE_CHECKING:
 # --------------------------------------------------------------------------------------------- hopper / walker
 
 
-class _PlanarParams(HealthyTerminationMixin, RandParamsMixin):
+class _PlanarParams(SustainedSuccessMixin, HealthyTerminationMixin, RandParamsMixin):
     """rand_param_envs' Hopper/Walker2d: forward running under randomised dynamics.
 
     Observation: ``qpos[1:]``, ``clip(qvel, -10, 10)`` (rand_param_envs), then the torso x ``qpos[0]`` (last), which
     the reward needs and the reference read from the simulator. Reward (``dense``): ``(x' - x) / dt + 1 - 1e-3
     ||a||^2``. ``frame_skip = 4`` for both robots (rand_param_envs' ``RandomEnv`` hard-codes it), ``dt = 0.008``.
-    Initial state ``qpos0 + U(-5e-3, 5e-3)``, ``qvel = U(-5e-3, 5e-3)``. Success: ``v_x > success_speed``.
+    Initial state ``qpos0 + U(-5e-3, 5e-3)``, ``qvel = U(-5e-3, 5e-3)``. Success of a step: ``v_x >
+    success_speed`` (1 m/s); of an episode: on at least ``success_fraction`` of the second half's steps, so the
+    robot kept moving forward and did not fall (steps after a termination count as failed).
     """
 
     frame_skip: ClassVar[int] = 4
@@ -67,6 +70,7 @@ class _PlanarParams(HealthyTerminationMixin, RandParamsMixin):
         alive_bonus: float = 1.0,
         terminate_when_unhealthy: bool = True,
         success_speed: float = 1.0,
+        success_fraction: float = 0.8,
         horizon: int = 200,
     ) -> None:
         """Build the family.
@@ -77,6 +81,7 @@ class _PlanarParams(HealthyTerminationMixin, RandParamsMixin):
             alive_bonus: per-step bonus (1).
             terminate_when_unhealthy: end episodes on an unhealthy state (rand_param_envs/Gymnasium: True).
             success_speed: forward speed (m/s) above which a step counts as a success.
+            success_fraction: least share of the second half's steps that must succeed for an episode to succeed.
             horizon: episode length (PEARL: 200).
         """
         self.log_scale_limit = check_finite(log_scale_limit, "log_scale_limit", non_negative=True)
@@ -84,6 +89,7 @@ class _PlanarParams(HealthyTerminationMixin, RandParamsMixin):
         self.alive_bonus = check_finite(alive_bonus, "alive_bonus")
         self.terminate_when_unhealthy = check_bool(terminate_when_unhealthy, "terminate_when_unhealthy")
         self.success_speed = check_finite(success_speed, "success_speed")
+        self.success_fraction = check_fraction(success_fraction, "success_fraction")
         self.horizon = check_positive_int(horizon, "horizon")
 
     def refresh(self, model: mujoco.MjModel, data: mujoco.MjData) -> None:
