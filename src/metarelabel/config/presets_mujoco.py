@@ -2,7 +2,11 @@
 
 ``paper`` applies oyster's per-env JSON deltas (REFERENCE Part A §2b) to the defaults; families oyster has no config
 for (negated joints, the semicircle ant) take the deltas of the closest oyster env. Task counts are left to the
-family (``None`` = the paper's counts for the chosen ``split``). Deviations, all documented in ``docs/envs.md``:
+family (``None`` = the paper's counts for the chosen ``split``), except HTR's families (``ant-goal-semicircle``,
+``wheeled-goal``), whose presets set HTR's 100 train / 100 test tasks (§5.1). DRaT's families keep "the
+hyper-parameters about meta-RL the same as those in PEARL's source code": oyster's config of the same robot and
+goal task where there is one (``ant-goal``, ``humanoid-dir``, ``sparse-point-robot``), PEARL's defaults where
+there is none (the 3-D reacher). Deviations, all documented in ``docs/envs.md``:
 
 * two-task families (``cheetah-dir``, ``ant-dir``): oyster draws its 5 tasks per iteration *with* replacement from
   the 2 tasks; our trainer draws without replacement, so ``num_tasks_sample = 2`` with 2.5x the steps per task
@@ -11,8 +15,9 @@ family (``None`` = the paper's counts for the chosen ``split``). Deviations, all
   (``use_next_obs_in_context``), as oyster does for its rand-params envs.
 
 ``fast`` keeps each family's protocol on a CPU-sized budget: 128x2 networks, ``meta_batch`` 8, batch 128, fewer
-gradient steps per iteration and fewer iterations. ``cheetah-vel`` ``fast`` is sized to show learning in about
-20-30 minutes on 2 cores (``docs/envs.md``).
+gradient steps per iteration, fewer iterations and fewer train tasks (``ant-goal-semicircle``: also 30 test tasks,
+its count before the HTR split, so that evaluation stays a small share of the run). ``cheetah-vel`` ``fast`` is
+sized to show learning in about 20-30 minutes on 2 cores (``docs/envs.md``).
 """
 
 from __future__ import annotations
@@ -21,10 +26,13 @@ from collections.abc import Callable
 from dataclasses import replace
 from typing import Any
 
-from metarelabel.config.presets_point_robot import point_robot_fast, point_robot_paper
+from metarelabel.config.presets_point_robot import HTR_TASKS, point_robot_fast, point_robot_paper
 from metarelabel.config.schema import RunConfig
 
 Preset = Callable[[RunConfig], RunConfig]
+
+_SPARSE: dict[str, Any] = {"rl": "sparse", "context": "sparse", "eval": "sparse"}
+"""The ``reward`` section of a sparse-only run (PEARL-sparse, HTR, DRaT's sparse family)."""
 
 
 def _set(cfg: RunConfig, **sections: dict[str, Any]) -> RunConfig:
@@ -109,9 +117,15 @@ def ant_goal_paper(cfg: RunConfig) -> RunConfig:
 
 def ant_goal_semicircle_paper(cfg: RunConfig) -> RunConfig:
     """HTR's sparse ant (PEARL-sparse baseline): ``ant-goal``'s deltas with HTR's meta-batch 16 (A.2), sparse
-    rewards for RL, context and evaluation. Use ``reward.rl=dense reward.context=dense`` for HTR's dense oracle."""
+    rewards for RL, context and evaluation, and HTR's 100 train / 100 test tasks (§5.1). HTR's oracle is
+    ``reward.rl=dense`` (dense critic; context and evaluation stay sparse)."""
     cfg = ant_goal_paper(cfg)
-    return _set(cfg, collect={"meta_batch": 16}, reward={"rl": "sparse", "context": "sparse", "eval": "sparse"})
+    return _set(
+        cfg,
+        env={"n_train_tasks": HTR_TASKS[0], "n_test_tasks": HTR_TASKS[1]},
+        collect={"meta_batch": 16},
+        reward=_SPARSE,
+    )
 
 
 def humanoid_dir_paper(cfg: RunConfig) -> RunConfig:
@@ -155,9 +169,10 @@ def walker2d_params_paper(cfg: RunConfig) -> RunConfig:
 
 
 def ant_goal_params_sparse_paper(cfg: RunConfig) -> RunConfig:
-    """DRaT's Ant-Goal-Params-Sparse ("PEARL's hyperparameters"): ``ant-goal-semicircle``'s sparse deltas with
-    ``s'`` in the context (the dynamics vary)."""
-    return _set(ant_goal_semicircle_paper(cfg), agent={"use_next_obs_in_context": True})
+    """DRaT's Ant-Goal-Params-Sparse ("all the hyper-parameters about meta-RL the same as those in PEARL's source
+    code"): oyster ``ant-goal``'s deltas (meta-batch 10; not HTR's 16), sparse reward for RL, context and
+    evaluation, ``s'`` in the context (the dynamics vary); task counts from the family (100 / 30)."""
+    return _set(ant_goal_paper(cfg), agent={"use_next_obs_in_context": True}, reward=_SPARSE)
 
 
 def point_robot_params_paper(cfg: RunConfig) -> RunConfig:
@@ -167,7 +182,7 @@ def point_robot_params_paper(cfg: RunConfig) -> RunConfig:
     return _set(
         cfg,
         agent={"use_next_obs_in_context": True},
-        reward={"rl": "sparse", "context": "sparse", "eval": "sparse"},
+        reward=_SPARSE,
     )
 
 
@@ -177,14 +192,14 @@ def point_robot_params_fast(cfg: RunConfig) -> RunConfig:
     return _set(
         cfg,
         agent={"use_next_obs_in_context": True},
-        reward={"rl": "sparse", "context": "sparse", "eval": "sparse"},
+        reward=_SPARSE,
     )
 
 
 def wheeled_goal_paper(cfg: RunConfig) -> RunConfig:
     """HTR's sparse wheeled robot (PEARL-sparse baseline): oyster has no wheeled config and HTR uses "all other
     PEARL hyperparameters as in the PEARL baselines", so ``ant-goal-semicircle``'s deltas (ant-goal's, meta-batch
-    16, sparse everywhere). ``reward.rl=dense reward.context=dense`` is HTR's dense oracle."""
+    16, sparse everywhere, 100 / 100 tasks). ``reward.rl=dense`` is HTR's oracle."""
     return ant_goal_semicircle_paper(cfg)
 
 
@@ -194,7 +209,7 @@ def reacher3d_goal_params_paper(cfg: RunConfig) -> RunConfig:
     return _set(
         cfg,
         agent={"use_next_obs_in_context": True},
-        reward={"rl": "sparse", "context": "sparse", "eval": "sparse"},
+        reward=_SPARSE,
     )
 
 
@@ -204,7 +219,7 @@ def humanoid_goal_params_sparse_paper(cfg: RunConfig) -> RunConfig:
     return _set(
         humanoid_dir_paper(cfg),
         agent={"use_next_obs_in_context": True},
-        reward={"rl": "sparse", "context": "sparse", "eval": "sparse"},
+        reward=_SPARSE,
     )
 
 
@@ -239,16 +254,22 @@ def _fast(cfg: RunConfig, *, iterations: int, train_steps: int, initial: int) ->
     )
 
 
-def _fast_preset(paper: Preset, *, n_train: int | None, iterations: int, train_steps: int, initial: int) -> Preset:
+def _fast_preset(
+    paper: Preset, *, n_train: int | None, iterations: int, train_steps: int, initial: int, n_test: int | None = None
+) -> Preset:
     def preset(cfg: RunConfig) -> RunConfig:
         cfg = _fast(paper(cfg), iterations=iterations, train_steps=train_steps, initial=initial)
-        return _set(cfg, env={"n_train_tasks": n_train}) if n_train is not None else cfg
+        if n_train is not None:
+            cfg = _set(cfg, env={"n_train_tasks": n_train})
+        return _set(cfg, env={"n_test_tasks": n_test}) if n_test is not None else cfg
 
     preset.__name__ = paper.__name__.replace("_paper", "_fast")
     preset.__doc__ = (
         f"CPU-sized ``{paper.__name__}``: 128x2 nets, meta-batch <= 8, batch 128, {iterations} iterations x "
         f"{train_steps} gradient steps, {initial} initial steps per task"
-        + (f", {n_train} train tasks." if n_train is not None else ".")
+        + (f", {n_train} train tasks" if n_train is not None else "")
+        + (f", {n_test} test tasks" if n_test is not None else "")
+        + "."
     )
     return preset
 
@@ -258,7 +279,7 @@ cheetah_dir_fast = _fast_preset(cheetah_dir_paper, n_train=None, iterations=40, 
 ant_dir_fast = _fast_preset(ant_dir_paper, n_train=None, iterations=40, train_steps=500, initial=1000)
 ant_goal_fast = _fast_preset(ant_goal_paper, n_train=40, iterations=60, train_steps=500, initial=1000)
 ant_goal_semicircle_fast = _fast_preset(
-    ant_goal_semicircle_paper, n_train=40, iterations=60, train_steps=500, initial=1000
+    ant_goal_semicircle_paper, n_train=40, n_test=30, iterations=60, train_steps=500, initial=1000
 )
 humanoid_dir_fast = _fast_preset(humanoid_dir_paper, n_train=40, iterations=60, train_steps=500, initial=1000)
 cheetah_negated_joints_fast = _fast_preset(

@@ -1,4 +1,11 @@
-"""``paper`` and ``fast`` presets of the point-robot families (REFERENCE Part A §2b, ``docs/pearl.md``)."""
+"""``paper`` and ``fast`` presets of the point-robot families (REFERENCE Part A §2b, ``docs/pearl.md``).
+
+* ``point-robot`` ``paper`` is oyster's ``sparse-point-robot``, reward kinds included: its ``sparse_rewards=1``
+  trains the critic on the dense reward and adapts (context) and evaluates on the sparse reward.
+  ``point-robot`` ``fast`` is the library's *dense* point robot, a CPU-sized variant with every reward kind dense.
+* ``point-robot-far`` presets are HTR's setting (§5.1): sparse reward for RL, context and evaluation, and 100 train /
+  100 test tasks; everything else as the ``point-robot`` preset of the same name.
+"""
 
 from __future__ import annotations
 
@@ -9,13 +16,25 @@ from metarelabel.config.schema import RewardConfig, RunConfig
 
 Preset = Callable[[RunConfig], RunConfig]
 
+OYSTER_SPARSE_REWARDS = RewardConfig(rl="dense", context="sparse", eval="sparse")
+"""oyster's ``sparse_rewards=1``: the RL batch is always dense ("rewards are always dense"), context and evaluation
+returns are sparse (REFERENCE Part A §3)."""
+SPARSE_EVERYWHERE = RewardConfig(rl="sparse", context="sparse", eval="sparse")
+"""HTR's setting and PEARL-sparse: no dense reward anywhere."""
+DENSE_EVERYWHERE = RewardConfig(rl="dense", context="dense", eval="dense")
+"""PEARL with dense reward."""
+HTR_TASKS = (100, 100)
+"""HTR §5.1: "a set of 100 tasks is sampled for meta-training, and a set of 100 tasks ... for meta-testing"."""
+
 
 def point_robot_paper(cfg: RunConfig) -> RunConfig:
-    """oyster ``configs/sparse-point-robot.json`` on top of ``default.py`` (REFERENCE Part A §2b)."""
+    """oyster ``configs/sparse-point-robot.json`` on top of ``default.py`` (REFERENCE Part A §2b), with its
+    ``sparse_rewards=1``: critic on the dense reward, context and evaluation on the sparse reward."""
     return replace(
         cfg,
         env=replace(cfg.env, n_train_tasks=80, n_test_tasks=20),
         agent=replace(cfg.agent, discount=0.90, reward_scale=100.0, kl_lambda=1.0),
+        reward=OYSTER_SPARSE_REWARDS,
         collect=replace(
             cfg.collect,
             num_initial_steps=200,
@@ -31,7 +50,8 @@ def point_robot_paper(cfg: RunConfig) -> RunConfig:
 
 
 def point_robot_fast(cfg: RunConfig) -> RunConfig:
-    """A CPU-sized point-robot setting: smaller nets and batches, same protocol (docs/pearl.md)."""
+    """PEARL with dense reward on the point robot, CPU-sized: ``paper``'s protocol with smaller nets and batches,
+    and every reward kind dense (docs/pearl.md)."""
     cfg = point_robot_paper(cfg)
     lr = 1e-3  # smaller nets and ~30x fewer gradient steps than the paper: a larger step size compensates
     return replace(
@@ -46,6 +66,7 @@ def point_robot_fast(cfg: RunConfig) -> RunConfig:
             vf_lr=lr,
             context_lr=lr,
         ),
+        reward=DENSE_EVERYWHERE,
         collect=replace(
             cfg.collect,
             num_iterations=40,
@@ -63,18 +84,26 @@ def point_robot_fast(cfg: RunConfig) -> RunConfig:
     )
 
 
-def sparse(preset: Preset) -> Preset:
-    """The same preset, trained and evaluated on the sparse reward only (HTR's setting)."""
+def htr_setting(cfg: RunConfig) -> RunConfig:
+    """HTR's setting on top of a preset: sparse reward only (RL, context, evaluation) and 100 / 100 tasks."""
+    n_train, n_test = HTR_TASKS
+    return replace(cfg, env=replace(cfg.env, n_train_tasks=n_train, n_test_tasks=n_test), reward=SPARSE_EVERYWHERE)
 
-    def apply(cfg: RunConfig) -> RunConfig:
-        return replace(preset(cfg), reward=RewardConfig(rl="sparse", context="sparse", eval="sparse"))
 
-    apply.__doc__ = f"{preset.__doc__} Sparse reward everywhere."
-    return apply
+def point_robot_far_paper(cfg: RunConfig) -> RunConfig:
+    """HTR's far-goal point robot: ``point-robot`` ``paper`` (oyster ``sparse-point-robot``; HTR A.2: "all other
+    PEARL hyperparameters ... as in the PEARL baselines"), sparse reward everywhere, 100 train / 100 test tasks."""
+    return htr_setting(point_robot_paper(cfg))
+
+
+def point_robot_far_fast(cfg: RunConfig) -> RunConfig:
+    """CPU-sized far-goal point robot (the main job's preset): ``point-robot`` ``fast``'s sizes, sparse reward
+    everywhere, 100 train / 100 test tasks."""
+    return htr_setting(point_robot_fast(cfg))
 
 
 POINT_ROBOT_PRESETS: dict[str, dict[str, Preset]] = {
     "point-robot": {"paper": point_robot_paper, "fast": point_robot_fast},
-    "point-robot-far": {"paper": sparse(point_robot_paper), "fast": sparse(point_robot_fast)},
+    "point-robot-far": {"paper": point_robot_far_paper, "fast": point_robot_far_fast},
 }
 """Family -> ``{"paper": fn, "fast": fn}`` for the point robot."""
