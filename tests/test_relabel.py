@@ -243,7 +243,10 @@ def test_rewarded_means_success_not_nonzero_reward(family):
     tr.collect_iteration()
     rl = tr.rl_buffer.sample(np.arange(4), 64, np.random.default_rng(0), "sparse")
     assert (rl.reward != 0).mean() > 0.9, "the premise: sparse rewards are non-zero almost everywhere"
-    np.testing.assert_array_equal(tr.relabeler.true_rewarded, tr.found)  # both from the success test
+    stored = tr.rl_buffer.state_dict()
+    slots = np.arange(stored["success"].shape[1])[None, :] < tr.rl_buffer.sizes[:, None]
+    some_step_succeeded = (stored["success"] & slots).any(1)  # the success test, per step
+    np.testing.assert_array_equal(tr.relabeler.true_rewarded, some_step_succeeded)
     assert not tr.relabeler.true_rewarded.all()
     batch, info = tr.relabeler.sample(np.arange(4), np.random.default_rng(1), 0)
     true_slots = ~batch.relabeled
