@@ -4,6 +4,10 @@ and bf16), and HTR must explore its way to sparse far goals that PEARL-sparse ne
 Reference points for the threshold, dense return over a 20-step episode, mean over the 20 test tasks:
 an untrained agent scores about -19; the best task-agnostic policy (no adaptation; found when the latent
 collapses) about -15.7. Passing needs the posterior to carry the task.
+
+Calibration of the dense test (fp32, 32 iterations, seeds 0, 1, 2): -7.9, -8.9, -8.3 with the fast preset's
+``agent.init=fan_in``. With rlkit's init (the ``paper`` presets' default) the same runs end at -18.3, -17.8, -17.1,
+no better than untrained; that is why the ``fast`` presets keep ``fan_in`` (``config/presets_point_robot.py``).
 """
 
 from __future__ import annotations
@@ -14,9 +18,13 @@ from metarelabel import apply_overrides, make_config, train
 
 THRESHOLD = -13.0
 ITERS_FAR = 16
-# Calibration, 16 iterations: share of the 80 train goals reached / test success_any, seeds 0, 1, 2.
-# HTR-SER (K = 0.8): 12.5% / 30%, 13.8% / 10%, 6.3% / 20%. HTR-EC (K = 0.3, the main job): 33.8% / 15%,
-# 37.5% / 23%, 23.8% / 6.7%. PEARL-sparse: exactly 0 / 0. The tests run seed 0.
+# Calibration, 16 iterations, HTR's 100 train / 100 test tasks (the fast preset, agent.init=fan_in): share of the
+# 100 train goals reached / test success_any, seeds 0, 1, 2. HTR-SER (K = 0.8): 13% / 9.7%, 16% / 10.3%, 0% / 0%
+# (seed 2 reaches no goal within this budget). HTR-EC (K = 0.3, the main job): 26% / 12.3%, 26% / 27.7%,
+# 26% / 12%. PEARL-sparse: exactly 0 / 0 in all three. The tests run seed 0; the thresholds are unchanged.
+# Before (80 / 20 tasks): HTR-SER 12.5% / 30%, 13.8% / 10%, 6.3% / 20%; HTR-EC 33.8% / 15%, 37.5% / 23%,
+# 23.8% / 6.7%. With rlkit's init instead: HTR-SER 9% / 9.7%, 5% / 11%, 0% / 0%; HTR-EC 20% / 8.7%, 33% / 14%,
+# 4% / 10.7% (seed 2 would fail the 10% threshold).
 HTR_CASES = [("htr-ser", {}, 0.025), ("htr-ec", {"relabel.k": "0.3"}, 0.10)]
 
 

@@ -226,6 +226,13 @@ def test_point_robot_fast_is_the_dense_variant():
     assert (cfg.reward.rl, cfg.reward.context, cfg.reward.eval) == ("dense", "dense", "dense")
 
 
+def test_fast_presets_keep_the_fan_in_init_and_paper_presets_rlkit():
+    """rlkit's init does not learn the dense point robot on the fast budget (presets_point_robot.FAST_INIT)."""
+    for family in PRESETS:
+        assert make_config(family, preset="paper").agent.init == "rlkit", family
+        assert make_config(family, preset="fast").agent.init == "fan_in", family
+
+
 def test_point_robot_far_fast_is_htrs_setting():
     """The main job's preset: sparse reward only and HTR's 100 / 100 tasks."""
     cfg = make_config("point-robot-far", preset="fast")

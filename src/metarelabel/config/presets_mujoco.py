@@ -16,8 +16,10 @@ there is none (the 3-D reacher). Deviations, all documented in ``docs/envs.md``:
 
 ``fast`` keeps each family's protocol on a CPU-sized budget: 128x2 networks, ``meta_batch`` 8, batch 128, fewer
 gradient steps per iteration, fewer iterations and fewer train tasks (``ant-goal-semicircle``: also 30 test tasks,
-its count before the HTR split, so that evaluation stays a small share of the run). ``cheetah-vel`` ``fast`` is
-sized to show learning in about 20-30 minutes on 2 cores (``docs/envs.md``).
+its count before the HTR split, so that evaluation stays a small share of the run). ``fast`` keeps the ``fan_in``
+initialisation it was sized and measured with (``FAST_INIT``; rlkit's, the ``paper`` presets', is unmeasured on
+these budgets). ``cheetah-vel`` ``fast`` is sized to show learning in about 20-30 minutes on 2 cores
+(``docs/envs.md``).
 """
 
 from __future__ import annotations
@@ -26,7 +28,7 @@ from collections.abc import Callable
 from dataclasses import replace
 from typing import Any
 
-from metarelabel.config.presets_point_robot import HTR_TASKS, point_robot_fast, point_robot_paper
+from metarelabel.config.presets_point_robot import FAST_INIT, HTR_TASKS, point_robot_fast, point_robot_paper
 from metarelabel.config.schema import RunConfig
 
 Preset = Callable[[RunConfig], RunConfig]
@@ -227,7 +229,8 @@ def humanoid_goal_params_sparse_paper(cfg: RunConfig) -> RunConfig:
 
 
 def _fast(cfg: RunConfig, *, iterations: int, train_steps: int, initial: int) -> RunConfig:
-    """The CPU-sized variant of a paper preset: smaller nets and batches, same collection protocol."""
+    """The CPU-sized variant of a paper preset: smaller nets and batches, same collection protocol, ``fan_in``
+    initialisation."""
     lr = 5e-4
     c = cfg.collect
     return _set(
@@ -240,6 +243,7 @@ def _fast(cfg: RunConfig, *, iterations: int, train_steps: int, initial: int) ->
             "qf_lr": lr,
             "vf_lr": lr,
             "context_lr": lr,
+            "init": FAST_INIT,
         },
         collect={
             "num_iterations": iterations,

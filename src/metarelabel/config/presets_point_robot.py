@@ -2,7 +2,8 @@
 
 * ``point-robot`` ``paper`` is oyster's ``sparse-point-robot``, reward kinds included: its ``sparse_rewards=1``
   trains the critic on the dense reward and adapts (context) and evaluates on the sparse reward.
-  ``point-robot`` ``fast`` is the library's *dense* point robot, a CPU-sized variant with every reward kind dense.
+  ``point-robot`` ``fast`` is the library's *dense* point robot, a CPU-sized variant with every reward kind dense
+  and the ``fan_in`` initialisation (:data:`FAST_INIT`; ``paper`` keeps rlkit's).
 * ``point-robot-far`` presets are HTR's setting (§5.1): sparse reward for RL, context and evaluation, and 100 train /
   100 test tasks; everything else as the ``point-robot`` preset of the same name.
 """
@@ -11,6 +12,7 @@ from __future__ import annotations
 
 from collections.abc import Callable
 from dataclasses import replace
+from typing import Literal
 
 from metarelabel.config.schema import RewardConfig, RunConfig
 
@@ -23,6 +25,11 @@ SPARSE_EVERYWHERE = RewardConfig(rl="sparse", context="sparse", eval="sparse")
 """HTR's setting and PEARL-sparse: no dense reward anywhere."""
 DENSE_EVERYWHERE = RewardConfig(rl="dense", context="dense", eval="dense")
 """PEARL with dense reward."""
+FAST_INIT: Literal["rlkit", "fan_in"] = "fan_in"
+"""``agent.init`` of the CPU-sized ``fast`` presets: 1/sqrt(in_features), the scheme they were sized and measured
+with. rlkit's 1/sqrt(out_features) (the ``paper`` presets) does not learn the dense point robot on the fast budget:
+test return -18.3 / -17.8 / -17.1 over seeds 0-2 after 32 iterations, against -7.9 / -8.9 / -8.3 with ``fan_in``
+(an untrained agent scores about -19; docs/pearl.md)."""
 HTR_TASKS = (100, 100)
 """HTR §5.1: "a set of 100 tasks is sampled for meta-training, and a set of 100 tasks ... for meta-testing"."""
 
@@ -51,7 +58,7 @@ def point_robot_paper(cfg: RunConfig) -> RunConfig:
 
 def point_robot_fast(cfg: RunConfig) -> RunConfig:
     """PEARL with dense reward on the point robot, CPU-sized: ``paper``'s protocol with smaller nets and batches,
-    and every reward kind dense (docs/pearl.md)."""
+    every reward kind dense, and the ``fan_in`` initialisation (:data:`FAST_INIT`; docs/pearl.md)."""
     cfg = point_robot_paper(cfg)
     lr = 1e-3  # smaller nets and ~30x fewer gradient steps than the paper: a larger step size compensates
     return replace(
@@ -65,6 +72,7 @@ def point_robot_fast(cfg: RunConfig) -> RunConfig:
             qf_lr=lr,
             vf_lr=lr,
             context_lr=lr,
+            init=FAST_INIT,
         ),
         reward=DENSE_EVERYWHERE,
         collect=replace(
