@@ -109,7 +109,7 @@ class AgentConfig:
 @dataclass(frozen=True)
 class RewardConfig:
     """Which reward variant each consumer sees. PEARL-dense: all dense; PEARL-sparse: all sparse;
-    the dense "oracle" of HTR: ``rl=dense, context=dense, eval=sparse``."""
+    the "oracle" of HTR (oyster's ``sparse_rewards=1``): ``rl=dense, context=sparse, eval=sparse``."""
 
     rl: RewardKind = "dense"
     """Reward in the critic's targets (the RL batch)."""
