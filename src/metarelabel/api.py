@@ -30,7 +30,7 @@ from metarelabel.algorithms import get_algorithm
 from metarelabel.collect import RolloutRng
 from metarelabel.config.presets import from_dict
 from metarelabel.config.schema import RunConfig
-from metarelabel.data.types import TorchTransitions
+from metarelabel.data.types import TorchTransitions, Transitions
 from metarelabel.envs.base import TaskFamily, TaskSplit
 from metarelabel.envs.registry import make_family
 from metarelabel.evaluate import AdaptationResult, evaluate_train_test
@@ -146,21 +146,19 @@ class Adapter:
         self._episode.append((np.asarray(obs), np.asarray(action), float(reward), np.asarray(next_obs)))
 
     def _episode_context(self) -> TorchTransitions:
-        def t(rows: list) -> torch.Tensor:
-            return torch.as_tensor(np.asarray(rows, np.float32), device=self.agent.device).unsqueeze(0)
-
-        obs, action, reward, next_obs = (list(x) for x in zip(*self._episode, strict=True))
-        zeros = t([0.0] * len(reward))
-        return TorchTransitions(
-            obs=t(obs),
-            action=t(action),
-            reward=t(reward),
-            next_obs=t(next_obs),
+        """The current episode as ``[1, L, ...]`` context transitions (fields the belief does not read are 0)."""
+        obs, action, reward, next_obs = (np.asarray(x, np.float32)[None] for x in zip(*self._episode, strict=True))
+        zeros = np.zeros_like(reward)
+        return Transitions(
+            obs=obs,
+            action=action,
+            reward=reward,
+            next_obs=next_obs,
             terminated=zeros,
             truncated=zeros,
             log_prob=zeros,
-            pre_tanh=torch.zeros_like(t(action)),
-        )
+            pre_tanh=np.zeros_like(action),
+        ).to_torch(self.agent.device)
 
     @torch.no_grad()
     def end_episode(self) -> None:

@@ -30,7 +30,7 @@ import torch
 from metarelabel.agents.base import Agent
 from metarelabel.collect import RolloutRng, rollout
 from metarelabel.config.schema import EvalConfig
-from metarelabel.data.types import Episodes, TorchTransitions
+from metarelabel.data.types import Episodes, TorchTransitions, Transitions
 from metarelabel.envs.base import BatchedEnv, TaskFamily, TaskSplit
 
 
@@ -100,20 +100,16 @@ class AdaptationResult:
 
 def episode_context(eps: Episodes, reward_kind: str, device: torch.device) -> TorchTransitions:
     """``[n, L, ...]`` context transitions of collected episodes, with the ``reward_kind`` reward."""
-
-    def t(a: np.ndarray) -> torch.Tensor:
-        return torch.from_numpy(np.ascontiguousarray(a, dtype=np.float32)).to(device)
-
-    return TorchTransitions(
-        obs=t(eps.obs),
-        action=t(eps.action),
-        reward=t(eps.rewards[reward_kind]),
-        next_obs=t(eps.next_obs),
-        terminated=t(eps.terminated),
-        truncated=t(eps.truncated),
-        log_prob=t(eps.log_prob),
-        pre_tanh=t(eps.pre_tanh),
-    )
+    return Transitions(
+        obs=eps.obs,
+        action=eps.action,
+        reward=eps.rewards[reward_kind],
+        next_obs=eps.next_obs,
+        terminated=eps.terminated,
+        truncated=eps.truncated,
+        log_prob=eps.log_prob,
+        pre_tanh=eps.pre_tanh,
+    ).to_torch(device)
 
 
 @torch.no_grad()

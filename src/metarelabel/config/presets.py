@@ -83,7 +83,7 @@ def _whose_setting(cfg: RunConfig, key: str) -> str | None:
     section, _, rest = key.partition(".")
     if section not in POLYMORPHIC_SECTIONS or not rest:
         return None
-    mine = {f.name for f in fields(getattr(cfg, section))}
+    mine = _field_names(type(getattr(cfg, section)))
     head = rest.split(".")[0]
     if head in mine:
         return None
@@ -114,7 +114,7 @@ def from_dict(d: Mapping[str, Any]) -> RunConfig:
     cfg = with_algo(RunConfig(), algo)
     relabel = d.get("relabel")
     if isinstance(relabel, Mapping) and "strategy" in relabel:  # the flat format of checkpoint format 2
-        mine = {f.name for f in fields(cfg.relabel)}
+        mine = _field_names(type(cfg.relabel))
         d["relabel"] = {k: v for k, v in relabel.items() if k in mine}
     for k, v in d.items():
         cfg = set_key(cfg, k, v)
@@ -124,10 +124,11 @@ def from_dict(d: Mapping[str, Any]) -> RunConfig:
 def help_rows() -> list[tuple[str, str, str]]:
     """``(key, type, doc)`` of every config key; a key of an algorithm-specific section that not every algorithm
     has names the algorithms that have it."""
+    common = config_help(RunConfig)
     rows: list[tuple[str, str, str]] = []
     for f in fields(RunConfig):
         if f.name not in POLYMORPHIC_SECTIONS:
-            rows += [r for r in config_help(RunConfig) if r[0] == f.name or r[0].startswith(f.name + ".")]
+            rows += [r for r in common if r[0] == f.name or r[0].startswith(f.name + ".")]
             continue
         owners: dict[tuple[str, str, str], list[str]] = {}
         for a in ALGORITHMS.values():
