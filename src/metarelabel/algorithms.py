@@ -18,6 +18,7 @@ from dataclasses import dataclass
 from metarelabel.agents.base import Agent
 from metarelabel.agents.pearl import PearlAgent
 from metarelabel.config.schema import ConfigError, StrategyConfig
+from metarelabel.plugins import load_plugins
 from metarelabel.relabel.base import Relabeler
 from metarelabel.relabel.htr_ec import EpisodeClustering
 from metarelabel.relabel.htr_ser import SingleEpisodeRelabeling
@@ -82,7 +83,8 @@ ALGORITHMS: dict[str, Algorithm] = {
 
 
 def algorithm_names(include_aliases: bool = False) -> list[str]:
-    """Registered names (and their aliases)."""
+    """Registered names (and their aliases), installed plugins' included (``metarelabel.plugins``)."""
+    load_plugins()
     names = list(ALGORITHMS)
     if include_aliases:
         names += [alias for a in ALGORITHMS.values() for alias in a.aliases]
@@ -91,6 +93,7 @@ def algorithm_names(include_aliases: bool = False) -> list[str]:
 
 def get_algorithm(name: str) -> Algorithm:
     """The algorithm called ``name`` (or one of its aliases); ConfigError naming the valid ones otherwise."""
+    load_plugins()
     if name in ALGORITHMS:
         return ALGORITHMS[name]
     for a in ALGORITHMS.values():
@@ -103,11 +106,52 @@ def get_algorithm(name: str) -> Algorithm:
 
 
 def register_algorithm(algorithm: Algorithm, overwrite: bool = False) -> Algorithm:
-    """Add an algorithm at run time (a user's own method); ValueError if its name or an alias is taken."""
+    """Add an algorithm at run time (a user's own method, or a plugin's); ValueError if its name or an alias is
+    taken. Its strategy is registered in :data:`STRATEGIES` too, under the strategy's ``name``, if none is there."""
+    load_plugins()
     taken = set(algorithm_names(include_aliases=True))
     if not overwrite:
         clash = [n for n in (algorithm.name, *algorithm.aliases) if n in taken]
         if clash:
             raise ValueError(f"algorithm name(s) {clash} already registered")
     ALGORITHMS[algorithm.name] = algorithm
+    name = getattr(algorithm.strategy, "name", None)
+    if isinstance(name, str) and name and name not in STRATEGIES:
+        STRATEGIES[name] = algorithm.strategy
     return algorithm
+
+
+STRATEGIES: dict[str, type[Relabeler]] = {
+    s.name: s for s in (NoRelabel, SingleEpisodeRelabeling, EpisodeClustering)
+}
+"""Relabel/transfer strategy name (its class's ``name``) -> class: the building blocks an algorithm pairs with an
+agent. Plugins add theirs with :func:`register_strategy`, or implicitly through :func:`register_algorithm`."""
+
+
+def register_strategy(strategy: type[Relabeler], *, replace: bool = False) -> type[Relabeler]:
+    """Add a strategy class to :data:`STRATEGIES` under its ``name``; returns it (usable as a class decorator).
+
+    Raises:
+        TypeError: ``strategy`` is not a :class:`Relabeler` subclass with a non-empty string ``name``.
+        ValueError: the name is taken by another class (unless ``replace``).
+    """
+    if not (isinstance(strategy, type) and issubclass(strategy, Relabeler)):
+        raise TypeError(f"a strategy must be a Relabeler subclass, got {strategy!r}")
+    name = getattr(strategy, "name", None)
+    if not isinstance(name, str) or not name:
+        raise TypeError(f"strategy {strategy.__name__} needs a non-empty string class attribute `name`")
+    load_plugins()
+    if STRATEGIES.get(name, strategy) is not strategy and not replace:
+        raise ValueError(f"strategy name {name!r} already registered (by {STRATEGIES[name].__name__})")
+    STRATEGIES[name] = strategy
+    return strategy
+
+
+def get_strategy(name: str) -> type[Relabeler]:
+    """The strategy class called ``name``; ConfigError naming the registered ones otherwise."""
+    load_plugins()
+    if name not in STRATEGIES:
+        close = difflib.get_close_matches(name, list(STRATEGIES), n=1)
+        hint = f" (did you mean {close[0]!r}?)" if close else ""
+        raise ConfigError(f"unknown strategy {name!r}{hint}; valid: {', '.join(STRATEGIES)}")
+    return STRATEGIES[name]

@@ -15,12 +15,51 @@ from typing import Any
 from metarelabel.algorithms import ALGORITHMS, get_algorithm
 from metarelabel.config.overrides import config_help, set_key, unknown
 from metarelabel.config.presets_mujoco import MUJOCO_PRESETS
-from metarelabel.config.presets_point_robot import POINT_ROBOT_PRESETS, Preset
+from metarelabel.config.presets_point_robot import DENSE_EVERYWHERE, POINT_ROBOT_PRESETS, Preset, point_robot_fast
 from metarelabel.config.schema import ConfigError, EnvConfig, RunConfig
+from metarelabel.plugins import load_plugins
 
 PRESET_NAMES: tuple[str, ...] = ("paper", "fast")
 PRESETS: dict[str, dict[str, Preset]] = {**POINT_ROBOT_PRESETS, **MUJOCO_PRESETS}
 """Family -> ``{"paper": fn, "fast": fn}``."""
+
+
+
+def generic_paper(cfg: RunConfig) -> RunConfig:
+    """``paper`` preset of a family registered without presets: the library's defaults (oyster's ``default.py``)
+    with the family's default task counts."""
+    return cfg
+
+
+def generic_fast(cfg: RunConfig) -> RunConfig:
+    """``fast`` preset of a family registered without presets: the point robot's CPU-sized ``fast`` preset (small
+    nets, 40 iterations of 400 gradient steps), every reward kind dense, the family's own default task counts."""
+    out = point_robot_fast(cfg)
+    return replace(out, env=replace(out.env, n_train_tasks=None, n_test_tasks=None), reward=DENSE_EVERYWHERE)
+
+
+GENERIC_PRESETS: dict[str, Preset] = {"paper": generic_paper, "fast": generic_fast}
+"""What :func:`register_presets` gives a family registered without presets of its own."""
+
+
+def register_presets(family: str, presets: Mapping[str, Preset] | None = None, *, replace: bool = False) -> None:
+    """Give ``family`` its named presets (``{"fast": fn, ...}``, each ``RunConfig -> RunConfig``), so that
+    :func:`make_config` and ``--preset`` accept them; None gives :data:`GENERIC_PRESETS`.
+
+    Raises:
+        ValueError: ``family`` has presets already (unless ``replace``), or ``presets`` is empty.
+        TypeError: a preset is not callable.
+    """
+    table = dict(GENERIC_PRESETS if presets is None else presets)
+    if not table:
+        raise ValueError(f"presets of {family!r}: give at least one, or None for the generic ones")
+    for name, fn in table.items():
+        if not isinstance(name, str) or not name or not callable(fn):
+            raise TypeError(f"preset {name!r} of {family!r} must be a name and a callable RunConfig -> RunConfig")
+    if family in PRESETS and not replace:
+        raise ValueError(f"family {family!r} has presets already (pass replace=True to replace them)")
+    PRESETS[family] = table
+
 
 POLYMORPHIC_SECTIONS: tuple[str, ...] = ("agent", "relabel")
 """Sections whose dataclass the algorithm chooses."""
@@ -47,6 +86,7 @@ def with_algo(cfg: RunConfig, algo: str) -> RunConfig:
 
 def make_config(family: str = "point-robot", preset: str = "fast", algo: str = "pearl", **top: Any) -> RunConfig:
     """Build a preset config for a family and an algorithm. Extra keyword arguments are overrides (``seed=3``)."""
+    load_plugins()
     if family not in PRESETS:
         raise ConfigError(unknown("family", family, list(PRESETS)))
     if preset not in PRESETS[family]:
@@ -124,6 +164,7 @@ def from_dict(d: Mapping[str, Any]) -> RunConfig:
 def help_rows() -> list[tuple[str, str, str]]:
     """``(key, type, doc)`` of every config key; a key of an algorithm-specific section that not every algorithm
     has names the algorithms that have it."""
+    load_plugins()
     common = config_help(RunConfig)
     rows: list[tuple[str, str, str]] = []
     for f in fields(RunConfig):

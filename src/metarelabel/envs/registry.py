@@ -22,6 +22,7 @@ from metarelabel.envs.point_robot import PointRobot
 from metarelabel.envs.rand_params import HopperParams, PointRobotParams, Walker2dParams
 from metarelabel.envs.reacher3d import Reacher3DGoalParams
 from metarelabel.envs.wheeled import WheeledGoal
+from metarelabel.plugins import load_plugins
 
 FAMILIES: dict[str, Callable[..., TaskFamily]] = {
     "point-robot": PointRobot,
@@ -78,6 +79,9 @@ GYM_ENVS: dict[str, tuple[str, str]] = {
 def register_family(name: str, factory: Callable[..., TaskFamily], *, replace: bool = False) -> None:
     """Add a task family to :data:`FAMILIES` at run time, so that :func:`make_family` (and configs) accept ``name``.
 
+    :func:`metarelabel.extend.register_family` does this and gives the family its config presets too (what
+    ``make_config``, ``metarelabel train --family`` and sweeps need); this one only makes it buildable.
+
     Args:
         name: the family's registry name (a non-empty string; by convention the family's ``name``).
         factory: the family class, or any callable taking the family's keyword parameters and returning it.
@@ -91,13 +95,15 @@ def register_family(name: str, factory: Callable[..., TaskFamily], *, replace: b
         raise ValueError(f"family name must be a non-empty string, got {name!r}")
     if not callable(factory):
         raise TypeError(f"factory for {name!r} must be callable, got {factory!r}")
+    load_plugins()
     if name in FAMILIES and not replace:
         raise ValueError(f"task family {name!r} is already registered (pass replace=True to replace it)")
     FAMILIES[name] = factory
 
 
 def family_names() -> list[str]:
-    """Sorted names accepted by :func:`make_family`."""
+    """Sorted names accepted by :func:`make_family`, installed plugins' included (``metarelabel.plugins``)."""
+    load_plugins()
     return sorted(FAMILIES)
 
 
@@ -111,6 +117,7 @@ def make_family(name: str, **params: Any) -> TaskFamily:
     Raises:
         ValueError: if ``name`` is unknown (the message lists valid names and the closest match).
     """
+    load_plugins()
     if name not in FAMILIES:
         close = difflib.get_close_matches(str(name), family_names(), n=1)
         hint = f" Did you mean {close[0]!r}?" if close else ""
@@ -150,5 +157,5 @@ def register_gym_envs() -> None:
             id=env_id,
             entry_point=f"{__name__}:make_gym_env",
             kwargs={"family": family, "reward_kind": reward_kind},
-            max_episode_steps=make_family(family).horizon,
+            max_episode_steps=FAMILIES[family]().horizon,  # not make_family: no plugin loading at import time
         )
