@@ -55,8 +55,9 @@ class Algorithm:
 
     @property
     def requires(self) -> frozenset[str]:
-        """Family capabilities the agent and the strategy need."""
-        return self.agent.requires | self.strategy.requires
+        """Family capabilities the agent and the strategy need (``reward_fn`` for a strategy that relabels)."""
+        relabel = frozenset({"reward_fn"}) if getattr(self.strategy, "relabels", True) else frozenset()
+        return self.agent.requires | self.strategy.requires | relabel
 
 
 ALGORITHMS: dict[str, Algorithm] = {

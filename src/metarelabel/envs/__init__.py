@@ -10,7 +10,8 @@ Importing this package registers the Gymnasium ids of :data:`~metarelabel.envs.r
   :data:`~metarelabel.envs.base.CAPABILITIES`), :mod:`~metarelabel.envs.helpers` (validators, shape checks, the
   goal-reward term and other pure helpers every family uses), :mod:`~metarelabel.envs.mujoco_base` (the batched
   MuJoCo base, model loading, the health check), :mod:`~metarelabel.envs.mixins` (sustained episode success,
-  negated joints, randomised dynamics), :mod:`~metarelabel.envs.gym_env` (the Gymnasium wrapper);
+  negated joints, randomised dynamics), :mod:`~metarelabel.envs.gym_env` (the Gymnasium wrapper),
+  :mod:`~metarelabel.envs.gymnasium_family` (any Gymnasium id as a family, registered by the user);
 * *family modules*: :mod:`~metarelabel.envs.point_robot`, :mod:`~metarelabel.envs.cheetah`,
   :mod:`~metarelabel.envs.ant`, :mod:`~metarelabel.envs.humanoid`, :mod:`~metarelabel.envs.rand_params`,
   :mod:`~metarelabel.envs.wheeled`, :mod:`~metarelabel.envs.reacher3d`.
@@ -25,6 +26,7 @@ from __future__ import annotations
 
 from metarelabel.envs.base import CAPABILITIES, REWARD_KINDS, BatchedEnv, StepResult, TaskFamily, TaskSplit
 from metarelabel.envs.gym_env import FamilyEnv
+from metarelabel.envs.gymnasium_family import GymTaskFamily
 from metarelabel.envs.point_robot import PointRobot, PointRobotEnv
 from metarelabel.envs.registry import (
     FAMILIES,
@@ -41,6 +43,7 @@ __all__ = [
     "REWARD_KINDS",
     "BatchedEnv",
     "FamilyEnv",
+    "GymTaskFamily",
     "PointRobot",
     "PointRobotEnv",
     "StepResult",

@@ -88,6 +88,9 @@ class Relabeler(ABC):
     """The dataclass of this strategy's settings (``relabel.<field>``)."""
     requires: ClassVar[frozenset[str]] = frozenset()
     """Family capabilities this strategy needs (``envs.base.CAPABILITIES``)."""
+    relabels: ClassVar[bool] = True
+    """Whether the strategy recomputes rewards with ``ctx.reward_fn``; an algorithm whose strategy does needs the
+    family's ``reward_fn`` capability too (a family without a pure reward cannot be relabelled)."""
 
     def __init__(self, cfg: StrategyConfig, ctx: StrategyContext) -> None:
         if not isinstance(cfg, self.config_class):

@@ -12,6 +12,7 @@ class NoRelabel(Relabeler):
     """PEARL exactly: RL batch from the task's RL buffer, independent context batch from its encoder buffer."""
 
     name = "none"
+    relabels = False
 
     def sample(
         self, task_ids: np.ndarray, rng: np.random.Generator, iteration: int
