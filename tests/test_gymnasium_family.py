@@ -99,3 +99,26 @@ def test_pearl_trains_on_a_gymnasium_family_through_the_cli(source, monkeypatch,
     cfg = apply_overrides(make_config("pendulum-g"), TINY)
     tasks = registry.make_family("pendulum-g").sample_tasks(np.random.default_rng(cfg.seed), 4, 2)
     assert ((tasks.train >= 2) & (tasks.train <= 12)).all()
+
+
+def test_library_gymnasium_ids_resolve_in_a_fresh_process_without_importing_the_package_first():
+    """Gymnasium 1.x has no plugin entry points (removed in 1.0); its ``module:id`` form imports the module that
+    registers the id, so ``gymnasium.make`` alone works in a process that never imported metarelabel."""
+    import os
+    import subprocess
+    import sys
+    from pathlib import Path
+
+    code = (
+        "import sys, gymnasium as gym\n"
+        "assert 'metarelabel' not in sys.modules\n"
+        "env = gym.make('metarelabel:metarelabel/SparsePointRobot-v0')\n"
+        "obs, info = env.reset(seed=0)\n"
+        "obs, r, term, trunc, info = env.step(env.action_space.sample())\n"
+        "print(env.spec.id, env.spec.max_episode_steps, type(env.unwrapped).__name__, 0.0 <= r <= 1.0)\n"
+    )
+    src = str(Path(__file__).resolve().parents[1] / "src")
+    env = {**os.environ, "PYTHONPATH": src}
+    out = subprocess.run([sys.executable, "-c", code], env=env, capture_output=True, text=True, cwd="/")
+    assert out.returncode == 0, out.stderr
+    assert out.stdout.split() == ["metarelabel/SparsePointRobot-v0", "20", "FamilyEnv", "True"]
