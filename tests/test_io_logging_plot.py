@@ -273,3 +273,49 @@ def test_plot_runs_grouping(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> 
     # pearl: 3 seeds; grid truncated to the shortest run's max x (5000) -> union of x values <= 5000.
     assert sorted(seen) == [(2, 4), (3, 13)]
     assert os.path.getsize(tmp_path / "g.png") > 0
+
+
+def _run_with_config(root: Path, name: str, cfg: dict, seed: int = 0) -> Path:
+    run = root / name / f"s{seed}"
+    run.mkdir(parents=True)
+    atomic_write_json(run / "config.json", {**cfg, "seed": seed})
+    with RunLogger(run, tensorboard=False) as lg:
+        for i in range(3):
+            lg.log({"Number of env steps total": 100 * (i + 1), "AverageReturn_all_test_tasks": float(i)}, step=i)
+    return run
+
+
+def test_groups_differing_in_many_keys_get_distinct_labels_and_the_legend_stays_inside(tmp_path: Path) -> None:
+    """Four groups differ in five keys; the alphabetically first three (a.k1..a.k3) are equal for groups 0 and 1,
+    which only a later key (b.k5) tells apart: naming the first three differing keys gave them one label."""
+    from metarelabel.experiments.plot import distinguishing_labels
+
+    base = {"algo": "pearl", "env": {"family": "point-robot"}}
+    variants = [
+        {"a": {"k1": 1, "k2": 1, "k3": 1}, "b": {"k4": 0, "k5": 0}},
+        {"a": {"k1": 1, "k2": 1, "k3": 1}, "b": {"k4": 0, "k5": 1}},
+        {"a": {"k1": 2, "k2": 2, "k3": 2}, "b": {"k4": 1, "k5": 0}},
+        {"a": {"k1": 3, "k2": 1, "k3": 2}, "b": {"k4": 1, "k5": 0}},
+    ]
+    runs = [_run_with_config(tmp_path, f"g{i}", {**base, **v}) for i, v in enumerate(variants)]
+    fig = plot_runs(runs, tmp_path / "many.png")
+    labels = [t.get_text() for t in fig.legends[0].get_texts()]
+    assert len(set(labels)) == 4 and all(lab.startswith("pearl / point-robot [") for lab in labels)
+    # greedy: k1 separates three of four groups, then k5 splits the last pair; nothing else is named
+    assert distinguishing_labels([{"k1": v["a"]["k1"], "k5": v["b"]["k5"]} for v in variants]) == [
+        "k1=1, k5=0",
+        "k1=1, k5=1",
+        "k1=2, k5=0",
+        "k1=3, k5=0",
+    ]
+    assert any("k1=1, k5=1" in lab for lab in labels) and not any("k2=" in lab for lab in labels)
+
+    long = plot_runs(runs, tmp_path / "long.png", label_by=lambda d, _c: f"{d.parent.name} " + "x=1.0, " * 40)
+    for f in (fig, long):
+        f.canvas.draw()
+        r = f.canvas.get_renderer()
+        box, page = f.legends[0].get_window_extent(r), f.bbox
+        assert page.x0 <= box.x0 and box.x1 <= page.x1 and page.y0 <= box.y0 and box.y1 <= page.y1
+        axes = f.axes[0].get_tightbbox(r)  # the axes with their tick labels and axis labels
+        assert box.y1 <= axes.y0  # below the axes and their labels, never over them
+    assert max(len(line) for t in long.legends[0].get_texts() for line in t.get_text().split("\n")) <= 90

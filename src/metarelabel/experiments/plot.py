@@ -7,16 +7,48 @@ the process-wide backend are left untouched.
 from __future__ import annotations
 
 import json
-from collections.abc import Callable, Sequence
+import textwrap
+from collections.abc import Callable, Mapping, Sequence
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
 from metarelabel.config import flatten_dict
+from metarelabel.experiments.naming import MISSING, canon, format_value, short_keys
 from metarelabel.logger import PROGRESS_FILE, read_progress
 
-__all__ = ["bootstrap_ci", "plot_runs"]
+if TYPE_CHECKING:
+    from matplotlib.figure import Figure
+
+__all__ = ["bootstrap_ci", "distinguishing_labels", "plot_runs"]
+
+LEGEND_WIDTH = 90
+"""Legend labels are wrapped at this many characters (the legend spans the figure's width below the axes)."""
+LEGEND_LINE_INCHES = 0.2
+"""Height added to the figure per legend line (small font), so that the axes keep their size."""
+
+
+def distinguishing_labels(configs: Sequence[Mapping[str, Any]]) -> list[str]:
+    """``"key=value, ..."`` for each of several flattened configs, naming the fewest keys that tell them all apart.
+
+    Keys are picked greedily, each time the one that separates the most configs (ties: alphabetical), until every
+    config has its own label or no differing key is left; keys are shortened to their last component where that
+    is unambiguous. Configs that differ at all get distinct labels, however many keys they differ in.
+    """
+    keys = sorted(set().union(*configs)) if configs else []
+    differing = [k for k in keys if len({canon(c.get(k, MISSING)) for c in configs}) > 1]
+    chosen: list[str] = []
+
+    def n_distinct(ks: Sequence[str]) -> int:
+        return len({tuple(canon(c.get(k, MISSING)) for k in ks) for c in configs})
+
+    while n_distinct(chosen) < len(configs) and len(chosen) < len(differing):
+        rest = [k for k in differing if k not in chosen]
+        chosen.append(max(rest, key=lambda k: (n_distinct([*chosen, k]), -rest.index(k))))
+    names = short_keys(chosen)
+    return [", ".join(f"{names[k]}={format_value(c.get(k, MISSING))}" for k in chosen) for c in configs]
+
 
 # Upper bound on the number of float64 elements materialised at once by bootstrap_ci (~128 MiB).
 _MAX_BOOT_ELEMS = 1 << 24
@@ -156,7 +188,7 @@ def plot_runs(
     title: str | None = None,
     rng_seed: int = 0,
     ignore_keys: Sequence[str] = ("seed",),
-) -> None:
+) -> Figure:
     """Plots mean learning curves with 95% bootstrap bands, one line per group of seeds.
 
     Runs are grouped by their ``config.json`` with the key paths in ``ignore_keys`` removed (default: the
@@ -171,11 +203,15 @@ def plot_runs(
         y: Column for the y axis.
         label_by: Optional ``f(run_dir, config_or_None) -> str`` giving a group's legend label (called on
             the group's first run). Default: ``"<algo> / <env.family>"`` from the config when available,
-            else the parent directory name. Groups with equal default labels are disambiguated by the
-            config entries in which they differ.
+            else the parent directory name. Groups with equal default labels are told apart by the fewest
+            config entries that distinguish them (:func:`distinguishing_labels`).
         title: Optional axes title.
         rng_seed: Seed for the bootstrap.
         ignore_keys: Dot-separated config key paths ignored when grouping.
+
+    Returns:
+        The figure (already saved). Its legend sits below the axes, labels wrapped at :data:`LEGEND_WIDTH`
+        characters, and the figure is as much taller as the legend needs, so nothing is cut off.
 
     Raises:
         ValueError: If ``run_dirs`` is empty, a run has no ``progress.csv``, or ``x``/``y`` is missing or
@@ -222,39 +258,34 @@ def plot_runs(
         for label, clash in by_label.items():
             if len(clash) < 2:
                 continue
-            flats = [flatten_dict(g["cfg"]) if g["cfg"] is not None else {} for g in clash]
-            keys = sorted(set().union(*flats))
-            differing = [k for k in keys if len({json.dumps(f.get(k), default=str) for f in flats}) > 1]
-            for g, flat in zip(clash, flats, strict=True):
-                if differing:
-                    extra = ", ".join(f"{k}={flat.get(k)}" for k in differing[:3])
-                else:
-                    extra = str(g["runs"][0].parent)
-                g["label"] = f"{label} [{extra}]"
+            extras = distinguishing_labels([flatten_dict(g["cfg"]) if g["cfg"] is not None else {} for g in clash])
+            for g, extra in zip(clash, extras, strict=True):
+                g["label"] = f"{label} [{extra or g['runs'][0].parent}]"
 
-    # --- draw
-    rng = np.random.default_rng(rng_seed)
-    fig = Figure(figsize=(7.0, 4.5))
+    # --- draw: the legend goes below the axes, inside the figure, which grows by the legend's height
+    ordered = sorted(groups.values(), key=lambda g: g["label"])
+    labels = [textwrap.fill(f"{g['label']} (n={len(g['curves'])} seeds)", LEGEND_WIDTH) for g in ordered]
+    legend_lines = sum(label.count("\n") + 1 for label in labels)
+    fig = Figure(figsize=(7.0, 4.5 + LEGEND_LINE_INCHES * legend_lines), layout="constrained")
     FigureCanvasAgg(fig)
     ax = fig.add_subplot(1, 1, 1)
-    for g in sorted(groups.values(), key=lambda g: g["label"]):
+    rng = np.random.default_rng(rng_seed)
+    for g, label in zip(ordered, labels, strict=True):
         curves: list[tuple[np.ndarray, np.ndarray]] = g["curves"]
         x_max = min(float(cx[-1]) for cx, _ in curves)
         grid = np.unique(np.concatenate([cx for cx, _ in curves]))
         grid = grid[grid <= x_max]
         ys = np.stack([np.interp(grid, cx, cy) for cx, cy in curves])  # (seeds, len(grid))
         mean, lo, hi = bootstrap_ci(ys, axis=0, n_boot=2000, ci=0.95, rng=rng)
-        (line,) = ax.plot(
-            grid, mean, label=f"{g['label']} (n={len(curves)} seeds)", marker="o" if grid.size == 1 else None
-        )
+        (line,) = ax.plot(grid, mean, label=label, marker="o" if grid.size == 1 else None)
         ax.fill_between(grid, lo, hi, alpha=0.25, color=line.get_color(), linewidth=0)
     ax.set_xlabel(x)
     ax.set_ylabel(y)
     if title is not None:
         ax.set_title(title)
     ax.grid(True, alpha=0.3)
-    ax.legend(fontsize="small", loc="best")
-    fig.tight_layout()
+    fig.legend(loc="outside lower center", fontsize="small", frameon=False)
     out = Path(out)
     out.parent.mkdir(parents=True, exist_ok=True)
     fig.savefig(out, dpi=150)
+    return fig
