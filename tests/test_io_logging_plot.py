@@ -12,7 +12,7 @@ import pytest
 import torch
 
 from metarelabel import io as mio
-from metarelabel.experiments.plot import bootstrap_ci, plot_runs
+from metarelabel.experiments.plot import plot_runs
 from metarelabel.io import atomic_torch_save, atomic_write_bytes, atomic_write_json, atomic_write_text
 from metarelabel.logger import RunLogger, read_progress
 
@@ -180,37 +180,6 @@ def test_tensorboard_event_file(tmp_path: Path) -> None:
 # ------------------------------------------------------------------------------------------------ plot
 
 
-def test_bootstrap_ci_matches_normal_theory() -> None:
-    n, sigma = 400, 1.0
-    x = np.random.default_rng(123).normal(0.0, sigma, size=n)
-    mean, lo, hi = bootstrap_ci(x, rng=np.random.default_rng(0))
-    assert mean == np.mean(x)
-    assert lo < mean < hi
-    expected = 2 * 1.96 * sigma / math.sqrt(n)
-    assert abs((hi - lo) - expected) / expected < 0.15
-
-
-def test_bootstrap_ci_vectorised_axis_and_single_sample() -> None:
-    rng = np.random.default_rng(0)
-    y = rng.normal(size=(4, 7, 3))
-    mean, lo, hi = bootstrap_ci(y, axis=1, n_boot=500, rng=np.random.default_rng(1))
-    assert mean.shape == lo.shape == hi.shape == (4, 3)
-    np.testing.assert_array_equal(mean, np.mean(y, axis=1))
-    assert np.all(lo <= mean) and np.all(mean <= hi) and np.all(hi > lo)
-    # Reproducible for a fixed rng.
-    _, lo2, hi2 = bootstrap_ci(y, axis=1, n_boot=500, rng=np.random.default_rng(1))
-    np.testing.assert_array_equal(lo, lo2)
-    np.testing.assert_array_equal(hi, hi2)
-
-    one = rng.normal(size=(1, 5))
-    m1, lo1, hi1 = bootstrap_ci(one, axis=0)
-    np.testing.assert_array_equal(lo1, m1)
-    np.testing.assert_array_equal(hi1, m1)
-    np.testing.assert_array_equal(m1, one[0])
-    with pytest.raises(ValueError):
-        bootstrap_ci(np.empty((0, 3)))
-
-
 def _make_run(root: Path, algo: str, seed: int, n_rows: int) -> Path:
     run = root / f"{algo}_cheetah" / f"seed_{seed}"
     run.mkdir(parents=True)
@@ -262,13 +231,13 @@ def test_plot_runs_grouping(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> 
         runs.append(d)
 
     seen: list[tuple[int, int]] = []
-    real = mplot.bootstrap_ci
+    real = mplot.curve_band
 
     def spy(samples: np.ndarray, **kw):
         seen.append(np.asarray(samples).shape)
         return real(samples, **kw)
 
-    monkeypatch.setattr(mplot, "bootstrap_ci", spy)
+    monkeypatch.setattr(mplot, "curve_band", spy)
     plot_runs(runs, tmp_path / "g.png")
     # pearl: 3 seeds; grid truncated to the shortest run's max x (5000) -> union of x values <= 5000.
     assert sorted(seen) == [(2, 4), (3, 13)]

@@ -17,7 +17,6 @@ import pytest
 
 from metarelabel.cli import main
 from metarelabel.config import ConfigError, to_dict
-from metarelabel.experiments.plot import bootstrap_ci
 from metarelabel.experiments.report import ReportError, write_report
 from metarelabel.experiments.sweep import ERROR_FILE, expand, load_spec, parse_spec, plan_sweep, run_sweep
 from metarelabel.train import TrainingInterrupted, train
@@ -198,25 +197,6 @@ def test_ray_backend_on_a_local_ray_instance(grid, tmp_path):
     assert again.counts()["skipped"] == 1
 
 
-# --------------------------------------------------------------------------------------------------- bootstrap CI
-
-
-def test_bootstrap_ci_matches_closed_forms():
-    rng = np.random.default_rng(1)
-    sigma, n = 2.0, 400
-    x = rng.normal(5.0, sigma, size=n)
-    mean, lo, hi = bootstrap_ci(x, n_boot=4000, rng=np.random.default_rng(0))
-    assert mean == pytest.approx(x.mean())
-    half = (hi - lo) / 2
-    assert half == pytest.approx(1.96 * x.std(ddof=1) / np.sqrt(n), rel=0.15)
-    assert half == pytest.approx(1.96 * sigma / np.sqrt(n), rel=0.15)
-    # two samples: the bootstrap mean is a (1/4), (a+b)/2 (1/2) or b (1/4), so the 95% interval is exactly [a, b]
-    _, lo2, hi2 = bootstrap_ci(np.array([1.0, 3.0]), n_boot=4000)
-    assert (lo2, hi2) == (1.0, 3.0)
-    # one sample: no interval
-    assert bootstrap_ci(np.array([2.5])) == (2.5, 2.5, 2.5)
-
-
 # --------------------------------------------------------------------------------------------------- report
 
 
@@ -235,8 +215,11 @@ def test_report_of_the_grid(grid, tmp_path, capsys):
             for s in (0, 1)
         ]
         ret = np.array([f["AverageReturn_all_test_tasks"] for f in finals])
-        mean, lo, hi = bootstrap_ci(ret, n_boot=10_000, rng=np.random.default_rng(0))
-        assert [float(r[k]) for k in ("return_mean", "return_ci_low", "return_ci_high")] == [mean, lo, hi]
+        # two seeds a, b: a resample's mean (and IQM, which trims nothing) is a, (a+b)/2 or b with probabilities
+        # 1/4, 1/2, 1/4, so the 95% percentile interval is exactly [min, max]
+        for agg in ("mean", "iqm"):
+            got = [float(r[f"return_{agg}{k}"]) for k in ("", "_ci_low", "_ci_high")]
+            assert got == pytest.approx([ret.mean(), ret.min(), ret.max()], abs=1e-12)
         assert float(r["success_mean"]) == np.mean([f["eval_test/success_last"] for f in finals])
     md = (out / "report.md").read_text()
     assert "which differ in: `agent.kl_lambda`" in md and "![test return](curve_test_return.png)" in md
@@ -282,8 +265,9 @@ def test_report_groups_by_config_minus_seed_and_refuses_unnamed_differences(tmp_
     ]
     for g in res.groups:
         assert g.seeds == [0, 1, 2]
-        assert g.stats["return"][0] == pytest.approx(np.mean([r.final["return"] for r in g.runs]))
-        assert g.stats["success"][0] == pytest.approx(0.5)
+        assert g.stats["return"]["mean"][0] == pytest.approx(np.mean([r.final["return"] for r in g.runs]))
+        assert g.stats["return"]["iqm"][0] == g.stats["return"]["mean"][0]  # 3 seeds: the IQM trims nothing
+        assert g.stats["success"]["mean"][0] == pytest.approx(0.5)
     # naming only one of the two differing keys is refused, with the other named
     out = tmp_path / "refused"
     assert main(["report", str(runs), "-o", str(out), "--group-by", "kl_lambda"]) == 2

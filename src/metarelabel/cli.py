@@ -184,7 +184,7 @@ def cmd_report(args: argparse.Namespace) -> int:
 
     group_by = [k.strip() for k in args.group_by.split(",") if k.strip()] if args.group_by is not None else None
     try:
-        res = write_report([Path(r) for r in args.runs], Path(args.output), group_by=group_by)
+        res = write_report([Path(r) for r in args.runs], Path(args.output), group_by=group_by, profiles=args.profiles)
     except ReportError as e:
         return _fail(str(e))
     print(res.markdown.split("\n## Runs")[0].rstrip())
@@ -265,10 +265,13 @@ def build_parser() -> argparse.ArgumentParser:
     sw.add_argument("--dry-run", action="store_true", help="print the points and their run dirs; run nothing")
     sw.set_defaults(func=cmd_sweep)
 
-    r = sub.add_parser("report", help="table (mean, 95%% bootstrap CI, seeds) and learning curves of run groups")
+    r = sub.add_parser(
+        "report", help="table (IQM and mean, 95%% bootstrap CIs, seeds) and learning curves of run groups"
+    )
     r.add_argument("runs", nargs="+", help="run directories, or directories containing them (e.g. a sweep root)")
     r.add_argument("-o", "--output", required=True, help="output directory")
     r.add_argument("--group-by", default=None, help="comma-separated config keys groups may differ in")
+    r.add_argument("--profiles", action="store_true", help="also draw performance profiles (rliable)")
     r.set_defaults(func=cmd_report)
     return p
 

@@ -1,4 +1,4 @@
-"""Learning-curve plots with bootstrap confidence bands over seeds.
+"""Learning-curve plots with bootstrap confidence bands over seeds (rliable: :func:`.stats.curve_band`).
 
 Uses matplotlib's object-oriented API (``Figure`` + ``FigureCanvasAgg``) so pyplot's global state and
 the process-wide backend are left untouched.
@@ -16,12 +16,13 @@ import numpy as np
 
 from metarelabel.config import flatten_dict
 from metarelabel.experiments.naming import MISSING, canon, format_value, short_keys
+from metarelabel.experiments.stats import curve_band
 from metarelabel.logger import PROGRESS_FILE, read_progress
 
 if TYPE_CHECKING:
     from matplotlib.figure import Figure
 
-__all__ = ["bootstrap_ci", "distinguishing_labels", "plot_runs"]
+__all__ = ["distinguishing_labels", "plot_runs"]
 
 LEGEND_WIDTH = 90
 """Legend labels are wrapped at this many characters (the legend spans the figure's width below the axes)."""
@@ -48,79 +49,6 @@ def distinguishing_labels(configs: Sequence[Mapping[str, Any]]) -> list[str]:
         chosen.append(max(rest, key=lambda k: (n_distinct([*chosen, k]), -rest.index(k))))
     names = short_keys(chosen)
     return [", ".join(f"{names[k]}={format_value(c.get(k, MISSING))}" for k in chosen) for c in configs]
-
-
-# Upper bound on the number of float64 elements materialised at once by bootstrap_ci (~128 MiB).
-_MAX_BOOT_ELEMS = 1 << 24
-
-
-def bootstrap_ci(
-    samples: np.ndarray,
-    axis: int = 0,
-    n_boot: int = 2000,
-    ci: float = 0.95,
-    rng: np.random.Generator | None = None,
-) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """Percentile bootstrap confidence interval of the mean.
-
-    Resampling with replacement is done via multinomial resample counts and a matrix product, i.e.
-    fully vectorised; the bootstrap replicates are processed in chunks to bound memory.
-
-    Args:
-        samples: Array whose ``axis`` indexes i.i.d. samples (e.g. seeds); other axes (e.g. x) are kept.
-        axis: Sample axis.
-        n_boot: Number of bootstrap replicates.
-        ci: Confidence level in (0, 1).
-        rng: Random generator (``np.random.default_rng(0)`` if None, for reproducibility).
-
-    Returns:
-        ``(mean, lo, hi)``, each with ``axis`` removed. ``mean`` is exactly ``np.mean(samples, axis)``.
-        With a single sample, ``lo == hi == mean``.
-
-    Raises:
-        ValueError: If there are no samples, ``n_boot < 1`` or ``ci`` is not in (0, 1).
-    """
-    x = np.asarray(samples, dtype=np.float64)
-    if x.ndim == 0:
-        raise ValueError("samples must have at least one dimension")
-    if not 0.0 < ci < 1.0:
-        raise ValueError(f"ci must be in (0, 1), got {ci}")
-    if n_boot < 1:
-        raise ValueError(f"n_boot must be >= 1, got {n_boot}")
-    x = np.moveaxis(x, axis, 0)
-    n = x.shape[0]
-    if n == 0:
-        raise ValueError("bootstrap_ci needs at least one sample")
-    mean = np.mean(x, axis=0)
-    if n == 1:
-        return mean, mean.copy(), mean.copy()
-    rng = np.random.default_rng(0) if rng is None else rng
-
-    rest_shape = x.shape[1:]
-    flat = x.reshape(n, -1)  # (n, m)
-    m = flat.shape[1]
-    # Memory is bounded by processing column blocks (at most n_boot x col_block replicate means) and,
-    # inside each, chunks of replicates (at most boot_chunk x n resample counts). Each replicate chunk has
-    # its own seed so every column block sees the same resamples, independent of the block size.
-    col_block = max(1, _MAX_BOOT_ELEMS // n_boot)
-    boot_chunk = max(1, _MAX_BOOT_ELEMS // max(n, min(m, col_block)))
-    starts = range(0, n_boot, boot_chunk)
-    chunk_seeds = rng.integers(0, np.iinfo(np.int64).max, size=len(starts))
-    probs = np.full(n, 1.0 / n)
-    alpha = 1.0 - ci
-    q = [100.0 * alpha / 2.0, 100.0 * (1.0 - alpha / 2.0)]
-    lo = np.empty(m, dtype=np.float64)
-    hi = np.empty(m, dtype=np.float64)
-    for c0 in range(0, m, col_block):
-        c1 = min(m, c0 + col_block)
-        block = flat[:, c0:c1]
-        boot = np.empty((n_boot, c1 - c0), dtype=np.float64)
-        for start, seed in zip(starts, chunk_seeds, strict=True):
-            stop = min(n_boot, start + boot_chunk)
-            counts = np.random.default_rng(seed).multinomial(n, probs, size=stop - start)  # (b, n)
-            boot[start:stop] = (counts.astype(np.float64) @ block) / n
-        lo[c0:c1], hi[c0:c1] = np.percentile(boot, q, axis=0)
-    return mean, lo.reshape(rest_shape), hi.reshape(rest_shape)
 
 
 # ---------------------------------------------------------------------------------------------------- runs
@@ -269,14 +197,13 @@ def plot_runs(
     fig = Figure(figsize=(7.0, 4.5 + LEGEND_LINE_INCHES * legend_lines), layout="constrained")
     FigureCanvasAgg(fig)
     ax = fig.add_subplot(1, 1, 1)
-    rng = np.random.default_rng(rng_seed)
     for g, label in zip(ordered, labels, strict=True):
         curves: list[tuple[np.ndarray, np.ndarray]] = g["curves"]
         x_max = min(float(cx[-1]) for cx, _ in curves)
         grid = np.unique(np.concatenate([cx for cx, _ in curves]))
         grid = grid[grid <= x_max]
         ys = np.stack([np.interp(grid, cx, cy) for cx, cy in curves])  # (seeds, len(grid))
-        mean, lo, hi = bootstrap_ci(ys, axis=0, n_boot=2000, ci=0.95, rng=rng)
+        mean, lo, hi = curve_band(ys, reps=2000, ci=0.95, seed=rng_seed)
         (line,) = ax.plot(grid, mean, label=label, marker="o" if grid.size == 1 else None)
         ax.fill_between(grid, lo, hi, alpha=0.25, color=line.get_color(), linewidth=0)
     ax.set_xlabel(x)

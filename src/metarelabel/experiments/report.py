@@ -2,10 +2,11 @@
 
 Runs are grouped by their ``config.json`` minus ``seed`` and minus :data:`NON_EXPERIMENT_KEYS`
 (:mod:`metarelabel.experiments.naming`); each group is one experiment whose seeds are averaged. For each group the
-report gives the final test return and success (from the run's ``eval.json``) with the mean over seeds, a 95%
-percentile-bootstrap confidence interval of that mean (:func:`metarelabel.experiments.plot.bootstrap_ci`) and the
-number of seeds, as ``report.md`` and ``report.csv``, plus one learning-curve figure per metric with bootstrap bands
-(:func:`metarelabel.experiments.plot.plot_runs`).
+report gives the final test return and success (from the run's ``eval.json``): the interquartile mean (IQM) and
+the mean over seeds, each with a 95% stratified-bootstrap confidence interval computed by rliable
+(:mod:`metarelabel.experiments.stats`), and the number of seeds, as ``report.md`` and ``report.csv``, plus one
+learning-curve figure per metric with bootstrap bands (:func:`metarelabel.experiments.plot.plot_runs`) and, on
+request, performance profiles (the fraction of seeds whose final score exceeds each threshold, with bands).
 
 With ``group_by`` the caller names the config keys in which groups may differ; runs that differ in any other key
 are refused (:class:`ReportError` listing the keys), so that a table never silently averages different experiments.
@@ -27,6 +28,7 @@ import numpy as np
 
 from metarelabel.config import flatten_dict
 from metarelabel.experiments.naming import MISSING, NON_EXPERIMENT_KEYS, canon, format_value, short_keys
+from metarelabel.experiments.stats import AGGREGATES, N_BOOT, aggregate_estimates, performance_profiles
 
 __all__ = [
     "NON_EXPERIMENT_KEYS",
@@ -46,7 +48,6 @@ METRICS: tuple[tuple[str, str, str], ...] = (
 )
 """``(short name, eval.json summary key = progress.csv column, title)`` of the reported metrics."""
 
-N_BOOT = 10_000
 CI_LEVEL = 0.95
 
 
@@ -139,8 +140,8 @@ class Group:
     values: dict[str, Any]
     """The grouping keys' values (keys that differ between groups, or those named by ``group_by``)."""
     runs: list[RunRecord] = field(default_factory=list)
-    stats: dict[str, tuple[float, float, float]] = field(default_factory=dict)
-    """Metric short name -> ``(mean, ci_low, ci_high)`` over the seeds."""
+    stats: dict[str, dict[str, tuple[float, float, float]]] = field(default_factory=dict)
+    """Metric short name -> aggregate (``iqm``, ``mean``) -> ``(point, ci_low, ci_high)`` over the seeds."""
 
     @property
     def seeds(self) -> list[Any]:
@@ -246,14 +247,37 @@ def _default_label(r: RunRecord) -> str:
 
 
 def compute_stats(groups: Sequence[Group], n_boot: int = N_BOOT, seed: int = 0) -> None:
-    """Fill each group's :attr:`Group.stats`: mean and 95% bootstrap CI over its seeds (deterministic)."""
-    from metarelabel.experiments.plot import bootstrap_ci
+    """Fill each group's :attr:`Group.stats`: IQM and mean with 95% stratified-bootstrap CIs over its seeds
+    (rliable, deterministic for a given ``seed``)."""
+    for short, _, _ in METRICS:
+        scores = {str(i): np.array([r.final[short] for r in g.runs], dtype=np.float64) for i, g in enumerate(groups)}
+        est = aggregate_estimates(scores, reps=n_boot, ci=CI_LEVEL, seed=seed)
+        for i, g in enumerate(groups):
+            g.stats[short] = est[str(i)]
 
+
+def _profile_figure(groups: Sequence[Group], short: str, title: str, path: Path, n_boot: int = N_BOOT) -> None:
+    """Performance profile of one metric: fraction of each group's seeds whose final score exceeds tau."""
+    from matplotlib.backends.backend_agg import FigureCanvasAgg
+    from matplotlib.figure import Figure
+
+    scores = {g.label: np.array([r.final[short] for r in g.runs], dtype=np.float64) for g in groups}
+    lo, hi = min(float(v.min()) for v in scores.values()), max(float(v.max()) for v in scores.values())
+    pad = 0.05 * (hi - lo) if hi > lo else 0.5
+    taus = np.linspace(lo - pad, hi + pad, 101)
+    profiles, bands = performance_profiles(scores, taus, reps=n_boot, ci=CI_LEVEL)
+    fig = Figure(figsize=(7.0, 4.5 + 0.2 * len(groups)), layout="constrained")
+    FigureCanvasAgg(fig)
+    ax = fig.add_subplot(1, 1, 1)
     for g in groups:
-        for short, _, _ in METRICS:
-            x = np.array([r.final[short] for r in g.runs], dtype=np.float64)
-            mean, lo, hi = bootstrap_ci(x, n_boot=n_boot, ci=CI_LEVEL, rng=np.random.default_rng(seed))
-            g.stats[short] = (float(mean), float(lo), float(hi))
+        (line,) = ax.plot(taus, profiles[g.label], label=f"{g.label} (n={len(g.runs)} seeds)")
+        ax.fill_between(taus, bands[g.label][0], bands[g.label][1], alpha=0.2, color=line.get_color(), linewidth=0)
+    ax.set_xlabel(f"final {title} threshold tau")
+    ax.set_ylabel("fraction of seeds with score > tau")
+    ax.set_title(f"performance profile: {title} ({CI_LEVEL:.0%} stratified-bootstrap bands)")
+    ax.grid(True, alpha=0.3)
+    fig.legend(loc="outside lower center", fontsize="small", frameon=False)
+    fig.savefig(path, dpi=150)
 
 
 # --------------------------------------------------------------------------------------------------- writing
@@ -284,19 +308,22 @@ def _markdown(groups: Sequence[Group], label_keys: Sequence[str], figures: Seque
         "",
         "A group is one configuration; its runs differ only in `seed` and in keys that do not define an experiment "
         f"({', '.join(f'`{k}`' for k in NON_EXPERIMENT_KEYS)}). Values are the final evaluation on the test tasks "
-        f"(`eval.json`): the mean over seeds and a {CI_LEVEL:.0%} percentile-bootstrap confidence interval of the "
-        f"mean ({N_BOOT} resamples of the seeds; none with a single seed, and optimistic with few seeds).",
+        "(`eval.json`) over seeds: the interquartile mean (IQM, the mean of the middle 50% of the seeds' scores; "
+        "with fewer than 4 seeds it trims nothing and equals the mean) and the mean, each with a "
+        f"{CI_LEVEL:.0%} stratified-bootstrap confidence interval (rliable, {N_BOOT} resamples of the seeds; "
+        "none with a single seed, and optimistic with few seeds).",
         "",
-        "| group | seeds | test return | 95% CI | test success | 95% CI |",
-        "|---|---:|---:|---|---:|---|",
+        "| group | seeds | return IQM | 95% CI | return mean | 95% CI | success IQM | 95% CI | success mean | 95% CI |",
+        "|---|---:|---:|---|---:|---|---:|---|---:|---|",
     ]
     for g in groups:
         cells = [g.label.replace("|", "\\|"), str(len(g.runs))]
         for short, _, _ in METRICS:
-            mean, lo, hi = g.stats[short]
-            pct = short == "success"
-            cells.append(_num(mean, pct))
-            cells.append(f"[{_num(lo, pct)}, {_num(hi, pct)}]" if len(g.runs) > 1 else "n/a (1 seed)")
+            for agg in AGGREGATES:
+                point, lo, hi = g.stats[short][agg]
+                pct = short == "success"
+                cells.append(_num(point, pct))
+                cells.append(f"[{_num(lo, pct)}, {_num(hi, pct)}]" if len(g.runs) > 1 else "n/a (1 seed)")
         lines.append("| " + " | ".join(cells) + " |")
     lines.append("")
     for title, name in figures:
@@ -312,7 +339,8 @@ def _csv(groups: Sequence[Group], label_keys: Sequence[str]) -> str:
     w = csv.writer(buf, lineterminator="\n")
     header = ["group", *label_keys, "n_seeds", "seeds"]
     for short, _, _ in METRICS:
-        header += [f"{short}_mean", f"{short}_ci_low", f"{short}_ci_high"]
+        for agg in AGGREGATES:
+            header += [f"{short}_{agg}", f"{short}_{agg}_ci_low", f"{short}_{agg}_ci_high"]
     w.writerow([*header, "run_dirs"])
     for g in groups:
         row: list[Any] = [
@@ -321,8 +349,9 @@ def _csv(groups: Sequence[Group], label_keys: Sequence[str]) -> str:
         ]
         row += [len(g.runs), " ".join(str(s) for s in g.seeds)]
         for short, _, _ in METRICS:
-            mean, lo, hi = g.stats[short]
-            row += [repr(mean), *((repr(lo), repr(hi)) if len(g.runs) > 1 else ("", ""))]
+            for agg in AGGREGATES:
+                point, lo, hi = g.stats[short][agg]
+                row += [repr(point), *((repr(lo), repr(hi)) if len(g.runs) > 1 else ("", ""))]
         w.writerow([*row, ";".join(str(r.run_dir) for r in g.runs)])
     return buf.getvalue()
 
@@ -338,7 +367,11 @@ class ReportResult:
 
 
 def write_report(
-    runs: Sequence[Path | str], outdir: Path | str, group_by: Sequence[str] | None = None, figures: bool = True
+    runs: Sequence[Path | str],
+    outdir: Path | str,
+    group_by: Sequence[str] | None = None,
+    figures: bool = True,
+    profiles: bool = False,
 ) -> ReportResult:
     """Group ``runs`` and write ``report.md``, ``report.csv`` and the learning curves into ``outdir``.
 
@@ -347,6 +380,7 @@ def write_report(
         outdir: output directory (created).
         group_by: keys in which groups may differ (see :func:`group_runs`); None = the full config minus seed.
         figures: also draw ``curve_test_return.png`` and ``curve_test_success.png``.
+        profiles: also draw the performance profiles ``profile_test_return.png`` and ``profile_test_success.png``.
 
     Raises:
         ReportError: see :func:`find_runs`, :func:`load_record` and :func:`group_runs`; nothing is written then.
@@ -377,6 +411,12 @@ def write_report(
             )
             files.append(out / name)
             figs.append((title, name))
+    if profiles:
+        for short, _, title in METRICS:
+            name = f"profile_test_{short}.png"
+            _profile_figure(groups, short, title, out / name)
+            files.append(out / name)
+            figs.append((f"{title}: performance profile", name))
     md = _markdown(groups, label_keys, figs)
     atomic_write_text(out / "report.md", md)
     atomic_write_text(out / "report.csv", _csv(groups, label_keys))
