@@ -19,8 +19,8 @@ import numpy as np
 
 from metarelabel.api import load_run
 from metarelabel.evaluate import summarize
-from metarelabel.experiments.plot import bootstrap_ci
 from metarelabel.experiments.report import find_runs
+from metarelabel.experiments.stats import aggregate_estimates
 from metarelabel.io import atomic_write_text
 
 COLUMNS = (
@@ -59,7 +59,7 @@ def main(argv: list[str] | None = None) -> int:
         x = np.asarray(rows, np.float64)
         cells = [label, str(len(dirs))]
         for j, (_, _, pct) in enumerate(COLUMNS):
-            mean, lo, hi = bootstrap_ci(x[:, j], n_boot=10_000, rng=np.random.default_rng(0))
+            mean, lo, hi = aggregate_estimates({"g": x[:, j]})["g"]["mean"]  # rliable, seeded bootstrap
             cells += [fmt(mean, pct), f"[{fmt(lo, pct)}, {fmt(hi, pct)}]" if len(dirs) > 1 else "n/a"]
         lines.append("| " + " | ".join(cells) + " |")
     table = "\n".join(lines) + "\n"

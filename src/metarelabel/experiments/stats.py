@@ -52,7 +52,6 @@ def _estimates(
         raise ValueError(f"ci must be in (0, 1), got {ci}")
     if reps < 1:
         raise ValueError(f"reps must be >= 1, got {reps}")
-    library, _ = _rliable()
     points: dict[str, np.ndarray] = {}
     intervals: dict[str, np.ndarray] = {}
     for name, x in scores.items():
@@ -60,6 +59,7 @@ def _estimates(
             p = np.asarray(func(x), dtype=np.float64)
             points[name], intervals[name] = p, np.stack([p, p])
             continue
+        library, _ = _rliable()  # not for a single run: a one-seed learning curve needs no import of rliable
         with warnings.catch_warnings():
             warnings.simplefilter("ignore", FutureWarning)  # arch: random_state -> generator (rliable passes it)
             p, i = library.get_interval_estimates(
