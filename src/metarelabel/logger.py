@@ -1,4 +1,4 @@
-"""Per-run scalar logging to ``progress.csv`` (and optionally TensorBoard).
+"""Per-run scalar logging to ``progress.csv`` (and optionally TensorBoard and Weights & Biases).
 
 The CSV is the source of truth: every row is encoded and handed to the OS in a single ``write`` on an
 unbuffered file, then ``os.fsync``-ed, so a crash leaves at most one incomplete trailing line, which
@@ -20,6 +20,7 @@ import io
 import math
 import numbers
 import os
+import secrets
 from pathlib import Path
 from types import TracebackType
 from typing import Any
@@ -28,10 +29,12 @@ import numpy as np
 
 from metarelabel.io import atomic_write_bytes
 
-__all__ = ["RunLogger", "read_progress", "PROGRESS_FILE", "TB_DIR"]
+__all__ = ["RunLogger", "read_progress", "PROGRESS_FILE", "TB_DIR", "WANDB_ID_FILE"]
 
 PROGRESS_FILE = "progress.csv"
 TB_DIR = "tb"
+WANDB_ID_FILE = "wandb_id.txt"
+"""The W&B run id of a run directory, so that a resumed run continues the same W&B run."""
 
 
 def _csv_line(values: list[Any]) -> bytes:
@@ -88,7 +91,13 @@ class RunLogger:
         n_rows: Number of complete data rows in ``progress.csv``.
     """
 
-    def __init__(self, run_dir: Path, tensorboard: bool = True, resume: bool = False) -> None:
+    def __init__(
+        self,
+        run_dir: Path,
+        tensorboard: bool = True,
+        resume: bool = False,
+        wandb_config: dict[str, Any] | None = None,
+    ) -> None:
         """Opens the logger.
 
         Args:
@@ -98,6 +107,11 @@ class RunLogger:
                 crash is dropped). If False, an existing ``progress.csv`` is overwritten. On resume the
                 TensorBoard writer is created at the first :meth:`log` call with ``purge_step`` set to that
                 step, so TensorBoard hides events from the crashed run at or after it.
+            wandb_config: if given, also log to Weights & Biases (``wandb.init`` in ``run_dir``, with this dict,
+                the run's resolved config, as the W&B config): every row's finite numeric scalars at ``step``, the
+                same ones TensorBoard gets. Project from ``WANDB_PROJECT`` (default ``metarelabel``); ``WANDB_MODE=
+                offline`` logs without a network (``wandb sync`` uploads later). The W&B run id is kept in
+                ``run_dir/wandb_id.txt``: a resumed run continues the same W&B run.
         """
         self.run_dir = Path(run_dir)
         self.run_dir.mkdir(parents=True, exist_ok=True)
@@ -107,6 +121,7 @@ class RunLogger:
         self._tensorboard = tensorboard
         self._resume = resume
         self._tb: Any = None
+        self._wandb: Any = None
         self._closed = False
 
         if resume and self.path.exists():
@@ -121,12 +136,31 @@ class RunLogger:
         self._file: Any = open(self.path, "ab", buffering=0)  # noqa: SIM115 - closed in close().
         if tensorboard and not resume:
             self._open_tb(purge_step=None)
+        if wandb_config is not None:
+            self._open_wandb(wandb_config)
 
     # ------------------------------------------------------------------ internals
     def _open_tb(self, purge_step: int | None) -> None:
         from tensorboardX import SummaryWriter
 
         self._tb = SummaryWriter(logdir=str(self.run_dir / TB_DIR), purge_step=purge_step, flush_secs=30)
+
+    def _open_wandb(self, config: dict[str, Any]) -> None:
+        import wandb
+
+        id_file = self.run_dir / WANDB_ID_FILE
+        run_id = id_file.read_text().strip() if id_file.is_file() else secrets.token_hex(4)
+        if not id_file.is_file():
+            id_file.write_text(run_id + "\n")
+        self._wandb = wandb.init(
+            project=os.environ.get("WANDB_PROJECT", "metarelabel"),
+            dir=str(self.run_dir),
+            name=self.run_dir.name,
+            id=run_id,
+            resume="allow",
+            config=config,
+            reinit="create_new",
+        )
 
     def _read_lines(self) -> tuple[bytes | None, list[bytes], bool]:
         """Returns (header line, complete data lines, whether a partial trailing line was present)."""
@@ -183,6 +217,9 @@ class RunLogger:
                 # NaN marks "not measured this row" (e.g. evaluation columns between evaluations): TB skips it
                 if _is_scalar_number(value) and math.isfinite(float(value)):
                     self._tb.add_scalar(str(key), float(value), global_step=int(step))
+        if self._wandb is not None:
+            scalars = {str(k): float(v) for k, v in row.items() if _is_scalar_number(v) and math.isfinite(float(v))}
+            self._wandb.log(scalars, step=int(step))
 
     def truncate_after(self, n_rows: int) -> None:
         """Atomically rewrites ``progress.csv`` keeping the header and the first ``n_rows`` data rows.
@@ -224,6 +261,9 @@ class RunLogger:
         if self._tb is not None:
             self._tb.close()
             self._tb = None
+        if self._wandb is not None:
+            self._wandb.finish()
+            self._wandb = None
 
     def __enter__(self) -> RunLogger:
         return self

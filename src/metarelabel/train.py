@@ -515,7 +515,8 @@ def train(
         tr.iter_times["elapsed"] = time.perf_counter() - start
         atomic_torch_save(tr.state(include_buffers=cfg.checkpoint_buffers), path)
 
-    with RunLogger(run_dir, tensorboard=cfg.tensorboard, resume=resume) as logger, _StopRequest() as stop:
+    wandb_config = to_dict(cfg) if cfg.wandb else None
+    with RunLogger(run_dir, cfg.tensorboard, resume, wandb_config) as logger, _StopRequest() as stop:
         if resume:
             logger.truncate_after(tr.log_rows)  # rows written after the checkpoint are redone
 

@@ -192,6 +192,10 @@ class RunConfig:
     """Store the replay buffers in checkpoints; without them a run cannot be resumed exactly (--resume refuses)."""
     tensorboard: bool = True
     """Also write TensorBoard event files."""
+    wandb: bool = False
+    """Also log to Weights & Biases: the progress.csv scalars and this config (needs ``pip install
+    'metarelabel[wandb]'``; project, entity and mode from WANDB_PROJECT (default metarelabel), WANDB_ENTITY and
+    WANDB_MODE, e.g. offline)."""
     progress_bar: bool = True
     """Show a progress bar with the latest evaluation."""
 

@@ -3,6 +3,8 @@ parameters, and whether the family offers what the algorithm needs (its capabili
 
 from __future__ import annotations
 
+import importlib.util
+
 from metarelabel.algorithms import get_algorithm
 from metarelabel.config.overrides import unknown
 from metarelabel.config.schema import ConfigError, RunConfig, non_negative, positive
@@ -79,6 +81,8 @@ def _check_collect_eval(cfg: RunConfig) -> None:
     positive("env.n_test_tasks", cfg.env.n_test_tasks)
     positive("num_threads", cfg.num_threads)
     positive("checkpoint_every", cfg.checkpoint_every)
+    if cfg.wandb and importlib.util.find_spec("wandb") is None:
+        raise ConfigError("wandb=true needs the wandb package: pip install 'metarelabel[wandb]'")
     if not (cfg.device in ("auto", "cpu", "cuda") or cfg.device.startswith("cuda:")):
         raise ConfigError(f"device: {cfg.device!r} is not allowed; allowed: auto, cpu, cuda, cuda:N")
     if c.embedding_batch_size > c.replay_buffer_size:

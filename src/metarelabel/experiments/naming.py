@@ -27,6 +27,7 @@ __all__ = [
 NON_EXPERIMENT_KEYS: tuple[str, ...] = (
     "progress_bar",
     "tensorboard",
+    "wandb",
     "num_threads",
     "device",
     "checkpoint_every",
