@@ -13,6 +13,6 @@ if ! .venv/bin/python -c "import torch" >/dev/null 2>&1; then
 fi
 stamp=.venv/.metarelabel-installed
 if [ ! -f "$stamp" ] || [ pyproject.toml -nt "$stamp" ]; then
-  .venv/bin/pip install --quiet --disable-pip-version-check -e ".[dev,ray,wandb,tensorboard]"
+  .venv/bin/pip install --quiet --disable-pip-version-check -e ".[dev,ray,wandb,tensorboard,docs]"
   touch "$stamp"
 fi
