@@ -122,9 +122,7 @@ def register_algorithm(algorithm: Algorithm, overwrite: bool = False) -> Algorit
     return algorithm
 
 
-STRATEGIES: dict[str, type[Relabeler]] = {
-    s.name: s for s in (NoRelabel, SingleEpisodeRelabeling, EpisodeClustering)
-}
+STRATEGIES: dict[str, type[Relabeler]] = {s.name: s for s in (NoRelabel, SingleEpisodeRelabeling, EpisodeClustering)}
 """Relabel/transfer strategy name (its class's ``name``) -> class: the building blocks an algorithm pairs with an
 agent. Plugins add theirs with :func:`register_strategy`, or implicitly through :func:`register_algorithm`."""
 

@@ -24,7 +24,6 @@ PRESETS: dict[str, dict[str, Preset]] = {**POINT_ROBOT_PRESETS, **MUJOCO_PRESETS
 """Family -> ``{"paper": fn, "fast": fn}``."""
 
 
-
 def generic_paper(cfg: RunConfig) -> RunConfig:
     """``paper`` preset of a family registered without presets: the library's defaults (oyster's ``default.py``)
     with the family's default task counts."""
