@@ -63,11 +63,15 @@ def test_installed_plugin_is_listed_trained_swept_and_evaluated_through_the_cli(
     out = _cli(site, "eval", str(run), "--num-evals", "1", cwd=tmp_path)
     assert out.returncode == 0 and "test" in out.stdout, out.stderr
     spec = tmp_path / "sweep.toml"
-    spec.write_text('family = "example-line"\npreset = "fast"\nalgos = ["pearl-swap", "htr-ser"]\nseeds = [0, 1]\n'
-                    f'root = "{tmp_path / "sw"}"\n[axes]\n"relabel.k" = [0.2, 0.8]\n')  # fmt: skip
+    fixed = "\n".join(f'"{k}" = "{v}"' for k, v in TINY.items())
+    spec.write_text(
+        f'family = "example-line"\npreset = "fast"\nalgos = ["pearl-swap", "htr-ser"]\nseeds = [0, 1]\n'
+        f'root = "{tmp_path / "sw"}"\n[axes]\n"relabel.k" = [0.2, 0.8]\n[overrides]\n{fixed}\n'
+    )
     out = _cli(site, "sweep", str(spec), "--dry-run", cwd=tmp_path)
     assert out.returncode == 0, out.stderr
     assert out.stdout.count("pearl-swap/") == 4 and "k=0.8" in out.stdout
+    # (a sweep's spawned workers rebuild each point's config with from_dict, which loads the plugins the same way)
 
 
 @pytest.fixture
