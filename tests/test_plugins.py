@@ -5,6 +5,7 @@ plugin's strategy relabels as it says."""
 
 from __future__ import annotations
 
+import json
 import os
 import shutil
 import subprocess
@@ -26,7 +27,8 @@ from tests.test_config_cli import TINY
 
 ROOT = Path(__file__).resolve().parents[1]
 PLUGIN = ROOT / "examples" / "plugin"
-CLI = "import sys; from metarelabel.cli import main; sys.exit(main(sys.argv[1:]))"
+CLI = "import json, sys; from metarelabel.cli import main; print('exit', [main(a) for a in json.loads(sys.argv[1])])"
+"""A fresh process that runs ``metarelabel`` commands (a JSON list of argument lists) and prints their exit codes."""
 
 
 @pytest.fixture(scope="module")
@@ -42,35 +44,35 @@ def site(tmp_path_factory) -> Path:
     return target
 
 
-def _cli(site: Path, *args: str, cwd: Path) -> subprocess.CompletedProcess[str]:
+def _cli(site: Path, *commands: list[str], cwd: Path) -> str:
+    """stdout of ``commands`` run one after the other in one fresh process; every one must exit 0."""
     env = {**os.environ, "PYTHONPATH": os.pathsep.join([str(ROOT / "src"), str(site)])}
     env.pop(plugins.DISABLE_ENV, None)
-    return subprocess.run([sys.executable, "-c", CLI, *args], env=env, cwd=cwd, capture_output=True, text=True)
+    cmd = [sys.executable, "-c", CLI, json.dumps(commands)]
+    out = subprocess.run(cmd, env=env, cwd=cwd, capture_output=True, text=True)
+    assert out.returncode == 0 and f"exit {[0] * len(commands)}" in out.stdout, out.stderr[-3000:] + out.stdout
+    return out.stdout
 
 
 def test_installed_plugin_is_listed_trained_swept_and_evaluated_through_the_cli(site, tmp_path):
-    out = _cli(site, "list", cwd=tmp_path)
-    assert out.returncode == 0, out.stderr
-    assert "example-line" in out.stdout and "presets: fast, paper" in out.stdout
-    assert "pearl-swap" in out.stdout and "TaskSwapRelabeling" in out.stdout
-    tiny = [f"{k}={v}" for k, v in TINY.items()]
     run = tmp_path / "run"
-    out = _cli(site, "train", "--family", "example-line", "--algo", "pearl-swap", "--run-dir", str(run),
-               "relabel.k=1.0", *tiny, "--quiet", cwd=tmp_path)  # fmt: skip
-    assert out.returncode == 0, out.stderr
+    tiny = [f"{k}={v}" for k, v in TINY.items()]
+    train = ["train", "--family", "example-line", "--algo", "pearl-swap", "--run-dir", str(run), "relabel.k=1.0"]
+    out = _cli(site, ["list"], [*train, *tiny, "--quiet"], cwd=tmp_path)
+    assert "example-line" in out and "presets: fast, paper" in out
+    assert "pearl-swap" in out and "TaskSwapRelabeling" in out
     cols = read_progress(run / "progress.csv")
     assert len(cols["Iteration"]) == 2 and (cols["relabel/fraction"] == 1.0).all()
-    out = _cli(site, "eval", str(run), "--num-evals", "1", cwd=tmp_path)
-    assert out.returncode == 0 and "test" in out.stdout, out.stderr
     spec = tmp_path / "sweep.toml"
     fixed = "\n".join(f'"{k}" = "{v}"' for k, v in TINY.items())
     spec.write_text(
         f'family = "example-line"\npreset = "fast"\nalgos = ["pearl-swap", "htr-ser"]\nseeds = [0, 1]\n'
         f'root = "{tmp_path / "sw"}"\n[axes]\n"relabel.k" = [0.2, 0.8]\n[overrides]\n{fixed}\n'
     )
-    out = _cli(site, "sweep", str(spec), "--dry-run", cwd=tmp_path)
-    assert out.returncode == 0, out.stderr
-    assert out.stdout.count("pearl-swap/") == 4 and "k=0.8" in out.stdout
+    # another fresh process: evaluate the run, plan a sweep over the plugin's family and algorithm
+    out = _cli(site, ["eval", str(run), "--num-evals", "1"], ["sweep", str(spec), "--dry-run"], cwd=tmp_path)
+    assert "Evaluation of" in out and "test " in out
+    assert out.count("pearl-swap/") == 4 and "k=0.8" in out
     # (a sweep's spawned workers rebuild each point's config with from_dict, which loads the plugins the same way)
 
 
