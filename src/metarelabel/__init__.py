@@ -8,6 +8,9 @@ The Python API mirrors the command line::
     result = train(cfg, run_dir="runs/demo")
     run = load_run(result.run_dir)
     adapter = run.adapter()          # online adaptation to a new task, one episode at a time
+
+Your own task families, strategies and algorithms: :func:`register_family`, :func:`register_strategy`,
+:func:`register_algorithm` (:mod:`metarelabel.extend`), or a plugin package (:mod:`metarelabel.plugins`).
 """
 
 from metarelabel.algorithms import ALGORITHMS, Algorithm, get_algorithm, register_algorithm
@@ -15,6 +18,7 @@ from metarelabel.api import Adapter, Run, load_run
 from metarelabel.config import ConfigError, RunConfig
 from metarelabel.config.presets import apply_overrides, from_dict, make_config
 from metarelabel.config.validate import validate
+from metarelabel.extend import register_family, register_strategy
 from metarelabel.train import TrainResult, train
 
 __version__ = "0.1.0"
@@ -33,6 +37,8 @@ __all__ = [
     "load_run",
     "make_config",
     "register_algorithm",
+    "register_family",
+    "register_strategy",
     "train",
     "validate",
     "__version__",
