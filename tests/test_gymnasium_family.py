@@ -122,3 +122,23 @@ def test_library_gymnasium_ids_resolve_in_a_fresh_process_without_importing_the_
     out = subprocess.run([sys.executable, "-c", code], env=env, capture_output=True, text=True, cwd="/")
     assert out.returncode == 0, out.stderr
     assert out.stdout.split() == ["metarelabel/SparsePointRobot-v0", "20", "FamilyEnv", "True"]
+
+
+def test_an_episode_the_env_ends_stays_ended_although_the_vector_env_autoresets_it():
+    """InvertedPendulum falls within a few full-force steps; Gymnasium's vector env then resets that sub-env on
+    the next step. The batched episode must stay terminated, keep its last observation and earn nothing."""
+    fam = GymTaskFamily(env_id="InvertedPendulum-v5", tasks=[{"reset_noise_scale": 0.01}, {"reset_noise_scale": 0.1}])
+    assert fam.capabilities == frozenset() and (fam.action_low[0], fam.action_high[0]) == (-3.0, 3.0)
+    env = fam.make_env(2)
+    env.reset(fam.tasks, np.random.default_rng(0))
+    ended_at: dict[int, int] = {}
+    last: dict[int, np.ndarray] = {}
+    for t in range(12):
+        res = env.step(np.array([[1.0], [-1.0]], np.float32))
+        for i in range(2):
+            if i in ended_at:
+                assert res.terminated[i] and not res.truncated[i] and res.rewards["dense"][i] == 0.0
+                np.testing.assert_array_equal(res.next_obs[i], last[i])
+            elif res.terminated[i]:
+                ended_at[i], last[i] = t, res.next_obs[i].copy()
+    assert sorted(ended_at) == [0, 1] and max(ended_at.values()) < 11  # both fell, and were stepped after it
