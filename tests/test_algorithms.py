@@ -20,14 +20,14 @@ from metarelabel.envs.base import CAPABILITIES
 from metarelabel.envs.registry import family_names, make_family
 from metarelabel.relabel.base import replace_slots
 from metarelabel.train import Trainer
-from tests.test_config_cli import TINY
+from tests.test_config_cli import TINY, tiny_overrides
 
 NAMES = list(ALGORITHMS)
 train_mod = importlib.import_module("metarelabel.train")  # the package re-exports the function `train`
 
 
 def tiny_trainer(algo: str, family: str = "point-robot-far") -> Trainer:
-    cfg = apply_overrides(make_config(family, algo=algo), {**TINY, "device": "cpu"})
+    cfg = apply_overrides(make_config(family, algo=algo), {**tiny_overrides(algo), "device": "cpu"})
     return Trainer.create(cfg)
 
 
@@ -49,7 +49,7 @@ def test_family_capabilities_are_checked_before_any_work(algo, capsys, monkeypat
     a = get_algorithm(algo)
     lacking = [f for f in family_names() if a.requires - make_family(f).capabilities]
     assert a.requires or not lacking
-    if algo != "pearl":
+    if "hindsight_task" in a.requires:
         assert "point-robot-params" in lacking  # its dynamics vary: a reached state names no task
     started = []
     monkeypatch.setattr(train_mod, "Trainer", lambda *a, **k: started.append(1))

@@ -37,6 +37,21 @@ TINY = {
 }
 
 
+TINY_AGENT: dict[str, dict[str, str]] = {"mier": {"agent.model_hidden": "(16,)"}}
+"""Tiny sizes of agent settings that only some algorithms have (TINY's agent keys are PEARL's)."""
+
+
+def tiny_overrides(algo: str) -> dict[str, str]:
+    """TINY for ``algo``: the agent keys its agent has, plus its own tiny sizes."""
+    from dataclasses import fields
+
+    from metarelabel.algorithms import get_algorithm
+
+    mine = {f.name for f in fields(get_algorithm(algo).agent_config)}
+    keep = {k: v for k, v in TINY.items() if not k.startswith("agent.") or k.split(".")[1] in mine}
+    return {**keep, **TINY_AGENT.get(get_algorithm(algo).name, {})}
+
+
 def tiny_config(**extra: str) -> RunConfig:
     return apply_overrides(make_config("point-robot", preset="fast"), {**TINY, **extra})
 

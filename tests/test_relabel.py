@@ -24,7 +24,7 @@ from metarelabel.relabel import (
     SingleEpisodeRelabeling,
     StrategyContext,
 )
-from tests.test_config_cli import TINY
+from tests.test_config_cli import TINY, tiny_overrides
 
 FAM = PointRobot(goal_radius=1.0)
 TRAIN_TASKS = np.array([[1.0, 0.0], [0.0, 1.0]])
@@ -202,7 +202,7 @@ def test_cli_smoke_every_algorithm_and_alias(tmp_path, name):
     from metarelabel.algorithms import get_algorithm
     from metarelabel.cli import main
 
-    overrides = [f"{k}={v}" for k, v in TINY.items()]
+    overrides = [f"{k}={v}" for k, v in tiny_overrides(name).items()]
     args = ["train", "--family", "point-robot-far", "--algo", name, *overrides]
     assert main([*args, "--run-dir", str(tmp_path / "r"), "--quiet"]) == 0
     header = (tmp_path / "r" / "progress.csv").read_text().splitlines()[0]

@@ -13,11 +13,14 @@ Adding an algorithm is one line here, pointing at an agent (``agents/base.py``) 
 from __future__ import annotations
 
 import difflib
+from collections.abc import Callable
 from dataclasses import dataclass
 
 from metarelabel.agents.base import Agent
+from metarelabel.agents.mier import MierAgent
 from metarelabel.agents.pearl import PearlAgent
-from metarelabel.config.schema import ConfigError, StrategyConfig
+from metarelabel.config.presets_mier import mier_preset
+from metarelabel.config.schema import ConfigError, RunConfig, StrategyConfig
 from metarelabel.relabel.base import Relabeler
 from metarelabel.relabel.htr_ec import EpisodeClustering
 from metarelabel.relabel.htr_ser import SingleEpisodeRelabeling
@@ -34,6 +37,8 @@ class Algorithm:
         strategy: the relabel/transfer strategy class (``relabel/``); :class:`NoRelabel` samples as PEARL.
         summary: one line for ``metarelabel list``.
         aliases: other names ``--algo`` accepts for it.
+        preset: adjusts a family preset for this algorithm, ``(config with the algorithm's sections, the same
+            preset as built for PEARL) -> config``; None keeps the family preset as it is.
     """
 
     name: str
@@ -41,6 +46,7 @@ class Algorithm:
     strategy: type[Relabeler]
     summary: str
     aliases: tuple[str, ...] = ()
+    preset: Callable[[RunConfig, RunConfig], RunConfig] | None = None
 
     @property
     def agent_config(self) -> type:
@@ -75,6 +81,13 @@ ALGORITHMS: dict[str, Algorithm] = {
             EpisodeClustering,
             "PEARL + hindsight task relabeling, Episode Clustering (Packer et al.)",
             aliases=("ec",),
+        ),
+        Algorithm(
+            "mier",
+            MierAgent,
+            NoRelabel,
+            "MIER: model identification by gradient steps on a context, SAC on it (Mendonca et al.)",
+            preset=mier_preset,
         ),
     )
 }

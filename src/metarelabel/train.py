@@ -159,15 +159,18 @@ class Trainer:
         Collects whole trajectories of each task until it has at least ``n_steps`` new transitions (oyster's
         sampler: on a family whose episodes end early, more trajectories than ``ceil(n_steps / horizon)``). The
         tasks that still need data play together, one trajectory per task per round. z is redrawn before every
-        trajectory; the first comes from the prior; with ``use_posterior`` each later one comes from the posterior
-        inferred from a fresh ``embedding_batch_size`` context sample of the task's encoder buffer.
+        trajectory; the first comes from the prior (or, for an agent with ``adapt_before_posterior_phase``, from the
+        posterior when ``use_posterior``); with ``use_posterior`` each later one comes from the posterior inferred
+        from a fresh ``embedding_batch_size`` context sample of the task's encoder buffer.
         """
         if n_steps <= 0:
             return
         h = self.family.horizon
         collected = np.zeros(len(task_ids), np.int64)
         players = np.arange(len(task_ids))  # positions in task_ids that play the next trajectory
-        belief, belief_rows = self.agent.prior(len(task_ids)), players
+        adapt_first = use_posterior and self.agent.adapt_before_posterior_phase
+        belief = self.infer_from_buffer(task_ids) if adapt_first else self.agent.prior(len(task_ids))
+        belief_rows = players
         while players.size:
             z = belief.sample(self.rngs.act)
             if belief_rows.size != players.size:  # some tasks have enough: act with the others' latents
@@ -204,7 +207,8 @@ class Trainer:
             self.collect(everyone, c.num_initial_steps, use_posterior=False, add_to_enc=True)
         # Deviation: tasks of one iteration are drawn without replacement (collected in parallel; see docs)
         ids = np.sort(self.rngs.sample.choice(n_train, size=c.num_tasks_sample, replace=False))
-        self.enc_buffer.clear(ids)
+        if not self.agent.keep_context_history:
+            self.enc_buffer.clear(ids)
         self.collect(ids, c.num_steps_prior, use_posterior=False, add_to_enc=True)
         self.collect(ids, c.num_steps_posterior, use_posterior=True, add_to_enc=True)
         self.collect(ids, c.num_extra_rl_steps_posterior, use_posterior=True, add_to_enc=False)

@@ -74,6 +74,7 @@ class Agent(nn.Module, ABC):
         device: where every module lives (decided once at the entry point).
         config_class: the dataclass of the agent's settings (the run config's ``agent`` section).
         requires: family capabilities this agent needs (``envs.base.CAPABILITIES``).
+        keep_context_history, adapt_before_posterior_phase: how the trainer's collection treats this agent.
     """
 
     obs_dim: int
@@ -82,6 +83,12 @@ class Agent(nn.Module, ABC):
     device: torch.device
     config_class: ClassVar[type]
     requires: ClassVar[frozenset[str]] = frozenset()
+    keep_context_history: ClassVar[bool] = False
+    """Collection schedule: the context (encoder) buffer keeps every collection round (MIER's pre-adaptation
+    buffer); False clears a task's rows before it is collected again (PEARL)."""
+    adapt_before_posterior_phase: ClassVar[bool] = False
+    """Collection schedule: a posterior phase's first trajectory already acts with the belief inferred from the
+    task's context buffer (MIER: phi_T from the phi0 data just collected); False starts it from the prior (PEARL)."""
 
     @classmethod
     def build(

@@ -51,8 +51,12 @@ def make_config(family: str = "point-robot", preset: str = "fast", algo: str = "
         raise ConfigError(unknown("family", family, list(PRESETS)))
     if preset not in PRESETS[family]:
         raise ConfigError(unknown("preset", preset, list(PRESETS[family])))
-    cfg = with_algo(RunConfig(preset=preset, env=EnvConfig(family=family)), algo)
-    cfg = PRESETS[family][preset](cfg)
+    # the family preset is written for PEARL's sections; the algorithm's sections keep the settings they share
+    family_cfg = PRESETS[family][preset](RunConfig(preset=preset, env=EnvConfig(family=family)))
+    cfg = with_algo(family_cfg, algo)
+    hook = get_algorithm(algo).preset
+    if hook is not None:
+        cfg = hook(cfg, family_cfg)
     if top:
         cfg = apply_overrides(cfg, dict(top))
     return cfg
