@@ -1,0 +1,374 @@
+"""MIER: oracle tests of the model's loss and inner loop, the meta-gradient, the SAC losses and the model relabeling,
+against values computed independently (NumPy chain rule, finite differences, closed forms); then a model that
+identifies a held-out task and a short end-to-end run."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+import torch
+
+from metarelabel.agents.base import Action
+from metarelabel.agents.losses import FlatBatch
+from metarelabel.agents.mier import MierAgent, MierConfig
+from metarelabel.agents.networks import EnsembleMLP, TanhGaussianPolicy
+from metarelabel.agents.sac_losses import policy_loss, temperature_loss, twin_q_loss, twin_q_target
+from metarelabel.config.schema import ConfigError
+from metarelabel.data.types import TorchTransitions
+from metarelabel.models.mier_model import (
+    ContextModel,
+    MierModel,
+    ModelBatch,
+    clip_per_task,
+    gaussian_nll,
+    soft_bound_logvar,
+)
+from metarelabel.models.model_relabel import model_relabel
+
+
+@pytest.fixture(autouse=True)
+def one_thread():
+    """One torch thread: on a shared 2-core machine two threads make the second-order steps >10x slower."""
+    before = torch.get_num_threads()
+    torch.set_num_threads(1)
+    yield
+    torch.set_num_threads(before)
+
+
+def softplus(x: np.ndarray) -> np.ndarray:
+    return np.log1p(np.exp(x))
+
+
+def np_soft_bound(raw, mx, mn):
+    lv = mx - softplus(mx - raw)
+    return mn + softplus(lv - mn)
+
+
+def batch64(t: int, n: int, obs: int, act: int, seed: int) -> ModelBatch:
+    g = torch.Generator().manual_seed(seed)
+
+    def r(*s):
+        return torch.randn(*s, generator=g, dtype=torch.float64)
+
+    return ModelBatch(r(t, n, obs), r(t, n, act), r(t, n), r(t, n, obs))
+
+
+# --------------------------------------------------------------------------------------------- model loss
+
+
+def test_gaussian_nll_with_soft_logvar_bounds_matches_closed_form():
+    rng = np.random.default_rng(0)
+    t, n, obs = 2, 5, 3
+    d = 1 + obs
+    mean, raw, y = rng.normal(size=(t, n, d)), rng.normal(scale=4.0, size=(t, n, d)), rng.normal(size=(t, n, d))
+    mx, mn = rng.uniform(0.0, 1.0, d), rng.uniform(-3.0, -1.0, d)
+    lv = np_soft_bound(raw, mx, mn)
+    per = (mean - y) ** 2 * np.exp(-lv) + lv
+    expected = per[..., :1].mean((1, 2)) + per[..., 1:].mean((1, 2))  # reward head + state head, equal weights
+    got_lv = soft_bound_logvar(torch.tensor(raw), torch.tensor(mx), torch.tensor(mn))
+    np.testing.assert_allclose(got_lv.numpy(), lv, rtol=1e-12)
+    got = gaussian_nll(torch.tensor(mean), got_lv, torch.tensor(y), (1, obs))
+    np.testing.assert_allclose(got.numpy(), expected, rtol=1e-12)
+    # the mask averages over the valid rows only
+    mask = np.array([[1, 1, 0, 0, 1], [1, 0, 0, 0, 0]], float)
+    exp_m = sum((per[..., s].mean(-1) * mask).sum(1) / mask.sum(1) for s in (slice(0, 1), slice(1, d)))
+    got_m = gaussian_nll(torch.tensor(mean), got_lv, torch.tensor(y), (1, obs), torch.tensor(mask))
+    np.testing.assert_allclose(got_m.numpy(), exp_m, rtol=1e-12)
+    # the soft bounds hold for extreme inputs
+    ext = soft_bound_logvar(torch.tensor([-1e3, 1e3]), torch.tensor(0.5), torch.tensor(-10.0))
+    # (the lower clamp lifts the upper one by at most softplus(min - max) = 2.8e-5, as PETS's)
+    assert -10.0 <= float(ext[0]) < -9.9 and 0.4 < float(ext[1]) <= 0.5 + 3e-5
+
+
+def test_model_loss_targets_are_reward_and_state_change_and_penalty_is_pets():
+    m = ContextModel(2, 1, 3, (4,), generator=torch.Generator().manual_seed(0))
+    obs, nxt, r = torch.tensor([[[1.0, 2.0]]]), torch.tensor([[[1.5, 1.0]]]), torch.tensor([[7.0]])
+    np.testing.assert_allclose(m.targets(obs, r, nxt).numpy(), [[[7.0, 0.5, -1.0]]])
+    with torch.no_grad():
+        m.max_logvar.copy_(torch.tensor([0.5, 1.0, 2.0]))
+        m.min_logvar.copy_(torch.tensor([-10.0, -5.0, -1.0]))
+    assert float(m.bound_penalty(0.01).detach()) == pytest.approx(0.01 * (3.5 - (-16.0)))
+
+
+# --------------------------------------------------------------------------------------------- inner loop
+
+
+def linearised_model(obs: int, act: int, c: int, hidden: int, seed: int) -> ContextModel:
+    """A float64 one-hidden-layer model made linear: large hidden biases keep every leaky ReLU in its identity
+    part, and log-variance bounds at +-60 make the soft bounds the identity to ~1e-26."""
+    m = ContextModel(obs, act, c, (hidden,), generator=torch.Generator().manual_seed(seed)).double()
+    with torch.no_grad():
+        m.layers[0].bias.fill_(50.0)
+        m.layers[1].weight.mul_(0.3)
+        m.max_logvar.fill_(60.0)
+        m.min_logvar.fill_(-60.0)
+    return m
+
+
+def hand_phi_gradient(m: ContextModel, b: ModelBatch, phi: np.ndarray) -> np.ndarray:
+    """d NLL / d phi per task by the chain rule on the linear model out = W2 (W1 x + b1) + b2 (NumPy)."""
+    w1, b1 = m.layers[0].weight.detach().numpy(), m.layers[0].bias.detach().numpy()
+    w2, b2 = m.layers[1].weight.detach().numpy(), m.layers[1].bias.detach().numpy()
+    obs, act, rew, nxt = (x.numpy() for x in (b.obs, b.action, b.reward, b.next_obs))
+    t, n, od = obs.shape
+    x = np.concatenate([obs, act, np.repeat(phi[:, None, :], n, 1)], -1)
+    out = (x @ w1.T + b1) @ w2.T + b2
+    d = 1 + od
+    mu, lv = out[..., :d], out[..., d:]
+    y = np.concatenate([rew[..., None], nxt - obs], -1)
+    count = np.array([n * 1] + [n * od] * od, float)  # each head's mean runs over N rows and its dimensions
+    dmu = 2 * (mu - y) * np.exp(-lv) / count
+    dlv = (1 - (mu - y) ** 2 * np.exp(-lv)) / count
+    a = w2 @ w1  # [2d, in]
+    cols = slice(od + act.shape[-1], None)
+    return np.einsum("tnd,dc->tc", dmu, a[:d, cols]) + np.einsum("tnd,dc->tc", dlv, a[d:, cols])
+
+
+@pytest.mark.parametrize("clip", [1e6, 0.05])
+def test_one_inner_step_equals_a_hand_computed_gradient_step_on_phi(clip):
+    m = linearised_model(2, 1, 3, 4, seed=1)
+    b = batch64(2, 6, 2, 1, seed=2)
+    phi0 = np.array([[0.1, -0.2, 0.3], [0.0, 0.5, -0.1]])
+    g = hand_phi_gradient(m, b, phi0)
+    norm = np.linalg.norm(g, axis=-1, keepdims=True)
+    if clip < 1:
+        assert (norm > clip).all(), "the clip must be active in this case"
+    expected = phi0 - 0.01 * g * np.minimum(1.0, clip / norm)
+    before = [p.detach().clone() for p in m.parameters()]
+    phi1, loss0 = m.adapt(b, [0.01], clip, phi=torch.tensor(phi0))
+    np.testing.assert_allclose(phi1.numpy(), expected, rtol=1e-9, atol=1e-12)
+    np.testing.assert_allclose(loss0.numpy(), m.nll(b, torch.tensor(phi0)).detach().numpy())
+    # only phi changes, and each task's step uses its own data: task 1's step does not see task 0's batch
+    assert all(torch.equal(p, q) and p.grad is None for p, q in zip(m.parameters(), before, strict=True))
+    b_mixed = ModelBatch(*(torch.stack([x[0], x[0]]) for x in (b.obs, b.action, b.reward, b.next_obs)))
+    phi_same, _ = m.adapt(b_mixed, [0.01], clip, phi=torch.tensor(phi0[[0, 0]]))
+    np.testing.assert_allclose(phi_same[1].numpy(), expected[0], rtol=1e-9)
+
+
+def test_clip_per_task_rescales_only_rows_above_the_norm():
+    g = torch.tensor([[3.0, 4.0], [0.3, 0.4], [0.0, 0.0]])
+    np.testing.assert_allclose(clip_per_task(g, 1.0).numpy(), [[0.6, 0.8], [0.3, 0.4], [0.0, 0.0]], rtol=1e-6)
+
+
+# --------------------------------------------------------------------------------------------- meta-gradient
+
+
+@pytest.mark.parametrize("joint", [True, False])
+def test_meta_gradient_is_second_order_and_matches_finite_differences(joint):
+    torch.manual_seed(0)
+    model = MierModel(2, 1, 2, (5, 5), joint=joint, generator=torch.Generator().manual_seed(3)).double()
+    adapt, evaluate = batch64(2, 8, 2, 1, seed=4), batch64(2, 8, 2, 1, seed=5)
+    lrs, clip = [0.5, 0.5], 1e6  # large steps make the second-order term large
+    loss, _, _ = model.meta_loss(adapt, evaluate, lrs, clip, 0.01)
+    params = dict(model.named_parameters())
+    grads = torch.autograd.grad(loss, list(params.values()))
+    grad = dict(zip(params, grads, strict=True))
+    # the first-order approximation (phi_T treated as a constant) differs: the test can tell the two apart
+    cm = model.context_model
+    phi_t, _ = cm.adapt(adapt, lrs, clip)
+    fo = torch.autograd.grad(cm.nll(evaluate, phi_t).mean(), cm.layers[0].weight)[0]
+    assert not torch.allclose(fo, grad["context_model.layers.0.weight"], rtol=1e-2, atol=1e-6)
+    rng = np.random.default_rng(0)
+    eps = 1e-6
+    for name in ("context_model.layers.0.weight", "context_model.layers.2.bias", "context_model.max_logvar"):
+        p = params[name]
+        for _ in range(3):
+            idx = tuple(int(rng.integers(s)) for s in p.shape)
+            with torch.no_grad():
+                p[idx] += eps
+                up = float(model.meta_loss(adapt, evaluate, lrs, clip, 0.01)[0])
+                p[idx] -= 2 * eps
+                down = float(model.meta_loss(adapt, evaluate, lrs, clip, 0.01)[0])
+                p[idx] += eps
+            fd = (up - down) / (2 * eps)
+            assert float(grad[name][idx]) == pytest.approx(fd, rel=1e-5, abs=1e-8), (name, idx)
+
+
+def test_learned_initial_context_gets_a_meta_gradient_and_fixed_one_does_not():
+    b = batch64(2, 8, 2, 1, seed=6)
+    fixed = MierModel(2, 1, 2, (5,), generator=torch.Generator().manual_seed(0)).double()
+    learned = MierModel(2, 1, 2, (5,), learn_initial_context=True, generator=torch.Generator().manual_seed(0)).double()
+    assert "context_model.phi0" not in dict(fixed.named_parameters())
+    loss, _, _ = learned.meta_loss(b, b, [0.01, 0.01], 10.0, 0.01)
+    loss.backward()
+    assert learned.context_model.phi0.grad is not None and learned.context_model.phi0.grad.abs().sum() > 0
+    np.testing.assert_array_equal(fixed.context_model.phi0.numpy(), 0.0)
+
+
+# --------------------------------------------------------------------------------------------- SAC
+
+
+def test_twin_q_target_with_entropy_term_matches_numpy():
+    rng = np.random.default_rng(1)
+    r, d = rng.normal(size=6), (rng.random(6) < 0.3).astype(float)
+    q, lp = rng.normal(size=(2, 6)), rng.normal(size=6)
+    expected = 2.0 * r + (1 - d) * 0.9 * (np.minimum(q[0], q[1]) - 0.3 * lp)
+    got = twin_q_target(*(torch.tensor(x) for x in (r, d, q, lp)), 0.3, 0.9, reward_scale=2.0)
+    np.testing.assert_allclose(got.numpy(), expected, rtol=1e-12)
+
+
+def test_sac_losses_match_numpy_on_real_networks():
+    g = torch.Generator().manual_seed(0)
+    obs_dim, act_dim, c, n = 3, 2, 2, 7
+    policy = TanhGaussianPolicy(obs_dim + c, act_dim, [8], g)
+    qf, tq = EnsembleMLP(2, obs_dim + c + act_dim, 1, [8], g), EnsembleMLP(2, obs_dim + c + act_dim, 1, [8], g)
+
+    def r(*s):
+        return torch.randn(*s, generator=g)
+
+    fb = FlatBatch(r(n, obs_dim), r(n, act_dim).tanh(), r(n), r(n, obs_dim), (r(n) > 0.5).float(), r(n, c))
+    alpha = torch.tensor(0.2)
+    gen_a, gen_b = torch.Generator().manual_seed(7), torch.Generator().manual_seed(7)
+    loss, info = twin_q_loss(qf, tq, policy, fb, alpha, 0.99, 1.0, gen_a)
+    with torch.no_grad():
+        nxt = policy(torch.cat([fb.next_obs, fb.z], -1), generator=gen_b)
+        qn = tq(torch.cat([fb.next_obs, fb.z, nxt.action], -1)).squeeze(-1).numpy()
+        q = qf(torch.cat([fb.obs, fb.z, fb.action], -1)).squeeze(-1).numpy()
+    y = fb.reward.numpy() + (1 - fb.terminated.numpy()) * 0.99 * (qn.min(0) - 0.2 * nxt.log_prob.numpy())
+    assert float(loss) == pytest.approx(sum(0.5 * np.mean((q[i] - y) ** 2) for i in range(2)), rel=1e-5)
+    out = policy(torch.cat([fb.obs, fb.z], -1), generator=gen_a)
+    pl, _ = policy_loss(out, qf, fb.obs, fb.z, alpha)
+    with torch.no_grad():
+        qa = qf(torch.cat([fb.obs, fb.z, out.action], -1)).squeeze(-1).numpy()
+    lp = out.log_prob.detach().numpy()
+    assert float(pl) == pytest.approx(np.mean(0.2 * lp - qa.min(0)), rel=1e-5)
+    pl.backward()
+    assert all(p.grad is None for p in qf.parameters()), "the policy loss must not train Q"
+    log_alpha = torch.tensor(-0.4, requires_grad=True)
+    al, _ = temperature_loss(log_alpha, out.log_prob, -1.0)
+    assert float(al) == pytest.approx(-np.mean(-0.4 * (lp - 1.0)), rel=1e-6)
+    al.backward()
+    assert float(log_alpha.grad) == pytest.approx(-np.mean(lp - 1.0), rel=1e-5)
+
+
+# --------------------------------------------------------------------------------------------- relabeling
+
+
+def relabel_setup(joint: bool):
+    model = MierModel(3, 2, 2, (8,), joint=joint, generator=torch.Generator().manual_seed(0))
+    g = torch.Generator().manual_seed(1)
+    t, n = 2, 5
+
+    def r(*s):
+        return torch.randn(*s, generator=g)
+
+    batch = TorchTransitions(r(t, n, 3), r(t, n, 2).tanh(), r(t, n), r(t, n, 3), torch.zeros(t, n),
+                             torch.zeros(t, n), r(t, n), r(t, n, 2))  # fmt: skip
+    return model, batch, r(t, 2)
+
+
+@pytest.mark.parametrize("joint", [True, False])
+def test_model_relabel_rewards_and_next_states_are_the_adapted_models_mean(joint):
+    model, batch, phi = relabel_setup(joint)
+    calls = []
+
+    def act(o: torch.Tensor, z: torch.Tensor) -> Action:
+        calls.append(z)
+        a = torch.tanh(o[:, :2] + z)
+        return Action(a, torch.zeros(o.shape[0]), o[:, :2] + z)
+
+    def term(task, o, a, o2):
+        return o2[..., 0] > task[0]
+
+    out = model_relabel(model, phi, batch, np.array([0.1]), "model", act, term, sample=False)
+    expected_a = torch.tanh(batch.obs[..., :2] + phi[:, None, :])
+    torch.testing.assert_close(out.action, expected_a)
+    with torch.no_grad():
+        mean, _ = model.context_model(batch.obs, expected_a, phi)
+        delta = mean[..., 1:] if joint else model.state_model(batch.obs, expected_a, None)[0]
+    torch.testing.assert_close(out.reward, mean[..., 0])
+    torch.testing.assert_close(out.next_obs, batch.obs + delta)
+    np.testing.assert_array_equal(out.terminated.numpy(), (out.next_obs[..., 0] > 0.1).float().numpy())
+    torch.testing.assert_close(calls[0], phi[:, None, :].expand(2, 5, 2).reshape(10, 2))  # phi_T of each slot
+
+
+def test_off_policy_relabel_keeps_stored_actions_and_next_states_and_samples_the_reward():
+    model, batch, phi = relabel_setup(joint=True)
+    batch = TorchTransitions(**{**batch.__dict__, "terminated": (batch.reward > 0).float()})
+    out = model_relabel(model, phi, batch, np.array([0.0]), "off_policy", None, None,  # type: ignore[arg-type]
+                        torch.Generator().manual_seed(5))  # fmt: skip
+    for name in ("obs", "action", "next_obs", "terminated", "pre_tanh", "log_prob"):
+        torch.testing.assert_close(getattr(out, name), getattr(batch, name))
+    with torch.no_grad():
+        mean, lv = model.context_model(batch.obs, batch.action, phi)
+    eps = torch.randn(mean.shape, generator=torch.Generator().manual_seed(5))
+    torch.testing.assert_close(out.reward, (mean + torch.exp(0.5 * lv) * eps)[..., 0])
+    assert not torch.allclose(out.reward, mean[..., 0])
+
+
+# --------------------------------------------------------------------------------------------- agent
+
+
+def tiny_agent(**kw) -> MierAgent:
+    cfg = MierConfig(context_dim=2, model_hidden=(8,), net_size=8, n_layers=1, **kw)
+    return MierAgent(3, 2, cfg, torch.device("cpu"), torch.Generator().manual_seed(0))
+
+
+def test_agent_update_routes_no_rl_gradient_into_the_model_and_infer_is_the_inner_loop():
+    from metarelabel.data.types import TorchMetaBatch
+
+    agent = tiny_agent()
+    _, batch, _ = relabel_setup(joint=True)
+    mb = TorchMetaBatch(torch.arange(2), torch.zeros(2, 1), torch.zeros(2, dtype=torch.bool), batch, batch)
+    model_before = [p.detach().clone() for p in agent.model.parameters()]
+    sac_before = [p.detach().clone() for p in agent.policy.parameters()]
+    agent.sac_update(batch, torch.ones(2, 2))
+    assert all(torch.equal(p, q) for p, q in zip(agent.model.parameters(), model_before, strict=True))
+    assert not all(torch.equal(p, q) for p, q in zip(agent.policy.parameters(), sac_before, strict=True))
+    info = agent.update(mb)
+    assert {"train/model_loss", "train/qf_loss", "train/alpha", "train/model_loss_post_adapt"} <= set(info)
+    with torch.no_grad():
+        phi = agent.infer(batch).sample()
+    expected = agent.model.adapt(ModelBatch(batch.obs, batch.action, batch.reward, batch.next_obs), [0.01, 0.01], 10.0)
+    torch.testing.assert_close(phi, expected)
+    torch.testing.assert_close(agent.prior(3).sample(), torch.zeros(3, 2))
+    # the online belief re-adapts on all context so far, padded steps masked out
+    belief = agent.online_belief(2)
+    belief.observe(batch, torch.ones(2, 5))
+    pad = TorchTransitions(**{k: v * 100 for k, v in batch.__dict__.items() if v is not None})
+    belief.observe(pad, torch.zeros(2, 5))
+    torch.testing.assert_close(belief.current().sample(), expected)
+
+
+def test_mier_config_rejects_bad_values():
+    with pytest.raises(ConfigError, match="fast_adapt_lr"):
+        MierConfig(fast_adapt_lr=0.0).check()
+    with pytest.raises(ConfigError, match="model_hidden"):
+        MierConfig(model_hidden=()).check()
+
+
+# --------------------------------------------------------------------------------------------- learning
+
+
+def known_dynamics(c: torch.Tensor, n: int, g: torch.Generator) -> ModelBatch:
+    """A tiny family with known dynamics: task ``c`` in [-1, 1] drifts the state, ``s' = s + 0.1 a + 0.2 c``, and
+    sets the reward slope, ``r = c s_0 - 0.1 |a|^2``; states and actions uniform in [-1, 1]^2."""
+    s = torch.rand(c.shape[0], n, 2, generator=g) * 2 - 1
+    a = torch.rand(c.shape[0], n, 2, generator=g) * 2 - 1
+    return ModelBatch(s, a, c[:, None] * s[..., 0] - 0.1 * a.pow(2).sum(-1), s + 0.1 * a + 0.2 * c[:, None, None])
+
+
+def test_meta_trained_model_identifies_a_held_out_task():
+    """After 150 meta-steps on random tasks, two inner steps on 64 transitions of held-out tasks cut the prediction
+    error of rewards and next states far below that of the unadapted context phi0 (measured: 0.146 -> 0.002 and
+    0.018 -> 0.0004 with 300 steps; the thresholds leave room for other seeds and machines)."""
+    g = torch.Generator().manual_seed(0)
+    model = MierModel(2, 2, 2, (32, 32), generator=g)
+    optim = torch.optim.Adam(model.parameters(), lr=3e-3)
+    lrs = [0.1, 0.1]
+    for _ in range(150):
+        c = torch.rand(8, generator=g) * 2 - 1
+        loss, _, _ = model.meta_loss(known_dynamics(c, 32, g), known_dynamics(c, 32, g), lrs, 10.0, 0.01)
+        optim.zero_grad()
+        loss.backward()
+        optim.step()
+    held_out = torch.tensor([0.7, -0.6])
+    adapt, test = known_dynamics(held_out, 64, g), known_dynamics(held_out, 256, g)
+
+    def errors(phi: torch.Tensor) -> tuple[float, float]:
+        r, s = model.predict(test.obs, test.action, phi, sample=False)
+        return float((r - test.reward).pow(2).mean()), float((s - test.next_obs).pow(2).mean())
+
+    r0, s0 = errors(model.initial_context(2))
+    r1, s1 = errors(model.adapt(adapt, lrs, 10.0))
+    assert r1 < 0.2 * r0 and s1 < 0.2 * s0, (r0, r1, s0, s1)
