@@ -372,3 +372,102 @@ def test_meta_trained_model_identifies_a_held_out_task():
     r0, s0 = errors(model.initial_context(2))
     r1, s1 = errors(model.adapt(adapt, lrs, 10.0))
     assert r1 < 0.2 * r0 and s1 < 0.2 * s0, (r0, r1, s0, s1)
+
+
+# --------------------------------------------------------------------------------------------- runs
+
+
+def tiny_mier(**extra: str):
+    from metarelabel import apply_overrides, make_config
+    from tests.test_config_cli import tiny_overrides
+
+    over = {**tiny_overrides("mier"), "collect.num_steps_posterior": "0", "tensorboard": "false", **extra}
+    return apply_overrides(make_config("point-robot", algo="mier"), over)
+
+
+def test_mier_run_resumes_exactly_after_an_interrupt(tmp_path, monkeypatch):
+    import importlib
+    import os
+    import signal
+
+    from metarelabel.train import TrainingInterrupted, train
+    from tests.test_reliability import rows
+
+    train_mod = importlib.import_module("metarelabel.train")
+    longer = {
+        "collect.num_iterations": "4",
+        "collect.num_train_steps_per_itr": "4",
+        "checkpoint_every": "1",
+        "eval.every": "10",
+    }
+    train(tiny_mier(**longer), run_dir=tmp_path / "ref", quiet=True)
+    real_step = train_mod.Trainer.train_step
+    calls = {"n": 0}
+
+    def step_then_signal(self):
+        real_step(self)
+        calls["n"] += 1
+        if calls["n"] == 10:  # iteration 2, step 2 of 4
+            os.kill(os.getpid(), signal.SIGINT)
+
+    monkeypatch.setattr(train_mod.Trainer, "train_step", step_then_signal)
+    with pytest.raises(TrainingInterrupted):
+        train(tiny_mier(**longer), run_dir=tmp_path / "run", quiet=True)
+    monkeypatch.setattr(train_mod.Trainer, "train_step", real_step)
+    train(None, run_dir=tmp_path / "run", resume=True, quiet=True)
+    assert rows(tmp_path / "run") == rows(tmp_path / "ref")
+    header = (tmp_path / "ref" / "progress.csv").read_text().splitlines()[0]
+    assert "train/model_loss_post_adapt" in header and "train/alpha" in header
+
+
+def test_mier_collection_keeps_phi0_data_in_the_context_buffer_and_adapts_before_posterior_data(monkeypatch):
+    from metarelabel.train import Trainer
+
+    tr = Trainer.create(tiny_mier(**{"collect.num_extra_rl_steps_posterior": "40"}))
+    seen = []
+    real_infer = tr.agent.infer
+    monkeypatch.setattr(tr.agent, "infer", lambda ctx: seen.append(1) or real_infer(ctx))
+    tr.collect_iteration()  # initial 40 steps per task (2 episodes), then 2 tasks x (20 phi0 + 40 phi_T) steps
+    h = tr.family.horizon
+    assert tr.enc_buffer.sizes.sum() == 4 * 40 + 2 * 20  # the phi0 data only, nothing cleared
+    assert tr.rl_buffer.sizes.sum() == 4 * 40 + 2 * 60
+    # one inference before the first phi_T trajectory (MIER's flag), then one after each (the trainer's loop)
+    assert len(seen) == 1 + 40 // h
+    tr.iteration = 1  # no initial pool from here on
+    tr.collect_iteration()
+    assert tr.enc_buffer.sizes.sum() == 4 * 40 + 4 * 20
+    seen.clear()
+    monkeypatch.setattr(tr.agent, "adapt_before_posterior_phase", False)  # PEARL's: the first from the prior
+    monkeypatch.setattr(tr.agent, "keep_context_history", False)
+    tr.collect_iteration()
+    assert len(seen) == 40 // h and tr.enc_buffer.sizes.sum() < 4 * 40 + 4 * 20
+
+
+def test_extrapolation_modes_and_the_same_data_baseline_run_from_the_cli(tmp_path, capsys):
+    import json
+
+    from metarelabel import apply_overrides, make_config
+    from metarelabel.extrapolate import main
+    from metarelabel.train import train
+    from tests.test_config_cli import tiny_overrides
+
+    train(tiny_mier(), run_dir=tmp_path / "m", quiet=True)
+    small = ["--epochs", "2", "--sac-steps-per-epoch", "3", "--relabel-interval", "2", "--rollout-batch-size", "40",
+             "--model-steps", "2", "--adapt-steps", "40", "--batch-size", "16"]  # fmt: skip
+    for mode in ("model", "off_policy", "none"):
+        assert main([str(tmp_path / "m"), *small, "--relabel", mode]) == 0
+        out = json.loads((tmp_path / "m" / f"extrapolation_{mode}.json").read_text())
+        returns = np.asarray(out["returns"])
+        assert returns.shape == (2, 3) and np.isfinite(returns).all()
+        assert np.isfinite(out["val_nll_context"]).all()
+    # the adapted context fits the test task's held-out 20% at least as well as phi0 does after 10 steps
+    assert np.mean(out["val_nll_context"]) < np.mean(out["val_nll_phi0"])
+    pearl = apply_overrides(make_config("point-robot", algo="pearl"), tiny_overrides("pearl"))
+    train(pearl, run_dir=tmp_path / "p", quiet=True)
+    assert main([str(tmp_path / "p"), *small]) == 0
+    base = json.loads((tmp_path / "p" / "extrapolation_baseline.json").read_text())
+    assert np.asarray(base["returns"]).shape == (2, 1) and base["method"] == "pearl"
+    capsys.readouterr()
+    assert main([str(tmp_path / "m"), "--relabel", "dyna"]) == 2
+    err = capsys.readouterr().err.strip()
+    assert len(err.splitlines()) == 1 and "relabel" in err
