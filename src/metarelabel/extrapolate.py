@@ -347,6 +347,7 @@ def main(argv: list[str] | None = None) -> int:
     from metarelabel.api import load_run
 
     run = load_run(args.run_dir)
+    torch.set_num_threads(run.config.num_threads)  # as training: more threads than free cores is many times slower
     split = run.split
     test = split.test if args.n_test_tasks is None else split.test[: args.n_test_tasks]
     rewards = (run.config.reward.rl, run.config.reward.context, run.config.reward.eval)
