@@ -225,7 +225,7 @@ def test_sac_losses_match_numpy_on_real_networks():
         qn = tq(torch.cat([fb.next_obs, fb.z, nxt.action], -1)).squeeze(-1).numpy()
         q = qf(torch.cat([fb.obs, fb.z, fb.action], -1)).squeeze(-1).numpy()
     y = fb.reward.numpy() + (1 - fb.terminated.numpy()) * 0.99 * (qn.min(0) - 0.2 * nxt.log_prob.numpy())
-    assert float(loss) == pytest.approx(sum(0.5 * np.mean((q[i] - y) ** 2) for i in range(2)), rel=1e-5)
+    assert float(loss.detach()) == pytest.approx(sum(0.5 * np.mean((q[i] - y) ** 2) for i in range(2)), rel=1e-5)
     out = policy(torch.cat([fb.obs, fb.z], -1), generator=gen_a)
     pl, _ = policy_loss(out, qf, fb.obs, fb.z, alpha)
     with torch.no_grad():
