@@ -12,13 +12,13 @@ import time
 from pathlib import Path
 
 import pytest
-import torch
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
 from metarelabel import make_config, validate
 from metarelabel.agents.pearl import PearlAgent
 from metarelabel.algorithms import ALGORITHMS
+from metarelabel.checkpoint import encode_checkpoint, read_checkpoint
 from metarelabel.cli import main
 from metarelabel.config import all_keys
 from metarelabel.train import CheckpointError, NonFiniteError, TrainingInterrupted, train
@@ -60,7 +60,7 @@ def test_interrupt_mid_training_then_resume_is_exact(tmp_path, reference_run, mo
         train(tiny_config(**LONGER), run_dir=run, quiet=True)
     monkeypatch.setattr(train_mod.Trainer, "train_step", real_step)
     assert len(rows(run)) == 3
-    state = torch.load(run / "checkpoints" / "last.pt", weights_only=False)
+    state = read_checkpoint(run / "checkpoints" / "last.pt")
     assert (state["iteration"], state["phase"], state["train_done"]) == (3, "train", 5)
     train(None, run_dir=run, resume=True, quiet=True)
     assert rows(run) == rows(reference_run)
@@ -124,7 +124,7 @@ def test_failed_checkpoint_write_keeps_last_good(tmp_path, monkeypatch):
     with pytest.raises(OSError, match="No space"):
         train(cfg, run_dir=run, quiet=True)
     monkeypatch.setattr(os, "replace", real_replace)
-    state = torch.load(run / "checkpoints" / "last.pt", weights_only=False)
+    state = read_checkpoint(run / "checkpoints" / "last.pt")
     assert state["iteration"] == 1
     assert [p.name for p in (run / "checkpoints").iterdir()] == ["last.pt"], "no temp file left behind"
     # and the run resumes from it
@@ -146,9 +146,10 @@ def test_corrupted_or_foreign_checkpoint_is_refused(tmp_path, capsys):
     (run / "config.json").write_text(json.dumps(cfg))
     with pytest.raises(CheckpointError, match="another config"):
         train(None, run_dir=run, resume=True, quiet=True)
-    state = torch.load(ckpt, weights_only=False)
+    state = read_checkpoint(ckpt)
     state["format"] = 999
-    torch.save(state, ckpt)
+    data = encode_checkpoint(state).replace(b'"format": 4', b'"format": 999', 1)
+    ckpt.write_bytes(data)
     cfg["agent"]["kl_lambda"] = state["config"]["agent"]["kl_lambda"]
     (run / "config.json").write_text(json.dumps(cfg))
     with pytest.raises(CheckpointError, match="format version 999"):
@@ -171,7 +172,7 @@ def test_nan_stops_with_named_loss_and_diagnostic_checkpoint(tmp_path, monkeypat
     with pytest.raises(NonFiniteError, match=r"loss train/qf_loss at iteration 1"):
         train(tiny_config(**{"collect.num_iterations": "3", "checkpoint_every": "1"}), run_dir=run, quiet=True)
     assert (run / "checkpoints" / "diagnostic_it1.pt").exists()
-    assert torch.load(run / "checkpoints" / "last.pt", weights_only=False)["iteration"] == 1
+    assert read_checkpoint(run / "checkpoints" / "last.pt")["iteration"] == 1
 
 
 def test_existing_run_dir_needs_resume_or_overwrite(tmp_path, capsys):

@@ -27,9 +27,11 @@ import torch
 
 from metarelabel.agents.base import Agent
 from metarelabel.algorithms import get_algorithm
+from metarelabel.checkpoint import CheckpointError, read_checkpoint
 from metarelabel.collect import RolloutRng
 from metarelabel.config.presets import from_dict
-from metarelabel.config.schema import RunConfig
+from metarelabel.config.schema import ConfigError, EvalConfig, RunConfig
+from metarelabel.config.validate import validate
 from metarelabel.data.types import TorchTransitions, Transitions
 from metarelabel.envs.base import TaskFamily, TaskSplit
 from metarelabel.envs.registry import make_family
@@ -52,6 +54,25 @@ class Run:
         det = self.config.eval.deterministic if deterministic is None else deterministic
         return Adapter(self.agent, self.config.eval.num_exp_traj_eval, det, seed)
 
+    def eval_config(
+        self,
+        num_evals: int | None = None,
+        n_train_tasks: int | None = None,
+        num_steps_per_eval: int | None = None,
+        num_exp_traj_eval: int | None = None,
+        deterministic: bool | None = None,
+    ) -> EvalConfig:
+        """The run's evaluation protocol (``config.eval``) with the given fields replaced (None keeps them)."""
+        e = self.config.eval
+        return replace(
+            e,
+            num_evals=num_evals or e.num_evals,
+            num_steps_per_eval=num_steps_per_eval or e.num_steps_per_eval,
+            num_exp_traj_eval=e.num_exp_traj_eval if num_exp_traj_eval is None else num_exp_traj_eval,
+            deterministic=e.deterministic if deterministic is None else deterministic,
+            n_train_tasks=e.n_train_tasks if n_train_tasks is None else n_train_tasks,
+        )
+
     def evaluate(
         self,
         num_evals: int | None = None,
@@ -67,19 +88,10 @@ class Run:
         ``fast`` run under the paper's protocol (``num_steps_per_eval=400, num_exp_traj_eval=5``), or with sampled
         actions (``deterministic=False``).
         """
-        e = self.config.eval
-        e = replace(
-            e,
-            num_evals=num_evals or e.num_evals,
-            num_steps_per_eval=num_steps_per_eval or e.num_steps_per_eval,
-            num_exp_traj_eval=e.num_exp_traj_eval if num_exp_traj_eval is None else num_exp_traj_eval,
-            deterministic=e.deterministic if deterministic is None else deterministic,
-        )
+        e = self.eval_config(num_evals, n_train_tasks, num_steps_per_eval, num_exp_traj_eval, deterministic)
         rng = np.random.default_rng(seed)
         gen = torch.Generator(device=self.agent.device)
         gen.manual_seed(seed)
-        if n_train_tasks is not None:
-            e = replace(e, n_train_tasks=n_train_tasks)
         return evaluate_train_test(
             self.family,
             self.family.make_env,
@@ -92,23 +104,50 @@ class Run:
         )
 
 
-def load_run(run_dir: Path | str, device: str | torch.device = "cpu", checkpoint: str = "last") -> Run:
-    """Load a run's config, tasks and trained agent from ``run_dir/checkpoints/<checkpoint>.pt``."""
-    run_dir = Path(run_dir)
+def read_run_config(run_dir: Path) -> RunConfig:
+    """The validated config of the run in ``run_dir``; ConfigError (one line) for a missing or unreadable one."""
     cfg_path = run_dir / "config.json"
-    if not cfg_path.exists():
-        raise FileNotFoundError(f"{run_dir} is not a run directory (no config.json)")
-    cfg = from_dict(json.loads(cfg_path.read_text()))
+    if not cfg_path.is_file():
+        raise ConfigError(f"{run_dir} is not a run directory (no config.json)")
+    try:
+        cfg = from_dict(json.loads(cfg_path.read_bytes().decode("utf-8")))
+    except ConfigError as e:
+        raise ConfigError(f"{cfg_path} is not a valid run config ({e})") from e
+    except (ValueError, TypeError, KeyError, AttributeError, RecursionError) as e:  # JSON, encoding, shape
+        raise ConfigError(f"{cfg_path} is not a readable run config ({type(e).__name__}: {e})") from e
+    except OSError as e:
+        raise ConfigError(f"{cfg_path} cannot be read ({e.strerror or e})") from e
+    try:
+        return validate(cfg)
+    except ConfigError as e:
+        raise ConfigError(f"{cfg_path} is not a valid run config ({e})") from e
+
+
+def load_run(run_dir: Path | str, device: str | torch.device = "cpu", checkpoint: str = "last") -> Run:
+    """Load a run's config, tasks and trained agent from ``run_dir/checkpoints/<checkpoint>.pt``.
+
+    The checkpoint is verified (checksum) and unpickled with ``weights_only=True``: loading runs no code.
+
+    Raises:
+        ConfigError: no run directory, an unreadable or invalid ``config.json`` (e.g. an unregistered family), an
+            unavailable device, or no such checkpoint.
+        CheckpointError: a damaged, foreign, older-format or unsafe checkpoint.
+    """
+    run_dir = Path(run_dir)
+    cfg = read_run_config(run_dir)
     ckpt_path = run_dir / "checkpoints" / f"{checkpoint}.pt"
-    if not ckpt_path.exists():
-        raise FileNotFoundError(f"no checkpoint {ckpt_path}")
+    if not ckpt_path.is_file():
+        raise ConfigError(f"no checkpoint {ckpt_path}")
     dev = resolve_device(device) if isinstance(device, str) else device
-    state = torch.load(ckpt_path, map_location=dev, weights_only=False)
+    state = read_checkpoint(ckpt_path, map_location=dev)
     family = make_family(cfg.env.family, **cfg.env.params)
     agent = get_algorithm(cfg.algo).agent.build(family.obs_dim, family.action_dim, cfg.agent, dev)
-    agent.load_weights(state["agent"])
+    try:
+        agent.load_weights(state["agent"])
+        split = TaskSplit(np.asarray(state["split"]["train"]), np.asarray(state["split"]["test"]))
+    except (KeyError, TypeError, ValueError, RuntimeError) as e:
+        raise CheckpointError(f"checkpoint {ckpt_path} does not fit the run's config ({type(e).__name__}: {e})") from e
     agent.eval()
-    split = TaskSplit(np.asarray(state["split"]["train"]), np.asarray(state["split"]["test"]))
     return Run(run_dir, cfg, family, agent, split)
 
 

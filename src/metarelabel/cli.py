@@ -8,6 +8,7 @@ from __future__ import annotations
 import argparse
 import json
 import sys
+from dataclasses import replace
 from pathlib import Path
 from typing import NoReturn
 
@@ -82,32 +83,54 @@ def cmd_train(args: argparse.Namespace) -> int:
     return 0
 
 
+def _output_file(flag: str, value: str) -> Path:
+    """An output file path that can be written: not a directory, in an existing directory (else ConfigError)."""
+    path = Path(value)
+    if not value or path.is_dir():
+        raise ConfigError(f"{flag} {value!r}: must name a file, not a directory")
+    if not path.parent.is_dir():
+        raise ConfigError(f"{flag} {value}: directory {path.parent} does not exist")
+    return path
+
+
 def cmd_eval(args: argparse.Namespace) -> int:
     from metarelabel.api import load_run
+    from metarelabel.checkpoint import CheckpointError
     from metarelabel.evaluate import summarize
     from metarelabel.io import atomic_write_json
     from metarelabel.train import eval_json, format_eval_table
 
     try:
+        for name in ("num_evals", "steps_per_eval", "exp_traj"):
+            v = getattr(args, name)
+            if v is not None and v < (1 if name != "exp_traj" else 0):
+                raise ConfigError(
+                    f"--{name.replace('_', '-')} must be {'>= 0' if name == 'exp_traj' else '> 0'}, got {v}"
+                )
+        if args.seed < 0:
+            raise ConfigError(f"--seed must be >= 0, got {args.seed}")
+        out = _output_file("--json", args.json) if args.json is not None else None
         run = load_run(args.run, device=args.device)
-    except FileNotFoundError as e:
+    except (ConfigError, CheckpointError) as e:
         return _fail(str(e))
-    for name in ("num_evals", "steps_per_eval", "exp_traj"):
-        v = getattr(args, name)
-        if v is not None and v < (1 if name != "exp_traj" else 0):
-            return _fail(f"--{name.replace('_', '-')} must be {'>= 0' if name == 'exp_traj' else '> 0'}, got {v}")
-    results = run.evaluate(
+    protocol = run.eval_config(
         num_evals=args.num_evals,
-        seed=args.seed,
         num_steps_per_eval=args.steps_per_eval,
         num_exp_traj_eval=args.exp_traj,
         deterministic=False if args.stochastic else None,
     )
+    results = run.evaluate(
+        num_evals=protocol.num_evals,
+        seed=args.seed,
+        num_steps_per_eval=protocol.num_steps_per_eval,
+        num_exp_traj_eval=protocol.num_exp_traj_eval,
+        deterministic=protocol.deterministic,
+    )
     summary = summarize(results)
     print(f"Evaluation of {args.run} ({run.config.reward.eval} return):")
     print(format_eval_table(results))
-    if args.json:
-        atomic_write_json(Path(args.json), eval_json(results, summary, run.config))
+    if out is not None:
+        atomic_write_json(out, eval_json(results, summary, replace(run.config, eval=protocol)))
     return 0
 
 

@@ -24,6 +24,7 @@ import torch
 
 from metarelabel.agents.base import Agent, Belief
 from metarelabel.algorithms import get_algorithm
+from metarelabel.checkpoint import CHECKPOINT_FORMAT, CheckpointError, read_checkpoint, write_checkpoint
 from metarelabel.collect import RolloutRng, rollout
 from metarelabel.config.presets import from_dict
 from metarelabel.config.schema import ConfigError, RunConfig, to_dict
@@ -32,14 +33,10 @@ from metarelabel.data.replay import TaskReplay
 from metarelabel.envs.base import BatchedEnv, TaskFamily, TaskSplit
 from metarelabel.envs.registry import make_family
 from metarelabel.evaluate import AdaptationResult, evaluate_train_test, summarize
-from metarelabel.io import atomic_torch_save, atomic_write_json
+from metarelabel.io import atomic_write_json
 from metarelabel.logger import RunLogger
 from metarelabel.relabel.base import Relabeler, RewardFn, StrategyContext
 from metarelabel.utils import RunRngs, resolve_device
-
-CHECKPOINT_FORMAT = 3
-"""3: per-algorithm config sections, the behaviour policy's pre-tanh action in the buffers, the strategy's torch
-generator."""
 
 
 def config_hash(cfg: RunConfig) -> str:
@@ -326,10 +323,6 @@ class Trainer:
         self.enc_buffer.load_state_dict(state["enc_buffer"])
 
 
-class CheckpointError(ValueError):
-    """A checkpoint cannot be used: truncated, corrupted, from another config or format version."""
-
-
 class NonFiniteError(RuntimeError):
     """A loss or a parameter became NaN or infinite."""
 
@@ -346,17 +339,9 @@ class TrainingInterrupted(RuntimeError):
 
 
 def load_checkpoint(path: Path, cfg: RunConfig) -> dict[str, Any]:
-    """Read and check a checkpoint: readable, current format, made with ``cfg``. Raises CheckpointError."""
-    try:
-        state = torch.load(path, map_location="cpu", weights_only=False)
-    except Exception as e:  # torch raises many types for a damaged file
-        raise CheckpointError(f"checkpoint {path} is truncated or corrupted ({type(e).__name__}: {e})") from e
-    if not isinstance(state, dict) or "format" not in state:
-        raise CheckpointError(f"{path} is not a metarelabel checkpoint")
-    if state["format"] != CHECKPOINT_FORMAT:
-        raise CheckpointError(
-            f"checkpoint {path} has format version {state['format']}, this version reads {CHECKPOINT_FORMAT}"
-        )
+    """Read and check a checkpoint: intact (checksum), safe to load, current format, made with ``cfg``. Raises
+    CheckpointError."""
+    state = read_checkpoint(path)
     if state.get("config_hash") != config_hash(cfg):
         raise CheckpointError(f"checkpoint {path} was made with another config than {path.parent.parent}/config.json")
     return state
@@ -513,7 +498,7 @@ def train(
 
     def checkpoint(path: Path = ckpt_path) -> None:
         tr.iter_times["elapsed"] = time.perf_counter() - start
-        atomic_torch_save(tr.state(include_buffers=cfg.checkpoint_buffers), path)
+        write_checkpoint(tr.state(include_buffers=cfg.checkpoint_buffers), path)
 
     with RunLogger(run_dir, tensorboard=cfg.tensorboard, resume=resume) as logger, _StopRequest() as stop:
         if resume:

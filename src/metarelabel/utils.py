@@ -8,14 +8,28 @@ from typing import Any
 import numpy as np
 import torch
 
+from metarelabel.config.schema import ConfigError
+
 
 def resolve_device(name: str) -> torch.device:
-    """``auto`` -> CUDA when available, else CPU. Raises ValueError for an unavailable CUDA device."""
+    """``auto`` -> CUDA when available, else CPU.
+
+    Raises:
+        ConfigError (a ValueError): a malformed device name, or a CUDA device this machine does not have.
+    """
     if name == "auto":
         return torch.device("cuda" if torch.cuda.is_available() else "cpu")
-    dev = torch.device(name)
-    if dev.type == "cuda" and not torch.cuda.is_available():
-        raise ValueError(f"device {name!r} requested but CUDA is not available; use device=cpu or device=auto")
+    if not isinstance(name, str) or not (name in ("cpu", "cuda") or name.startswith("cuda:")):
+        raise ConfigError(f"device {name!r} is not allowed; allowed: auto, cpu, cuda, cuda:N")
+    try:
+        dev = torch.device(name)
+    except (RuntimeError, ValueError) as e:
+        raise ConfigError(f"device {name!r} is not a valid device name ({e})") from None
+    if dev.type == "cuda":
+        if not torch.cuda.is_available():
+            raise ConfigError(f"device {name!r} requested but CUDA is not available; use device=cpu or device=auto")
+        if dev.index is not None and dev.index >= torch.cuda.device_count():
+            raise ConfigError(f"device {name!r}: this machine has {torch.cuda.device_count()} CUDA device(s)")
     return dev
 
 
