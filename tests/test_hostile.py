@@ -6,7 +6,10 @@ from __future__ import annotations
 import hashlib
 import io
 import json
+import os
 import shutil
+import subprocess
+import sys
 from pathlib import Path
 
 import numpy as np
@@ -16,8 +19,9 @@ import torch
 from metarelabel.api import load_run
 from metarelabel.checkpoint import MAGIC, CheckpointError, encode_checkpoint, read_checkpoint, write_checkpoint
 from metarelabel.cli import main
+from metarelabel.experiments.sweep import ERROR_FILE, execute_point
 from metarelabel.train import train
-from tests.test_config_cli import tiny_config
+from tests.test_config_cli import TINY, tiny_config
 
 
 @pytest.fixture(scope="module")
@@ -117,3 +121,89 @@ def test_checkpoint_round_trips_arrays_and_refuses_old_format(tmp_path):
     path.write_bytes(encode_checkpoint(state)[:-10])
     with pytest.raises(CheckpointError, match="truncated"):
         read_checkpoint(path)
+
+
+# --------------------------------------------------------------------------------------------------- one owner
+
+HOLD = (
+    "import sys, time; from metarelabel.runlock import RunLock; lock = RunLock.acquire(sys.argv[1]); "
+    "print('held', flush=True); time.sleep(120)"
+)
+
+
+def _env() -> dict[str, str]:
+    src = str(Path(__file__).resolve().parents[1] / "src")
+    return {**os.environ, "PYTHONPATH": os.pathsep.join([src, os.environ.get("PYTHONPATH", "")])}
+
+
+def test_a_directory_in_use_is_refused_and_kill_9_leaves_no_stale_lock(tmp_path, finished_run, capsys):
+    run = copy_run(finished_run, tmp_path / "run")
+    holder = subprocess.Popen([sys.executable, "-c", HOLD, str(run)], stdout=subprocess.PIPE, text=True, env=_env())
+    try:
+        assert holder.stdout.readline().strip() == "held"
+        assert main(["train", "--resume", str(run), "--quiet"]) == 2
+        line = one_error_line(capsys.readouterr().err)
+        assert f"in use by pid {holder.pid}" in line
+        overrides = [f"{k}={v}" for k, v in TINY.items()]
+        assert main(["train", "--run-dir", str(run), "--overwrite", "--quiet", *overrides]) == 2
+        assert f"in use by pid {holder.pid}" in one_error_line(capsys.readouterr().err)
+        res = execute_point({"run_dir": str(run), "action": "resume", "config": {}, "label": "p"})
+        assert res["status"] == "failed" and "RunDirBusy" in res["error"]
+        assert not (run / ERROR_FILE).exists(), "nothing written into a directory another process owns"
+        assert (run / "config.json").is_file() and (run / "checkpoints" / "last.pt").is_file()
+    finally:
+        holder.kill()  # SIGKILL: no clean-up code runs in the holder
+        holder.wait()
+    assert str(holder.pid) in (run / "run.lock").read_text(), "the dead holder's record is still in the file"
+    assert main(["train", "--resume", str(run), "--quiet"]) == 0  # ... and yet the lock is free
+
+
+def test_two_fresh_starts_on_one_directory_one_wins(tmp_path):
+    run = tmp_path / "run"
+    overrides = [f"{k}={v}" for k, v in TINY.items()]
+    procs = [
+        subprocess.Popen(
+            [sys.executable, "-m", "metarelabel", "train", "--run-dir", str(run), "--quiet", f"seed={s}", *overrides],
+            stdout=subprocess.PIPE,
+            stderr=subprocess.PIPE,
+            text=True,
+            env=_env(),
+        )
+        for s in (0, 1)
+    ]
+    outs = [p.communicate(timeout=300) for p in procs]
+    codes = sorted(p.returncode for p in procs)
+    assert codes == [0, 2], outs
+    loser = next(i for i, p in enumerate(procs) if p.returncode == 2)
+    winner = 1 - loser
+    assert "in use by" in outs[loser][1] or "exists" in outs[loser][1]
+    assert json.loads((run / "config.json").read_text())["seed"] == winner
+
+
+# --------------------------------------------------------------------------------------------------- finished runs
+
+
+def test_resuming_a_finished_run_keeps_its_results(tmp_path, finished_run, capsys):
+    run = copy_run(finished_run, tmp_path / "run")
+    before = {n: (run / n).read_bytes() for n in ("eval.json", "progress.csv", "config.json")}
+    assert main(["train", "--resume", str(run), "--quiet"]) == 0
+    assert "already finished" in capsys.readouterr().out
+    assert {n: (run / n).read_bytes() for n in before} == before
+    (run / "eval.json").unlink()  # a signal after the final checkpoint, before eval.json
+    assert main(["train", "--resume", str(run), "--quiet"]) == 0
+    assert (run / "eval.json").read_bytes() == before["eval.json"], "rewritten whole, from the stored evaluation"
+    meta = json.loads((run / "meta.json").read_text())
+    assert len(meta["resumes"]) == 2
+
+
+def test_eval_json_records_the_protocol_it_ran(tmp_path, finished_run, capsys):
+    out = tmp_path / "e.json"
+    assert main(["eval", str(finished_run), "--num-evals", "4", "--steps-per-eval", "40", "--json", str(out)]) == 0
+    data = json.loads(out.read_text())
+    assert data["protocol"]["num_evals"] == 4 and data["protocol"]["num_steps_per_eval"] == 40
+    for split in ("train", "test"):
+        assert {len(task) for task in data["returns"][split]} == {4}
+    assert main(["eval", str(finished_run), "--json", str(tmp_path / "missing" / "e.json")]) == 2
+    assert "does not exist" in one_error_line(capsys.readouterr().err)
+    assert main(["eval", str(finished_run), "--json", str(tmp_path)]) == 2
+    assert "not a directory" in one_error_line(capsys.readouterr().err)

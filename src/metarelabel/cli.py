@@ -1,6 +1,8 @@
 """``metarelabel`` command line: a thin layer over the Python API.
 
-Every command that fails on bad input prints one line ``metarelabel: error: ...`` and exits with status 2.
+Every command that fails on bad input prints one line ``metarelabel: error: ...`` and exits with status 2. A fault of
+the environment (a full disk, a read-only directory, memory exhausted) is one line too, with status 3; a stopped
+run (SIGINT, SIGTERM) exits with 128 + the signal, and the NaN guard with 1 (``docs/reliability.md``).
 """
 
 from __future__ import annotations
@@ -34,24 +36,34 @@ on the far-goal sparse point robot (the best method and K of docs/results/htr-po
 
 def _build_config(args: argparse.Namespace) -> RunConfig:
     """The config the command line describes (validated later, once, by ``train``)."""
-    if args.config:
+    if args.config is not None:
         path = Path(args.config)
-        if not path.exists():
+        if not path.is_file():
             raise ConfigError(f"--config {path}: no such file")
         try:
-            data = json.loads(path.read_text())
-        except json.JSONDecodeError as e:
-            raise ConfigError(f"--config {path}: not valid JSON ({e})") from e
-        cfg = from_dict(data)
+            data = json.loads(path.read_bytes().decode("utf-8"))
+        except UnicodeDecodeError as e:
+            raise ConfigError(f"--config {path}: not UTF-8 text ({e.reason} at byte {e.start})") from e
+        except (json.JSONDecodeError, RecursionError) as e:
+            raise ConfigError(f"--config {path}: not valid JSON ({type(e).__name__}: {e})") from e
+        except OSError as e:
+            raise ConfigError(f"--config {path}: cannot be read ({e.strerror or e})") from e
+        try:
+            cfg = from_dict(data)
+        except RecursionError as e:
+            raise ConfigError(f"--config {path}: nested too deeply") from e
     else:
         if args.family is None and args.algo is None:  # the main job
             family, algo, main_overrides = MAIN_JOB
             cfg = apply_overrides(make_config(family, preset=args.preset, algo=algo), main_overrides)
         else:
-            cfg = make_config(args.family or "point-robot", preset=args.preset, algo=args.algo or "pearl")
+            family = "point-robot" if args.family is None else args.family
+            cfg = make_config(family, preset=args.preset, algo="pearl" if args.algo is None else args.algo)
     overrides = parse_override_args(args.overrides)
     if args.seed is not None:
         overrides["seed"] = str(args.seed)
+    if args.device is not None:
+        overrides["device"] = args.device
     return apply_overrides(cfg, overrides)
 
 
@@ -60,12 +72,16 @@ def cmd_train(args: argparse.Namespace) -> int:
         for key, tp, doc in help_rows():
             print(f"{key:<42} {tp:<22} {doc}")
         return 0
-    from metarelabel.train import CheckpointError, NonFiniteError, TrainingInterrupted, train
+    from metarelabel.train import CheckpointError, EnvironmentFault, NonFiniteError, TrainingInterrupted, train
 
     try:
         if args.resume:
-            if args.overrides or args.config or args.run_dir or args.seed is not None or args.overwrite:
-                raise ConfigError("--resume RUN takes no config, overrides, --seed, --run-dir or --overwrite")
+            given = (args.overrides, args.config, args.run_dir, args.seed, args.device, args.family, args.algo)
+            if any(v is not None and v != [] for v in given) or args.overwrite:
+                raise ConfigError(
+                    "--resume RUN takes no config, overrides, --seed, --device, --family, --algo, --run-dir or "
+                    "--overwrite"
+                )
             train(None, run_dir=args.resume, resume=True, quiet=args.quiet)
             return 0
         cfg = _build_config(args)
@@ -78,8 +94,11 @@ def cmd_train(args: argparse.Namespace) -> int:
         print(f"metarelabel: {e}", file=sys.stderr)
         return 128 + e.signum
     except NonFiniteError as e:
-        print(f"metarelabel: error: {e}", file=sys.stderr)
+        print(f"metarelabel: error: {_one_line(str(e))}", file=sys.stderr)
         return 1
+    except EnvironmentFault as e:
+        print(f"metarelabel: error: {_one_line(str(e))}", file=sys.stderr)
+        return 3
     return 0
 
 
@@ -134,14 +153,20 @@ def cmd_eval(args: argparse.Namespace) -> int:
     return 0
 
 
+PLOT_SUFFIXES = (".png", ".pdf", ".svg", ".jpg")
+
+
 def cmd_plot(args: argparse.Namespace) -> int:
     from metarelabel.experiments.plot import plot_runs
 
     try:
-        plot_runs([Path(r) for r in args.runs], Path(args.output), x=args.x, y=args.y, title=args.title)
+        out = _output_file("-o", args.output)
+        if out.suffix.lower() not in PLOT_SUFFIXES:
+            raise ConfigError(f"-o {out}: name the image with one of {', '.join(PLOT_SUFFIXES)}")
+        plot_runs([Path(r) for r in args.runs], out, x=args.x, y=args.y, title=args.title)
     except ValueError as e:
         return _fail(str(e))
-    print(f"wrote {args.output}")
+    print(f"wrote {out}")
     return 0
 
 
@@ -224,7 +249,10 @@ class _Parser(argparse.ArgumentParser):
 
 
 def build_parser() -> argparse.ArgumentParser:
+    from metarelabel import __version__
+
     p = _Parser(prog="metarelabel", description=__doc__.splitlines()[0])
+    p.add_argument("--version", action="version", version=f"metarelabel {__version__}")
     sub = p.add_subparsers(dest="command", required=True)
 
     t = sub.add_parser(
@@ -239,6 +267,7 @@ def build_parser() -> argparse.ArgumentParser:
     t.add_argument("--preset", default="fast", help="preset: paper or fast")
     t.add_argument("--algo", default=None, help="algorithm (default: htr-ec, K=0.3, without --family; else pearl)")
     t.add_argument("--seed", type=int, default=None)
+    t.add_argument("--device", default=None, help="auto, cpu, cuda or cuda:N (the config key device)")
     t.add_argument("--config", help="a config.json to start from (e.g. a previous run's)")
     t.add_argument("--run-dir", help="output directory (default runs/<family>/<algo>/<time>_s<seed>)")
     t.add_argument("--overwrite", action="store_true", help="replace an existing run directory")
@@ -296,12 +325,26 @@ def build_parser() -> argparse.ArgumentParser:
     return p
 
 
+OVERRIDE_COMMANDS = ("train", "bench")
+"""Commands whose positional ``key=value`` overrides may stand anywhere on the command line."""
+
+
 def main(argv: list[str] | None = None) -> int:
+    """Run the command line ``argv`` (default ``sys.argv[1:]``); returns the exit status."""
+    parser = build_parser()
     try:
-        args = build_parser().parse_args(argv)
+        args, extra = parser.parse_known_args(argv)
+        if extra:  # overrides after an option: `a=1 --run-dir X b=2`
+            if args.command not in OVERRIDE_COMMANDS or any("=" not in x or x.startswith("-") for x in extra):
+                parser.error(f"unrecognized arguments: {' '.join(extra)}")
+            args.overrides = [*args.overrides, *extra]
     except SystemExit as e:  # --help (0) or a usage error (2, already reported on one line)
         return int(e.code or 0)
-    return int(args.func(args))
+    try:
+        return int(args.func(args))
+    except KeyboardInterrupt:  # before the run's own handler is installed (start-up) or after it (final plot)
+        print("metarelabel: interrupted", file=sys.stderr)
+        return 130
 
 
 if __name__ == "__main__":

@@ -8,9 +8,12 @@ a phase are collected together and that the evaluation is batched over tasks and
 
 from __future__ import annotations
 
+import dataclasses
 import hashlib
+import io
 import json
 import math
+import os
 import signal
 import threading
 import time
@@ -24,18 +27,20 @@ import torch
 
 from metarelabel.agents.base import Agent, Belief
 from metarelabel.algorithms import get_algorithm
+from metarelabel.api import read_run_config
 from metarelabel.checkpoint import CHECKPOINT_FORMAT, CheckpointError, read_checkpoint, write_checkpoint
 from metarelabel.collect import RolloutRng, rollout
-from metarelabel.config.presets import from_dict
 from metarelabel.config.schema import ConfigError, RunConfig, to_dict
 from metarelabel.config.validate import validate
 from metarelabel.data.replay import TaskReplay
 from metarelabel.envs.base import BatchedEnv, TaskFamily, TaskSplit
 from metarelabel.envs.registry import make_family
 from metarelabel.evaluate import AdaptationResult, evaluate_train_test, summarize
-from metarelabel.io import atomic_write_json
+from metarelabel.io import atomic_write_bytes, atomic_write_json
 from metarelabel.logger import RunLogger
+from metarelabel.provenance import write_run_meta
 from metarelabel.relabel.base import Relabeler, RewardFn, StrategyContext
+from metarelabel.runlock import LOCK_FILE, RunLock
 from metarelabel.utils import RunRngs, resolve_device
 
 
@@ -96,6 +101,8 @@ class Trainer:
     """This iteration's collected episodes: [entered their true task's success region, all]."""
     found: np.ndarray = field(default_factory=lambda: np.zeros(0, bool))
     """[n_train] some collected episode of the train task entered its true success region (exploration metric)."""
+    last_results: dict[str, AdaptationResult] = field(default_factory=dict)
+    """Raw results of the latest evaluation (``eval.json`` of a finished run is written from them)."""
 
     @classmethod
     def create(
@@ -292,6 +299,7 @@ class Trainer:
             "relabeler": self.relabeler.state_dict(),
             "iter_times": dict(self.iter_times),
             "last_eval": dict(self.last_eval),
+            "last_results": {k: dataclasses.asdict(v) for k, v in self.last_results.items()},
             "collect_hits": list(self.collect_hits),
             "found": self.found.copy(),
             "agent": self.agent.full_state(),
@@ -314,6 +322,7 @@ class Trainer:
         self.relabeler.load_state_dict(state["relabeler"])
         self.iter_times = dict(state["iter_times"])
         self.last_eval = dict(state["last_eval"])
+        self.last_results = {k: AdaptationResult(**v) for k, v in state["last_results"].items()}
         self.collect_hits = list(state["collect_hits"])
         self.found = np.asarray(state["found"], dtype=bool).copy()
         self.agent.load_full_state(state["agent"])
@@ -368,7 +377,16 @@ class _StopRequest:
             signal.signal(sig, old)
 
 
-RUN_ARTIFACTS = ("config.json", "tasks.npz", "progress.csv", "eval.json", "learning_curve.png", "tb", "checkpoints")
+RUN_ARTIFACTS = (
+    "config.json",
+    "meta.json",
+    "tasks.npz",
+    "progress.csv",
+    "eval.json",
+    "learning_curve.png",
+    "tb",
+    "checkpoints",
+)
 
 
 def _remove_run_artifacts(run_dir: Path) -> None:
@@ -446,10 +464,118 @@ def train(
         quiet: no progress bar and no final table.
 
     Raises:
-        ConfigError, CheckpointError, FileExistsError: bad input, before any work starts.
+        ConfigError, CheckpointError, FileExistsError: bad input, before any work starts (RunDirBusy, a
+            ConfigError: another process owns ``run_dir``).
         TrainingInterrupted: SIGINT/SIGTERM arrived; a checkpoint was written first.
         NonFiniteError: a loss or parameter became NaN/inf; a diagnostic checkpoint was written.
+        EnvironmentFault: a write failed (full disk, read-only directory) or memory ran out; the last checkpoint
+            written stays intact.
     """
+    guard = _RunGuard()
+    try:
+        return _train(cfg, run_dir, overwrite, resume, on_iteration, quiet, guard)
+    except (FileExistsError, FileNotFoundError) as e:
+        if e.filename is None:  # raised by this module: bad input
+            raise
+        raise EnvironmentFault(_fault_message(e, guard)) from e
+    except OSError as e:
+        raise EnvironmentFault(_fault_message(e, guard)) from e
+    except MemoryError as e:
+        raise EnvironmentFault(_fault_message(e, guard)) from e
+    except RuntimeError as e:
+        if _out_of_memory(e):
+            raise EnvironmentFault(_fault_message(e, guard)) from e
+        raise
+    finally:
+        if guard.lock is not None:
+            guard.lock.release()
+
+
+class EnvironmentFault(RuntimeError):
+    """The environment failed the run (a write failed, memory ran out); exit status 3 from the CLI."""
+
+
+@dataclass
+class _RunGuard:
+    """What :func:`train` holds while a run is under way, released however it ends."""
+
+    lock: RunLock | None = None
+    run_dir: Path | None = None
+
+
+def _out_of_memory(e: BaseException) -> bool:
+    msg = str(e)
+    return any(s in msg for s in ("out of memory", "DefaultCPUAllocator", "can't allocate memory"))
+
+
+def _fault_message(e: BaseException, guard: _RunGuard) -> str:
+    if isinstance(e, OSError):
+        where = f" ({e.filename})" if e.filename else ""
+        cause = f"{e.strerror or e}{where}"
+    else:
+        cause = f"out of memory ({type(e).__name__}: {str(e).splitlines()[0] if str(e) else ''})"
+    if guard.run_dir is None:
+        return f"{cause}; nothing was written"
+    ckpt = guard.run_dir / "checkpoints" / "last.pt"
+    if ckpt.is_file():
+        return f"{cause}; the last good checkpoint {ckpt} is intact: metarelabel train --resume {guard.run_dir}"
+    return f"{cause}; no checkpoint was written yet"
+
+
+def _has_run_files(run_dir: Path) -> bool:
+    return any(p.name != LOCK_FILE for p in run_dir.iterdir())
+
+
+def _check_run_dir(run_dir: Path | str) -> Path:
+    """``run_dir`` as a Path, or ConfigError: empty, too long, not a directory, or under a file."""
+    if not str(run_dir).strip():
+        raise ConfigError("run directory: the path is empty")
+    path = Path(run_dir)
+    if "\0" in str(path) or any(len(os.fsencode(part)) > 255 for part in path.parts):
+        raise ConfigError(f"run directory {str(path)[:80]!r}...: a path component is too long or invalid")
+    if len(os.fsencode(path.absolute())) > 4000:
+        raise ConfigError(f"run directory {str(path)[:80]!r}...: the path is too long")
+    if path.exists() and not path.is_dir():
+        raise ConfigError(f"run directory {path} exists and is not a directory")
+    for parent in path.absolute().parents:
+        if parent.exists():
+            if not parent.is_dir():
+                raise ConfigError(f"run directory {path}: {parent} is not a directory")
+            break
+    return path
+
+
+def _check_progress(run_dir: Path, n_rows: int) -> None:
+    """Refuse (ConfigError, before anything is rewritten) a ``progress.csv`` the checkpoint cannot continue."""
+    path = run_dir / "progress.csv"
+    if not path.is_file():
+        if n_rows:
+            raise ConfigError(f"cannot resume {run_dir}: progress.csv is missing, the checkpoint expects {n_rows} rows")
+        return
+    data = path.read_bytes()
+    try:
+        data.decode("utf-8")
+    except UnicodeDecodeError as e:
+        raise ConfigError(
+            f"cannot resume {run_dir}: progress.csv is not UTF-8 text ({e.reason} at byte {e.start})"
+        ) from None
+    complete = data.count(b"\n")
+    if max(complete - 1, 0) < n_rows:
+        raise ConfigError(
+            f"cannot resume {run_dir}: progress.csv has {max(complete - 1, 0)} complete rows, the checkpoint "
+            f"expects {n_rows}; restore it, or start over with --overwrite"
+        )
+
+
+def _train(
+    cfg: RunConfig | None,
+    run_dir: Path | str | None,
+    overwrite: bool,
+    resume: bool,
+    on_iteration: Callable[[int, dict[str, float]], None] | None,
+    quiet: bool,
+    guard: _RunGuard,
+) -> TrainResult:
     state = None
     if resume:
         if run_dir is None:
@@ -458,31 +584,43 @@ def train(
         cfg_path = run_dir / "config.json"
         if not cfg_path.exists():
             raise ConfigError(f"cannot resume {run_dir}: no config.json (not a run directory)")
-        saved = validate(from_dict(json.loads(cfg_path.read_text())))
+        guard.lock = RunLock.acquire(run_dir)
+        guard.run_dir = run_dir
+        saved = read_run_config(run_dir)
         if cfg is not None and cfg != saved:
             raise ConfigError(f"cannot resume {run_dir} with a different config (drop the overrides)")
         cfg = saved
         ckpt = run_dir / "checkpoints" / "last.pt"
         state = load_checkpoint(ckpt, cfg) if ckpt.exists() else None
+        _check_progress(run_dir, state["log_rows"] if state is not None else 0)
     else:
         if cfg is None:
             raise ConfigError("train() needs a config")
         cfg = validate(cfg)
-        run_dir = Path(run_dir) if run_dir is not None else default_run_dir(cfg)
-        if run_dir.exists() and any(run_dir.iterdir()) and not overwrite:
-            raise FileExistsError(
-                f"run directory {run_dir} exists; pass --resume to continue it or --overwrite to replace it"
-            )
+        run_dir = _check_run_dir(run_dir) if run_dir is not None else default_run_dir(cfg)
+        exists = FileExistsError(
+            f"run directory {run_dir} exists; pass --resume to continue it or --overwrite to replace it"
+        )
+        if run_dir.exists() and _has_run_files(run_dir) and not overwrite:
+            raise exists
     torch.set_num_threads(cfg.num_threads)
     tr = Trainer.create(cfg, validated=True)
     if state is not None:
         tr.restore(state)
     if not resume:
+        run_dir.mkdir(parents=True, exist_ok=True)
+        guard.lock = RunLock.acquire(run_dir)
+        if _has_run_files(run_dir) and not overwrite:  # another process started it meanwhile
+            raise exists
+        guard.run_dir = run_dir
         if overwrite:
             _remove_run_artifacts(run_dir)
-        run_dir.mkdir(parents=True, exist_ok=True)
         atomic_write_json(run_dir / "config.json", to_dict(cfg))
-        np.savez(run_dir / "tasks.npz", train=tr.split.train, test=tr.split.test)
+        tasks = io.BytesIO()
+        np.savez(tasks, train=tr.split.train, test=tr.split.test)
+        atomic_write_bytes(run_dir / "tasks.npz", tasks.getvalue())
+    write_run_meta(run_dir, resumed=resume)
+    guard.run_dir = run_dir
     (run_dir / "checkpoints").mkdir(exist_ok=True)
     ckpt_path = run_dir / "checkpoints" / "last.pt"
 
@@ -528,14 +666,13 @@ def train(
             if bad is not None:
                 diag = run_dir / "checkpoints" / f"diagnostic_it{it}.pt"
                 checkpoint(diag)
-                raise NonFiniteError(
-                    f"non-finite {bad} at iteration {it}; last good checkpoint {ckpt_path}, diagnostic {diag}"
-                )
+                good = f"last good checkpoint {ckpt_path}" if ckpt_path.is_file() else "no checkpoint written before"
+                raise NonFiniteError(f"non-finite {bad} at iteration {it}; {good}, diagnostic {diag}")
             # -- evaluate
             t0 = time.perf_counter()
             if it % cfg.eval.every == 0 or it == n_it - 1:
                 eval_row, results = tr.evaluate()
-                tr.last_eval = eval_row
+                tr.last_eval, tr.last_results = eval_row, results
             else:
                 eval_row = _eval_keys_nan(tr.last_eval)
             eval_s = time.perf_counter() - t0
@@ -570,8 +707,12 @@ def train(
             stop_if_requested()
     if bar is not None:
         bar.close()
-    if not results:  # resumed a finished run: evaluate the final agent again
-        _, results = tr.evaluate()
+    if not results:  # resumed a finished run: its stored final evaluation, not a new one
+        results = tr.last_results or tr.evaluate()[1]
+        print(
+            f"{run_dir} was already finished ({n_it} iterations): nothing retrained; eval.json rewritten whole from "
+            "the final evaluation stored in the checkpoint (same content)"
+        )
     atomic_write_json(run_dir / "eval.json", eval_json(results, tr.last_eval, cfg))
     try:
         from metarelabel.experiments.plot import plot_runs

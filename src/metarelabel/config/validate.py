@@ -3,6 +3,11 @@ parameters, and whether the family offers what the algorithm needs (its capabili
 
 from __future__ import annotations
 
+import dataclasses
+import math
+import os
+from typing import Any
+
 from metarelabel.algorithms import get_algorithm
 from metarelabel.config.overrides import unknown
 from metarelabel.config.schema import ConfigError, RunConfig, non_negative, positive
@@ -15,6 +20,8 @@ def validate(cfg: RunConfig) -> RunConfig:
 
     The trainer calls this once per run (:func:`metarelabel.train.train`).
     """
+    _check_names(cfg)
+    _check_numbers(cfg)
     algo = get_algorithm(cfg.algo)
     if algo.name != cfg.algo:
         raise ConfigError(f"algo: {cfg.algo!r} is an alias; the config must hold the name {algo.name!r}")
@@ -27,6 +34,7 @@ def validate(cfg: RunConfig) -> RunConfig:
             )
         _check_section(section, value)
     _check_collect_eval(cfg)
+    _check_memory(cfg)
     family = _check_family(cfg)
     missing = sorted(algo.requires - family.capabilities)
     if missing:
@@ -101,3 +109,72 @@ def _check_family(cfg: RunConfig) -> TaskFamily:
         return make_family(env.family, **env.params)
     except (TypeError, ValueError) as e:
         raise ConfigError(f"env.params: {e}") from e
+
+
+MAX_INT = 2**31 - 1
+"""Largest value of an integer setting (sizes, counts); larger ones overflow index arithmetic or memory."""
+MAX_SEED = 2**63 - 1
+
+
+def _check_names(cfg: RunConfig) -> None:
+    for key, value in (("algo", cfg.algo), ("env.family", cfg.env.family), ("device", cfg.device)):
+        if not isinstance(value, str) or not value.strip():
+            raise ConfigError(f"{key}: must be a non-empty name, got {value!r}")
+
+
+def _leaves(obj: Any, prefix: str = "") -> list[tuple[str, Any]]:
+    out: list[tuple[str, Any]] = []
+    for f in dataclasses.fields(obj):
+        v = getattr(obj, f.name)
+        if dataclasses.is_dataclass(v) and not isinstance(v, type):
+            out += _leaves(v, f"{prefix}{f.name}.")
+        elif isinstance(v, tuple):
+            out += [(f"{prefix}{f.name}[{i}]", x) for i, x in enumerate(v)]
+        else:
+            out.append((prefix + f.name, v))
+    return out
+
+
+def _check_numbers(cfg: RunConfig) -> None:
+    """Every number of every section (the algorithm's own included) is finite and of a size that can work."""
+    for key, v in _leaves(cfg):
+        if isinstance(v, bool):
+            continue
+        if isinstance(v, float) and not math.isfinite(v):
+            raise ConfigError(f"{key}: must be a finite number, got {v!r}")
+        if isinstance(v, int):
+            if key == "seed":
+                if not 0 <= v <= MAX_SEED:
+                    raise ConfigError(f"seed: must be an integer in [0, 2**63 - 1], got {v!r}")
+            elif abs(v) > MAX_INT:
+                raise ConfigError(f"{key}: {v!r} is too large (at most {MAX_INT})")
+
+
+def _physical_memory() -> int | None:
+    try:
+        return int(os.sysconf("SC_PAGE_SIZE")) * int(os.sysconf("SC_PHYS_PAGES"))
+    except (AttributeError, OSError, ValueError):
+        return None
+
+
+def memory_lower_bound(cfg: RunConfig) -> int:
+    """A lower bound in bytes of what a run needs: float32 weights of the policy, twin Q, V and target V networks
+    and their Adam moments, plus one gradient step's hidden activations. Only an obvious excess is refused."""
+    a = cfg.agent
+    width, layers = int(getattr(a, "net_size", 0)), int(getattr(a, "n_layers", 0))
+    hidden = [int(h) for h in getattr(a, "encoder_hidden", ())]
+    nets = 5  # policy, Q1, Q2, V, target V
+    weights = nets * max(layers - 1, 0) * width * width + sum(x * y for x, y in zip(hidden, hidden[1:], strict=False))
+    rows = cfg.collect.meta_batch * cfg.collect.batch_size
+    activations = rows * (nets * layers * width + sum(hidden))
+    return 4 * (3 * weights + activations)
+
+
+def _check_memory(cfg: RunConfig) -> None:
+    total = _physical_memory()
+    need = memory_lower_bound(cfg)
+    if total is not None and need > total:
+        raise ConfigError(
+            f"agent/collect sizes need at least {need / 2**30:.1f} GiB of memory (network widths, meta_batch x "
+            f"batch_size); this machine has {total / 2**30:.1f} GiB"
+        )

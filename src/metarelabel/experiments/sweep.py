@@ -481,13 +481,13 @@ def execute_point(task: Mapping[str, Any]) -> dict[str, Any]:
         ``{"status", "error", "seconds", "final"}``; status is ``done``, ``resumed``, ``failed`` (the traceback is
         written to ``<run_dir>/error.txt``) or ``interrupted`` (SIGINT/SIGTERM; a checkpoint was written).
     """
+    from metarelabel.runlock import RunDirBusy
     from metarelabel.train import TrainingInterrupted, train
 
     run_dir = Path(task["run_dir"])
     t0 = time.perf_counter()
     out: dict[str, Any] = {"status": "failed", "error": None, "seconds": 0.0, "final": {}}
     try:
-        (run_dir / ERROR_FILE).unlink(missing_ok=True)
         if task["action"] == "resume":
             result = train(None, run_dir=run_dir, resume=True, quiet=True)
             out["status"] = "resumed"
@@ -495,8 +495,11 @@ def execute_point(task: Mapping[str, Any]) -> dict[str, Any]:
             result = train(from_dict(task["config"]), run_dir=run_dir, overwrite=True, quiet=True)
             out["status"] = "done"
         out["final"] = {k: float(result.final_eval[k]) for k in FINAL_KEYS if k in result.final_eval}
+        (run_dir / ERROR_FILE).unlink(missing_ok=True)  # a failure of an earlier try
     except TrainingInterrupted as e:
         out.update(status="interrupted", error=str(e))
+    except RunDirBusy as e:  # another process owns the directory: write nothing into it
+        out.update(status="failed", error=f"{type(e).__name__}: {e}")
     except Exception as e:
         out.update(status="failed", error=f"{type(e).__name__}: {e}")
         try:
