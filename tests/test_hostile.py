@@ -3,10 +3,13 @@ resumed, write failures, damaged run files, and malformed command lines (docs/re
 
 from __future__ import annotations
 
+import errno
 import hashlib
+import importlib
 import io
 import json
 import os
+import platform
 import shutil
 import subprocess
 import sys
@@ -16,12 +19,18 @@ import numpy as np
 import pytest
 import torch
 
+import metarelabel.checkpoint as ckpt_mod
+import metarelabel.io as io_mod
+import metarelabel.logger as logger_mod
+from metarelabel.agents.pearl import PearlAgent
 from metarelabel.api import load_run
 from metarelabel.checkpoint import MAGIC, CheckpointError, encode_checkpoint, read_checkpoint, write_checkpoint
 from metarelabel.cli import main
 from metarelabel.experiments.sweep import ERROR_FILE, execute_point
 from metarelabel.train import train
 from tests.test_config_cli import TINY, tiny_config
+
+train_mod = importlib.import_module("metarelabel.train")
 
 
 @pytest.fixture(scope="module")
@@ -207,3 +216,197 @@ def test_eval_json_records_the_protocol_it_ran(tmp_path, finished_run, capsys):
     assert "does not exist" in one_error_line(capsys.readouterr().err)
     assert main(["eval", str(finished_run), "--json", str(tmp_path)]) == 2
     assert "not a directory" in one_error_line(capsys.readouterr().err)
+
+
+# --------------------------------------------------------------------------------------------------- environment faults
+
+
+def test_full_disk_exits_3_in_one_line_and_keeps_the_last_checkpoint(tmp_path, monkeypatch, capsys):
+    run = tmp_path / "run"
+    real = ckpt_mod.atomic_write_bytes
+    calls = {"n": 0}
+
+    def fills_up(path, data):
+        calls["n"] += 1
+        if calls["n"] == 2:  # the second checkpoint
+            raise OSError(errno.ENOSPC, "No space left on device", str(path))
+        real(path, data)
+
+    monkeypatch.setattr(ckpt_mod, "atomic_write_bytes", fills_up)
+    overrides = [f"{k}={v}" for k, v in {**TINY, "collect.num_iterations": "3", "checkpoint_every": "1"}.items()]
+    assert main(["train", "--run-dir", str(run), "--quiet", *overrides]) == 3
+    line = one_error_line(capsys.readouterr().err)
+    assert "No space left on device" in line and f"{run / 'checkpoints' / 'last.pt'} is intact" in line
+    assert read_checkpoint(run / "checkpoints" / "last.pt")["iteration"] == 1
+    assert sorted(p.name for p in (run / "checkpoints").iterdir()) == ["last.pt"]
+    monkeypatch.setattr(ckpt_mod, "atomic_write_bytes", real)
+    assert main(["train", "--resume", str(run), "--quiet"]) == 0
+
+
+def test_read_only_run_directory_exits_3(tmp_path, finished_run, monkeypatch, capsys):
+    run = copy_run(finished_run, tmp_path / "run")
+    (run / "eval.json").unlink()
+
+    def read_only(*a, **k):
+        raise OSError(errno.EROFS, "Read-only file system", k.get("dir", "?"))
+
+    monkeypatch.setattr(io_mod.tempfile, "mkstemp", read_only)
+    assert main(["train", "--resume", str(run), "--quiet"]) == 3
+    assert "Read-only file system" in one_error_line(capsys.readouterr().err)
+    monkeypatch.undo()
+    read_checkpoint(run / "checkpoints" / "last.pt")
+    logger_fail = tmp_path / "run2"
+
+    def disk_full(f, data):
+        raise OSError(errno.ENOSPC, "No space left on device")
+
+    monkeypatch.setattr(logger_mod, "_write_all", disk_full)
+    assert main(["train", "--run-dir", str(logger_fail), "--quiet", *[f"{k}={v}" for k, v in TINY.items()]]) == 3
+    assert "no checkpoint was written yet" in one_error_line(capsys.readouterr().err)
+
+
+@pytest.mark.parametrize(
+    "content",
+    [b"\xff\xfe\x00garbage", b"{", b"[]", b'{"seed": "x"}', b'{"env": {"family": "no-such-family"}}', b"[" * 100_000],
+    ids=["not-utf8", "truncated", "array", "bad-type", "unregistered-family", "deep"],
+)
+def test_garbage_config_json_on_resume_and_eval(tmp_path, finished_run, capsys, content):
+    run = copy_run(finished_run, tmp_path / "run")
+    (run / "config.json").write_bytes(content)
+    for argv in (["train", "--resume", str(run), "--quiet"], ["eval", str(run)]):
+        assert main(argv) == 2
+        assert "config.json" in one_error_line(capsys.readouterr().err)
+
+
+@pytest.mark.parametrize("damage", ["short", "short-partial", "not-utf8", "missing"])
+def test_damaged_progress_csv_is_refused_before_it_is_rewritten(tmp_path, finished_run, capsys, damage):
+    run = copy_run(finished_run, tmp_path / "run")
+    (run / "eval.json").unlink()
+    progress = run / "progress.csv"
+    header, first, *_ = progress.read_bytes().splitlines(keepends=True)
+    content = {
+        "short": header,
+        "short-partial": header + first[:10],
+        "not-utf8": header + b"\xff\xfe" + first + first,
+        "missing": None,
+    }[damage]
+    if content is None:
+        progress.unlink()
+    else:
+        progress.write_bytes(content)
+    assert main(["train", "--resume", str(run), "--quiet"]) == 2
+    assert "progress.csv" in one_error_line(capsys.readouterr().err)
+    assert (progress.read_bytes() if progress.exists() else None) == content, "refused without rewriting"
+
+
+def test_interrupt_during_start_up_or_final_plot_is_one_line(tmp_path, monkeypatch, capsys):
+    overrides = [f"{k}={v}" for k, v in TINY.items()]
+
+    def interrupted(*a, **k):
+        raise KeyboardInterrupt
+
+    monkeypatch.setattr(train_mod.Trainer, "create", interrupted)
+    assert main(["train", "--run-dir", str(tmp_path / "a"), *overrides]) == 130
+    assert capsys.readouterr().err.strip() == "metarelabel: interrupted"
+    assert not (tmp_path / "a").exists(), "nothing written before the work started"
+    monkeypatch.undo()
+    import metarelabel.experiments.plot as plot_mod
+
+    monkeypatch.setattr(plot_mod, "plot_runs", interrupted)
+    assert main(["train", "--run-dir", str(tmp_path / "b"), "--quiet", *overrides]) == 130
+    assert capsys.readouterr().err.strip() == "metarelabel: interrupted"
+    json.loads((tmp_path / "b" / "eval.json").read_text())  # whole
+
+
+def test_nan_at_iteration_0_does_not_point_to_a_missing_checkpoint(tmp_path, monkeypatch, capsys):
+    real = PearlAgent.update
+
+    def poisoned(self, *a, **k):
+        info = real(self, *a, **k)
+        info["train/qf_loss"] = info["train/qf_loss"] * float("nan")
+        return info
+
+    monkeypatch.setattr(PearlAgent, "update", poisoned)
+    assert main(["train", "--run-dir", str(tmp_path / "r"), "--quiet", *[f"{k}={v}" for k, v in TINY.items()]]) == 1
+    line = capsys.readouterr().err.strip()
+    assert "iteration 0" in line and "no checkpoint written before" in line and "last.pt" not in line
+
+
+@pytest.mark.parametrize(
+    "args",
+    [
+        ["agent.policy_lr=inf"],
+        ["agent.reward_scale=1e400"],
+        ["agent.kl_lambda=inf"],
+        ["agent.policy_mean_reg=nan"],
+        ["relabel.k=nan", "--algo", "htr-ec"],
+        ["--seed", "-1"],
+        ["seed=18446744073709551616"],
+        ["agent.net_size=1099511627776"],
+        ["agent.net_size=1000000", "agent.n_layers=3"],
+        ["--family", ""],
+        ["--algo", ""],
+        ["--run-dir", ""],
+        ["--run-dir", "/dev/null"],
+        ["--run-dir", "/dev/null/run"],
+        ["--run-dir", "x" * 300],
+        ["device=cuda:99"],
+        ["--device", "gpu"],
+    ],
+)
+def test_values_that_cannot_work_are_refused_before_any_work(tmp_path, monkeypatch, capsys, args):
+    monkeypatch.chdir(tmp_path)
+    monkeypatch.setattr(train_mod.Trainer, "collect_iteration", lambda self: pytest.fail("work started"))
+    assert main(["train", "--quiet", *[f"{k}={v}" for k, v in TINY.items()], *args]) == 2
+    one_error_line(capsys.readouterr().err)
+    assert list(tmp_path.iterdir()) == [], "nothing written"
+
+
+# --------------------------------------------------------------------------------------------------- command line
+
+
+def test_overrides_anywhere_and_device_flag(monkeypatch):
+    seen = {}
+
+    def fake_train(cfg, **kw):
+        seen["cfg"], seen["kw"] = cfg, kw
+
+    monkeypatch.setattr(train_mod, "train", fake_train)
+    argv = ["train", "agent.kl_lambda=0.5", "--run-dir", "X", "collect.meta_batch=3", "--device", "cpu", "seed=4"]
+    assert main(argv) == 0
+    cfg = seen["cfg"]
+    assert (cfg.agent.kl_lambda, cfg.collect.meta_batch, cfg.seed, cfg.device) == (0.5, 3, 4, "cpu")
+    assert seen["kw"]["run_dir"] == "X"
+    assert main(["train", "a=1", "--run-dir", "X", "--bogus"]) == 2
+    assert main(["list", "a=1"]) == 2
+
+
+def test_unavailable_device_is_one_line(finished_run, capsys):
+    dev = "cuda:99" if torch.cuda.is_available() else "cuda"
+    assert main(["eval", str(finished_run), "--device", dev]) == 2
+    assert "CUDA" in one_error_line(capsys.readouterr().err)
+    assert main(["eval", str(finished_run), "--seed", "-1"]) == 2
+    one_error_line(capsys.readouterr().err)
+
+
+def test_version_module_entry_and_meta_json(finished_run, capsys):
+    from metarelabel import __version__
+
+    assert main(["--version"]) == 0
+    assert capsys.readouterr().out.strip() == f"metarelabel {__version__}"
+    out = subprocess.run(
+        [sys.executable, "-m", "metarelabel", "--version"], capture_output=True, text=True, env=_env(), check=True
+    )
+    assert out.stdout.strip() == f"metarelabel {__version__}"
+    meta = json.loads((finished_run / "meta.json").read_text())
+    assert meta["library"]["version"] == __version__
+    assert meta["python"] == platform.python_version()
+    for name, mod in (("torch", torch), ("numpy", np)):
+        assert meta["packages"][name] == mod.__version__
+    assert set(meta["packages"]) == {"torch", "numpy", "gymnasium", "mujoco"}
+    head = subprocess.run(
+        ["git", "-C", str(Path(__file__).parent), "rev-parse", "HEAD"], capture_output=True, text=True
+    )
+    if head.returncode == 0:
+        assert meta["library"]["git_commit"] == head.stdout.strip()
+        assert isinstance(meta["library"]["git_dirty"], bool)
