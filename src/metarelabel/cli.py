@@ -115,6 +115,7 @@ def _output_file(flag: str, value: str) -> Path:
 def cmd_eval(args: argparse.Namespace) -> int:
     from metarelabel.api import load_run
     from metarelabel.checkpoint import CheckpointError
+    from metarelabel.config.validate import validate
     from metarelabel.evaluate import summarize
     from metarelabel.io import atomic_write_json
     from metarelabel.train import eval_json, format_eval_table
@@ -130,14 +131,15 @@ def cmd_eval(args: argparse.Namespace) -> int:
             raise ConfigError(f"--seed must be >= 0, got {args.seed}")
         out = _output_file("--json", args.json) if args.json is not None else None
         run = load_run(args.run, device=args.device)
+        protocol = run.eval_config(
+            num_evals=args.num_evals,
+            num_steps_per_eval=args.steps_per_eval,
+            num_exp_traj_eval=args.exp_traj,
+            deterministic=False if args.stochastic else None,
+        )
+        validate(replace(run.config, eval=protocol))  # sizes that overflow or cannot fit in memory
     except (ConfigError, CheckpointError) as e:
         return _fail(str(e))
-    protocol = run.eval_config(
-        num_evals=args.num_evals,
-        num_steps_per_eval=args.steps_per_eval,
-        num_exp_traj_eval=args.exp_traj,
-        deterministic=False if args.stochastic else None,
-    )
     results = run.evaluate(
         num_evals=protocol.num_evals,
         seed=args.seed,
@@ -195,8 +197,13 @@ def cmd_list(args: argparse.Namespace) -> int:
 
 def cmd_bench(args: argparse.Namespace) -> int:
     from metarelabel.experiments.bench import run_bench
+    from metarelabel.utils import resolve_device
 
     try:
+        for name in ("steps", "threads"):
+            if getattr(args, name) < 1:
+                raise ConfigError(f"--{name} must be >= 1, got {getattr(args, name)}")
+        resolve_device(args.device)
         out = run_bench(
             presets=args.presets,
             family=args.family,
@@ -232,6 +239,8 @@ def cmd_report(args: argparse.Namespace) -> int:
 
     group_by = [k.strip() for k in args.group_by.split(",") if k.strip()] if args.group_by is not None else None
     try:
+        if not args.output.strip() or (Path(args.output).exists() and not Path(args.output).is_dir()):
+            raise ReportError(f"-o {args.output!r}: must name a directory (created if missing)")
         res = write_report([Path(r) for r in args.runs], Path(args.output), group_by=group_by)
     except ReportError as e:
         return _fail(str(e))

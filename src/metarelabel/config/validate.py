@@ -167,7 +167,10 @@ def memory_lower_bound(cfg: RunConfig) -> int:
     weights = nets * max(layers - 1, 0) * width * width + sum(x * y for x, y in zip(hidden, hidden[1:], strict=False))
     rows = cfg.collect.meta_batch * cfg.collect.batch_size
     activations = rows * (nets * layers * width + sum(hidden))
-    return 4 * (3 * weights + activations)
+    e = cfg.eval
+    n_eval_tasks = (cfg.env.n_test_tasks or 1) + (e.n_train_tasks or cfg.env.n_test_tasks or 1)
+    eval_context = n_eval_tasks * e.num_evals * e.num_steps_per_eval * 3  # >= 3 floats per context transition
+    return 4 * (3 * weights + activations + eval_context)
 
 
 def _check_memory(cfg: RunConfig) -> None:

@@ -117,8 +117,8 @@ def load_record(run_dir: Path) -> RunRecord:
     try:
         raw = json.loads((run_dir / "config.json").read_text())
         ev = json.loads((run_dir / "eval.json").read_text())
-    except (OSError, json.JSONDecodeError) as e:
-        raise ReportError(f"{run_dir}: unreadable config.json or eval.json ({e})") from e
+    except (OSError, ValueError, RecursionError) as e:  # ValueError: JSON syntax or encoding
+        raise ReportError(f"{run_dir}: unreadable config.json or eval.json ({type(e).__name__}: {e})") from e
     if not isinstance(raw, dict) or not isinstance(ev, dict) or not isinstance(ev.get("summary"), dict):
         raise ReportError(f"{run_dir}: config.json or eval.json is not a metarelabel run's")
     final: dict[str, float] = {}
