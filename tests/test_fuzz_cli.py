@@ -214,10 +214,9 @@ class Gen:
         if r < 0.75:
             argv += ["--run-dir", g.out("run")]
         elif r < 0.95:
-            argv += [
-                "--run-dir",
-                g.pick("", "/dev/null", "/dev/null/x", "inputs/plain.txt/run", "x" * 300, "inputs/finished"),
-            ]
+            argv += ["--run-dir", g.pick("", "/dev/null", "/dev/null/x", "inputs/plain.txt/run", "x" * 300)]
+        else:
+            g.writable.append("runs")  # the default run directory, runs/<family>/<algo>/<time>_s<seed>
         if g.rng.random() < 0.1:
             argv.append("--overwrite")
         argv += g.overrides(g.rng.choice((0, 1, 1, 2, 3)))

@@ -21,7 +21,7 @@ from metarelabel.algorithms import ALGORITHMS
 from metarelabel.checkpoint import encode_checkpoint, read_checkpoint
 from metarelabel.cli import main
 from metarelabel.config import all_keys
-from metarelabel.train import CheckpointError, NonFiniteError, TrainingInterrupted, train
+from metarelabel.train import CheckpointError, EnvironmentFault, NonFiniteError, TrainingInterrupted, train
 from tests.test_config_cli import TINY, tiny_config
 
 train_mod = importlib.import_module("metarelabel.train")  # the package re-exports the function `train`
@@ -121,7 +121,7 @@ def test_failed_checkpoint_write_keeps_last_good(tmp_path, monkeypatch):
         return real_replace(src, dst)
 
     monkeypatch.setattr(os, "replace", replace_fails_on_second_checkpoint)
-    with pytest.raises(OSError, match="No space"):
+    with pytest.raises(EnvironmentFault, match="No space"):
         train(cfg, run_dir=run, quiet=True)
     monkeypatch.setattr(os, "replace", real_replace)
     state = read_checkpoint(run / "checkpoints" / "last.pt")

@@ -127,8 +127,8 @@ def cmd_eval(args: argparse.Namespace) -> int:
                 raise ConfigError(
                     f"--{name.replace('_', '-')} must be {'>= 0' if name == 'exp_traj' else '> 0'}, got {v}"
                 )
-        if args.seed < 0:
-            raise ConfigError(f"--seed must be >= 0, got {args.seed}")
+        if not 0 <= args.seed <= 2**63 - 1:
+            raise ConfigError(f"--seed must be in [0, 2**63 - 1], got {args.seed}")
         out = _output_file("--json", args.json) if args.json is not None else None
         run = load_run(args.run, device=args.device)
         protocol = run.eval_config(
@@ -242,7 +242,7 @@ def cmd_report(args: argparse.Namespace) -> int:
         if not args.output.strip() or (Path(args.output).exists() and not Path(args.output).is_dir()):
             raise ReportError(f"-o {args.output!r}: must name a directory (created if missing)")
         res = write_report([Path(r) for r in args.runs], Path(args.output), group_by=group_by)
-    except ReportError as e:
+    except (ReportError, ValueError) as e:  # ValueError: a run whose progress.csv lacks a plotted column
         return _fail(str(e))
     print(res.markdown.split("\n## Runs")[0].rstrip())
     print("\nwrote " + ", ".join(str(f) for f in res.files))
