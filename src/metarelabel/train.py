@@ -13,7 +13,6 @@ import hashlib
 import io
 import json
 import math
-import os
 import signal
 import threading
 import time
@@ -40,7 +39,16 @@ from metarelabel.io import atomic_write_bytes, atomic_write_json
 from metarelabel.logger import RunLogger
 from metarelabel.provenance import write_run_meta
 from metarelabel.relabel.base import Relabeler, RewardFn, StrategyContext
-from metarelabel.runlock import LOCK_FILE, RunLock
+from metarelabel.rundir import (
+    EnvironmentFault,
+    RunGuard,
+    check_progress,
+    check_run_dir,
+    fault_message,
+    has_run_files,
+    out_of_memory,
+)
+from metarelabel.runlock import RunLock
 from metarelabel.utils import RunRngs, resolve_device
 
 
@@ -471,100 +479,24 @@ def train(
         EnvironmentFault: a write failed (full disk, read-only directory) or memory ran out; the last checkpoint
             written stays intact.
     """
-    guard = _RunGuard()
+    guard = RunGuard()
     try:
         return _train(cfg, run_dir, overwrite, resume, on_iteration, quiet, guard)
     except (FileExistsError, FileNotFoundError) as e:
         if e.filename is None:  # raised by this module: bad input
             raise
-        raise EnvironmentFault(_fault_message(e, guard)) from e
+        raise EnvironmentFault(fault_message(e, guard)) from e
     except OSError as e:
-        raise EnvironmentFault(_fault_message(e, guard)) from e
+        raise EnvironmentFault(fault_message(e, guard)) from e
     except MemoryError as e:
-        raise EnvironmentFault(_fault_message(e, guard)) from e
+        raise EnvironmentFault(fault_message(e, guard)) from e
     except RuntimeError as e:
-        if _out_of_memory(e):
-            raise EnvironmentFault(_fault_message(e, guard)) from e
+        if out_of_memory(e):
+            raise EnvironmentFault(fault_message(e, guard)) from e
         raise
     finally:
         if guard.lock is not None:
             guard.lock.release()
-
-
-class EnvironmentFault(RuntimeError):
-    """The environment failed the run (a write failed, memory ran out); exit status 3 from the CLI."""
-
-
-@dataclass
-class _RunGuard:
-    """What :func:`train` holds while a run is under way, released however it ends."""
-
-    lock: RunLock | None = None
-    run_dir: Path | None = None
-
-
-def _out_of_memory(e: BaseException) -> bool:
-    msg = str(e)
-    return any(s in msg for s in ("out of memory", "DefaultCPUAllocator", "can't allocate memory"))
-
-
-def _fault_message(e: BaseException, guard: _RunGuard) -> str:
-    if isinstance(e, OSError):
-        where = f" ({e.filename})" if e.filename else ""
-        cause = f"{e.strerror or e}{where}"
-    else:
-        cause = f"out of memory ({type(e).__name__}: {str(e).splitlines()[0] if str(e) else ''})"
-    if guard.run_dir is None:
-        return f"{cause}; nothing was written"
-    ckpt = guard.run_dir / "checkpoints" / "last.pt"
-    if ckpt.is_file():
-        return f"{cause}; the last good checkpoint {ckpt} is intact: metarelabel train --resume {guard.run_dir}"
-    return f"{cause}; no checkpoint was written yet"
-
-
-def _has_run_files(run_dir: Path) -> bool:
-    return any(p.name != LOCK_FILE for p in run_dir.iterdir())
-
-
-def _check_run_dir(run_dir: Path | str) -> Path:
-    """``run_dir`` as a Path, or ConfigError: empty, too long, not a directory, or under a file."""
-    if not str(run_dir).strip():
-        raise ConfigError("run directory: the path is empty")
-    path = Path(run_dir)
-    if "\0" in str(path) or any(len(os.fsencode(part)) > 255 for part in path.parts):
-        raise ConfigError(f"run directory {str(path)[:80]!r}...: a path component is too long or invalid")
-    if len(os.fsencode(path.absolute())) > 4000:
-        raise ConfigError(f"run directory {str(path)[:80]!r}...: the path is too long")
-    if path.exists() and not path.is_dir():
-        raise ConfigError(f"run directory {path} exists and is not a directory")
-    for parent in path.absolute().parents:
-        if parent.exists():
-            if not parent.is_dir():
-                raise ConfigError(f"run directory {path}: {parent} is not a directory")
-            break
-    return path
-
-
-def _check_progress(run_dir: Path, n_rows: int) -> None:
-    """Refuse (ConfigError, before anything is rewritten) a ``progress.csv`` the checkpoint cannot continue."""
-    path = run_dir / "progress.csv"
-    if not path.is_file():
-        if n_rows:
-            raise ConfigError(f"cannot resume {run_dir}: progress.csv is missing, the checkpoint expects {n_rows} rows")
-        return
-    data = path.read_bytes()
-    try:
-        data.decode("utf-8")
-    except UnicodeDecodeError as e:
-        raise ConfigError(
-            f"cannot resume {run_dir}: progress.csv is not UTF-8 text ({e.reason} at byte {e.start})"
-        ) from None
-    complete = data.count(b"\n")
-    if max(complete - 1, 0) < n_rows:
-        raise ConfigError(
-            f"cannot resume {run_dir}: progress.csv has {max(complete - 1, 0)} complete rows, the checkpoint "
-            f"expects {n_rows}; restore it, or start over with --overwrite"
-        )
 
 
 def _train(
@@ -574,7 +506,7 @@ def _train(
     resume: bool,
     on_iteration: Callable[[int, dict[str, float]], None] | None,
     quiet: bool,
-    guard: _RunGuard,
+    guard: RunGuard,
 ) -> TrainResult:
     state = None
     if resume:
@@ -592,16 +524,16 @@ def _train(
         cfg = saved
         ckpt = run_dir / "checkpoints" / "last.pt"
         state = load_checkpoint(ckpt, cfg) if ckpt.exists() else None
-        _check_progress(run_dir, state["log_rows"] if state is not None else 0)
+        check_progress(run_dir, state["log_rows"] if state is not None else 0)
     else:
         if cfg is None:
             raise ConfigError("train() needs a config")
         cfg = validate(cfg)
-        run_dir = _check_run_dir(run_dir) if run_dir is not None else default_run_dir(cfg)
+        run_dir = check_run_dir(run_dir) if run_dir is not None else default_run_dir(cfg)
         exists = FileExistsError(
             f"run directory {run_dir} exists; pass --resume to continue it or --overwrite to replace it"
         )
-        if run_dir.exists() and _has_run_files(run_dir) and not overwrite:
+        if run_dir.exists() and has_run_files(run_dir) and not overwrite:
             raise exists
     torch.set_num_threads(cfg.num_threads)
     tr = Trainer.create(cfg, validated=True)
@@ -610,7 +542,7 @@ def _train(
     if not resume:
         run_dir.mkdir(parents=True, exist_ok=True)
         guard.lock = RunLock.acquire(run_dir)
-        if _has_run_files(run_dir) and not overwrite:  # another process started it meanwhile
+        if has_run_files(run_dir) and not overwrite:  # another process started it meanwhile
             raise exists
         guard.run_dir = run_dir
         if overwrite:
