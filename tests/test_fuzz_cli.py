@@ -6,7 +6,8 @@ promises: no traceback; exit 0, 2 (bad input) or 1 only from the NaN guard; an e
 validation are trained for real when they are tiny (a few per run); bigger valid ones stop right after validation.
 
 Derandomised: ``FUZZ_SEED`` (default 0) and ``FUZZ_CASES`` (default 400) choose the cases; the larger run in
-``docs/reliability.md`` is ``FUZZ_CASES=5000 FUZZ_SEED=1 FUZZ_REAL_RUNS=40 pytest tests/test_fuzz_cli.py``.
+``docs/reliability.md`` is ``FUZZ_CASES=3000 FUZZ_SEED=2 FUZZ_REAL_RUNS=30 pytest -s tests/test_fuzz_cli.py``
+(``FUZZ_REPORT=FILE`` writes every finding to FILE).
 """
 
 from __future__ import annotations
