@@ -10,14 +10,13 @@ The Python API mirrors the command line::
     adapter = run.adapter()          # online adaptation to a new task, one episode at a time
 """
 
+from metarelabel._version import __version__
 from metarelabel.algorithms import ALGORITHMS, Algorithm, get_algorithm, register_algorithm
 from metarelabel.api import Adapter, Run, load_run
 from metarelabel.config import ConfigError, RunConfig
 from metarelabel.config.presets import apply_overrides, from_dict, make_config
 from metarelabel.config.validate import validate
 from metarelabel.train import TrainResult, train
-
-__version__ = "0.1.0"
 
 __all__ = [
     "ALGORITHMS",

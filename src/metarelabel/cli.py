@@ -258,7 +258,7 @@ class _Parser(argparse.ArgumentParser):
 
 
 def build_parser() -> argparse.ArgumentParser:
-    from metarelabel import __version__
+    from metarelabel._version import __version__
 
     p = _Parser(prog="metarelabel", description=__doc__.splitlines()[0])
     p.add_argument("--version", action="version", version=f"metarelabel {__version__}")

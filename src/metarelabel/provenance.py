@@ -47,7 +47,7 @@ def _version(name: str) -> str | None:
 
 def run_metadata() -> dict[str, Any]:
     """The record of the code and environment of this process (see the module docstring)."""
-    from metarelabel import __version__
+    from metarelabel._version import __version__
 
     commit = _git("rev-parse", "HEAD")
     status = _git("status", "--porcelain", "--untracked-files=no") if commit else None
