@@ -410,3 +410,23 @@ def test_version_module_entry_and_meta_json(finished_run, capsys):
     if head.returncode == 0:
         assert meta["library"]["git_commit"] == head.stdout.strip()
         assert isinstance(meta["library"]["git_dirty"], bool)
+
+
+def test_output_and_config_paths_mean_what_they_say(tmp_path, finished_run, capsys):
+    assert main(["plot", str(finished_run), "-o", str(tmp_path)]) == 2  # a directory
+    one_error_line(capsys.readouterr().err)
+    assert main(["plot", str(finished_run), "-o", str(tmp_path / "curve")]) == 2  # no image suffix
+    assert ".png" in one_error_line(capsys.readouterr().err)
+    assert not (tmp_path / "curve.png").exists()
+    assert main(["plot", str(finished_run), "-o", str(tmp_path / "curve.png")]) == 0
+    assert capsys.readouterr().out.strip() == f"wrote {tmp_path / 'curve.png'}" and (tmp_path / "curve.png").is_file()
+    (tmp_path / "latin1.json").write_bytes('{"seed": "\xe9"}'.encode("latin-1"))
+    (tmp_path / "deep.json").write_text("[" * 100_000)
+    for config, says in (
+        (tmp_path, "no such file"),
+        (tmp_path / "latin1.json", "UTF-8"),
+        (tmp_path / "deep.json", "JSON"),
+    ):
+        assert main(["train", "--config", str(config), "--run-dir", str(tmp_path / "r")]) == 2
+        assert says in one_error_line(capsys.readouterr().err)
+    assert not (tmp_path / "r").exists()
