@@ -13,6 +13,7 @@ Your own task families, strategies and algorithms: :func:`register_family`, :fun
 :func:`register_algorithm` (:mod:`metarelabel.extend`), or a plugin package (:mod:`metarelabel.plugins`).
 """
 
+from metarelabel._version import __version__
 from metarelabel.algorithms import ALGORITHMS, Algorithm, get_algorithm, register_algorithm
 from metarelabel.api import Adapter, Run, load_run
 from metarelabel.config import ConfigError, RunConfig
@@ -20,8 +21,6 @@ from metarelabel.config.presets import apply_overrides, from_dict, make_config
 from metarelabel.config.validate import validate
 from metarelabel.extend import register_family, register_strategy
 from metarelabel.train import TrainResult, train
-
-__version__ = "0.1.0"
 
 __all__ = [
     "ALGORITHMS",

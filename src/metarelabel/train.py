@@ -8,7 +8,9 @@ a phase are collected together and that the evaluation is batched over tasks and
 
 from __future__ import annotations
 
+import dataclasses
 import hashlib
+import io
 import json
 import math
 import signal
@@ -24,22 +26,30 @@ import torch
 
 from metarelabel.agents.base import Agent, Belief
 from metarelabel.algorithms import get_algorithm
+from metarelabel.api import read_run_config
+from metarelabel.checkpoint import CHECKPOINT_FORMAT, CheckpointError, read_checkpoint, write_checkpoint
 from metarelabel.collect import RolloutRng, rollout
-from metarelabel.config.presets import from_dict
 from metarelabel.config.schema import ConfigError, RunConfig, to_dict
 from metarelabel.config.validate import validate
 from metarelabel.data.replay import TaskReplay
 from metarelabel.envs.base import BatchedEnv, TaskFamily, TaskSplit
 from metarelabel.envs.registry import make_family
 from metarelabel.evaluate import AdaptationResult, evaluate_train_test, summarize
-from metarelabel.io import atomic_torch_save, atomic_write_json
+from metarelabel.io import atomic_write_bytes, atomic_write_json
 from metarelabel.logger import RunLogger
+from metarelabel.provenance import write_run_meta
 from metarelabel.relabel.base import Relabeler, RewardFn, StrategyContext
+from metarelabel.rundir import (
+    EnvironmentFault,
+    RunGuard,
+    check_progress,
+    check_run_dir,
+    fault_message,
+    has_run_files,
+    out_of_memory,
+)
+from metarelabel.runlock import RunLock
 from metarelabel.utils import RunRngs, resolve_device
-
-CHECKPOINT_FORMAT = 3
-"""3: per-algorithm config sections, the behaviour policy's pre-tanh action in the buffers, the strategy's torch
-generator."""
 
 
 def config_hash(cfg: RunConfig) -> str:
@@ -99,6 +109,8 @@ class Trainer:
     """This iteration's collected episodes: [entered their true task's success region, all]."""
     found: np.ndarray = field(default_factory=lambda: np.zeros(0, bool))
     """[n_train] some collected episode of the train task entered its true success region (exploration metric)."""
+    last_results: dict[str, AdaptationResult] = field(default_factory=dict)
+    """Raw results of the latest evaluation (``eval.json`` of a finished run is written from them)."""
 
     @classmethod
     def create(
@@ -299,6 +311,7 @@ class Trainer:
             "relabeler": self.relabeler.state_dict(),
             "iter_times": dict(self.iter_times),
             "last_eval": dict(self.last_eval),
+            "last_results": {k: dataclasses.asdict(v) for k, v in self.last_results.items()},
             "collect_hits": list(self.collect_hits),
             "found": self.found.copy(),
             "agent": self.agent.full_state(),
@@ -321,6 +334,7 @@ class Trainer:
         self.relabeler.load_state_dict(state["relabeler"])
         self.iter_times = dict(state["iter_times"])
         self.last_eval = dict(state["last_eval"])
+        self.last_results = {k: AdaptationResult(**v) for k, v in state["last_results"].items()}
         self.collect_hits = list(state["collect_hits"])
         self.found = np.asarray(state["found"], dtype=bool).copy()
         self.agent.load_full_state(state["agent"])
@@ -328,10 +342,6 @@ class Trainer:
         self.split = TaskSplit(np.asarray(state["split"]["train"]), np.asarray(state["split"]["test"]))
         self.rl_buffer.load_state_dict(state["rl_buffer"])
         self.enc_buffer.load_state_dict(state["enc_buffer"])
-
-
-class CheckpointError(ValueError):
-    """A checkpoint cannot be used: truncated, corrupted, from another config or format version."""
 
 
 class NonFiniteError(RuntimeError):
@@ -350,17 +360,9 @@ class TrainingInterrupted(RuntimeError):
 
 
 def load_checkpoint(path: Path, cfg: RunConfig) -> dict[str, Any]:
-    """Read and check a checkpoint: readable, current format, made with ``cfg``. Raises CheckpointError."""
-    try:
-        state = torch.load(path, map_location="cpu", weights_only=False)
-    except Exception as e:  # torch raises many types for a damaged file
-        raise CheckpointError(f"checkpoint {path} is truncated or corrupted ({type(e).__name__}: {e})") from e
-    if not isinstance(state, dict) or "format" not in state:
-        raise CheckpointError(f"{path} is not a metarelabel checkpoint")
-    if state["format"] != CHECKPOINT_FORMAT:
-        raise CheckpointError(
-            f"checkpoint {path} has format version {state['format']}, this version reads {CHECKPOINT_FORMAT}"
-        )
+    """Read and check a checkpoint: intact (checksum), safe to load, current format, made with ``cfg``. Raises
+    CheckpointError."""
+    state = read_checkpoint(path)
     if state.get("config_hash") != config_hash(cfg):
         raise CheckpointError(f"checkpoint {path} was made with another config than {path.parent.parent}/config.json")
     return state
@@ -387,7 +389,16 @@ class _StopRequest:
             signal.signal(sig, old)
 
 
-RUN_ARTIFACTS = ("config.json", "tasks.npz", "progress.csv", "eval.json", "learning_curve.png", "tb", "checkpoints")
+RUN_ARTIFACTS = (
+    "config.json",
+    "meta.json",
+    "tasks.npz",
+    "progress.csv",
+    "eval.json",
+    "learning_curve.png",
+    "tb",
+    "checkpoints",
+)
 
 
 def _remove_run_artifacts(run_dir: Path) -> None:
@@ -465,10 +476,42 @@ def train(
         quiet: no progress bar and no final table.
 
     Raises:
-        ConfigError, CheckpointError, FileExistsError: bad input, before any work starts.
+        ConfigError, CheckpointError, FileExistsError: bad input, before any work starts (RunDirBusy, a
+            ConfigError: another process owns ``run_dir``).
         TrainingInterrupted: SIGINT/SIGTERM arrived; a checkpoint was written first.
         NonFiniteError: a loss or parameter became NaN/inf; a diagnostic checkpoint was written.
+        EnvironmentFault: a write failed (full disk, read-only directory) or memory ran out; the last checkpoint
+            written stays intact.
     """
+    guard = RunGuard()
+    try:
+        return _train(cfg, run_dir, overwrite, resume, on_iteration, quiet, guard)
+    except (FileExistsError, FileNotFoundError) as e:
+        if e.filename is None:  # raised by this module: bad input
+            raise
+        raise EnvironmentFault(fault_message(e, guard)) from e
+    except OSError as e:
+        raise EnvironmentFault(fault_message(e, guard)) from e
+    except MemoryError as e:
+        raise EnvironmentFault(fault_message(e, guard)) from e
+    except RuntimeError as e:
+        if out_of_memory(e):
+            raise EnvironmentFault(fault_message(e, guard)) from e
+        raise
+    finally:
+        if guard.lock is not None:
+            guard.lock.release()
+
+
+def _train(
+    cfg: RunConfig | None,
+    run_dir: Path | str | None,
+    overwrite: bool,
+    resume: bool,
+    on_iteration: Callable[[int, dict[str, float]], None] | None,
+    quiet: bool,
+    guard: RunGuard,
+) -> TrainResult:
     state = None
     if resume:
         if run_dir is None:
@@ -477,31 +520,43 @@ def train(
         cfg_path = run_dir / "config.json"
         if not cfg_path.exists():
             raise ConfigError(f"cannot resume {run_dir}: no config.json (not a run directory)")
-        saved = validate(from_dict(json.loads(cfg_path.read_text())))
+        guard.lock = RunLock.acquire(run_dir)
+        guard.run_dir = run_dir
+        saved = read_run_config(run_dir)
         if cfg is not None and cfg != saved:
             raise ConfigError(f"cannot resume {run_dir} with a different config (drop the overrides)")
         cfg = saved
         ckpt = run_dir / "checkpoints" / "last.pt"
         state = load_checkpoint(ckpt, cfg) if ckpt.exists() else None
+        check_progress(run_dir, state["log_rows"] if state is not None else 0)
     else:
         if cfg is None:
             raise ConfigError("train() needs a config")
         cfg = validate(cfg)
-        run_dir = Path(run_dir) if run_dir is not None else default_run_dir(cfg)
-        if run_dir.exists() and any(run_dir.iterdir()) and not overwrite:
-            raise FileExistsError(
-                f"run directory {run_dir} exists; pass --resume to continue it or --overwrite to replace it"
-            )
+        run_dir = check_run_dir(run_dir) if run_dir is not None else default_run_dir(cfg)
+        exists = FileExistsError(
+            f"run directory {run_dir} exists; pass --resume to continue it or --overwrite to replace it"
+        )
+        if run_dir.exists() and has_run_files(run_dir) and not overwrite:
+            raise exists
     torch.set_num_threads(cfg.num_threads)
     tr = Trainer.create(cfg, validated=True)
     if state is not None:
         tr.restore(state)
     if not resume:
+        run_dir.mkdir(parents=True, exist_ok=True)
+        guard.lock = RunLock.acquire(run_dir)
+        if has_run_files(run_dir) and not overwrite:  # another process started it meanwhile
+            raise exists
+        guard.run_dir = run_dir
         if overwrite:
             _remove_run_artifacts(run_dir)
-        run_dir.mkdir(parents=True, exist_ok=True)
         atomic_write_json(run_dir / "config.json", to_dict(cfg))
-        np.savez(run_dir / "tasks.npz", train=tr.split.train, test=tr.split.test)
+        tasks = io.BytesIO()
+        np.savez(tasks, train=tr.split.train, test=tr.split.test)
+        atomic_write_bytes(run_dir / "tasks.npz", tasks.getvalue())
+    write_run_meta(run_dir, resumed=resume)
+    guard.run_dir = run_dir
     (run_dir / "checkpoints").mkdir(exist_ok=True)
     ckpt_path = run_dir / "checkpoints" / "last.pt"
 
@@ -517,7 +572,7 @@ def train(
 
     def checkpoint(path: Path = ckpt_path) -> None:
         tr.iter_times["elapsed"] = time.perf_counter() - start
-        atomic_torch_save(tr.state(include_buffers=cfg.checkpoint_buffers), path)
+        write_checkpoint(tr.state(include_buffers=cfg.checkpoint_buffers), path)
 
     wandb_config = to_dict(cfg) if cfg.wandb else None
     with RunLogger(run_dir, cfg.tensorboard, resume, wandb_config) as logger, _StopRequest() as stop:
@@ -548,14 +603,13 @@ def train(
             if bad is not None:
                 diag = run_dir / "checkpoints" / f"diagnostic_it{it}.pt"
                 checkpoint(diag)
-                raise NonFiniteError(
-                    f"non-finite {bad} at iteration {it}; last good checkpoint {ckpt_path}, diagnostic {diag}"
-                )
+                good = f"last good checkpoint {ckpt_path}" if ckpt_path.is_file() else "no checkpoint written before"
+                raise NonFiniteError(f"non-finite {bad} at iteration {it}; {good}, diagnostic {diag}")
             # -- evaluate
             t0 = time.perf_counter()
             if it % cfg.eval.every == 0 or it == n_it - 1:
                 eval_row, results = tr.evaluate()
-                tr.last_eval = eval_row
+                tr.last_eval, tr.last_results = eval_row, results
             else:
                 eval_row = _eval_keys_nan(tr.last_eval)
             eval_s = time.perf_counter() - t0
@@ -590,8 +644,12 @@ def train(
             stop_if_requested()
     if bar is not None:
         bar.close()
-    if not results:  # resumed a finished run: evaluate the final agent again
-        _, results = tr.evaluate()
+    if not results:  # resumed a finished run: its stored final evaluation, not a new one
+        results = tr.last_results or tr.evaluate()[1]
+        print(
+            f"{run_dir} was already finished ({n_it} iterations): nothing retrained; eval.json rewritten whole from "
+            "the final evaluation stored in the checkpoint (same content)"
+        )
     atomic_write_json(run_dir / "eval.json", eval_json(results, tr.last_eval, cfg))
     try:
         from metarelabel.experiments.plot import plot_runs
