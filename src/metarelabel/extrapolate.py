@@ -345,14 +345,19 @@ def main(argv: list[str] | None = None) -> int:
         print(f"metarelabel: error: {e}", file=sys.stderr)
         return 2
     from metarelabel.api import load_run
+    from metarelabel.checkpoint import CheckpointError, read_checkpoint
 
-    run = load_run(args.run_dir)
+    try:
+        run = load_run(args.run_dir)
+    except (ConfigError, CheckpointError) as e:
+        print(f"metarelabel: error: {e}", file=sys.stderr)
+        return 2
     torch.set_num_threads(run.config.num_threads)  # as training: more threads than free cores is many times slower
     split = run.split
     test = split.test if args.n_test_tasks is None else split.test[: args.n_test_tasks]
     rewards = (run.config.reward.rl, run.config.reward.context, run.config.reward.eval)
     if isinstance(run.agent, MierAgent):
-        state = torch.load(args.run_dir / "checkpoints" / "last.pt", map_location="cpu", weights_only=False)
+        state = read_checkpoint(args.run_dir / "checkpoints" / "last.pt")  # verified, loads no code
         c = run.config.collect
         buf = TaskReplay(split.train.shape[0], c.replay_buffer_size, run.family.obs_dim, run.family.action_dim,
                          run.family.reward_kinds)  # fmt: skip
