@@ -85,6 +85,10 @@ def test_malicious_checkpoint_runs_no_code(tmp_path, finished_run, capsys, frame
     one_error_line(capsys.readouterr().err)
     with pytest.raises(CheckpointError, match="may not hold" if framed else "earlier version"):
         load_run(run)
+    from metarelabel.extrapolate import main as extrapolate_main
+
+    assert extrapolate_main([str(run)]) == 2
+    one_error_line(capsys.readouterr().err)
     assert not marker.exists(), "the checkpoint's payload ran"
 
 
