@@ -19,9 +19,12 @@ from metarelabel.agents.base import Agent
 from metarelabel.agents.pearl import PearlAgent
 from metarelabel.config.schema import ConfigError, StrategyConfig
 from metarelabel.relabel.base import Relabeler
+from metarelabel.relabel.hfr import HindsightForesightRelabeling
+from metarelabel.relabel.hipi import HIPIRelabeling
 from metarelabel.relabel.htr_ec import EpisodeClustering
 from metarelabel.relabel.htr_ser import SingleEpisodeRelabeling
 from metarelabel.relabel.identity import NoRelabel
+from metarelabel.relabel.random_task import RandomRelabeling
 
 
 @dataclass(frozen=True)
@@ -76,6 +79,14 @@ ALGORITHMS: dict[str, Algorithm] = {
             "PEARL + hindsight task relabeling, Episode Clustering (Packer et al.)",
             aliases=("ec",),
         ),
+        Algorithm(
+            "hfr",
+            PearlAgent,
+            HindsightForesightRelabeling,
+            "PEARL + hindsight foresight relabeling at collection time (Wan et al.; relabel.utility=hfr-q|hfr-bellman)",
+        ),
+        Algorithm("random-relabel", PearlAgent, RandomRelabeling, "PEARL + collected paths relabelled to random tasks"),
+        Algorithm("hipi", PearlAgent, HIPIRelabeling, "PEARL + HIPI per-transition task relabeling (Eysenbach et al.)"),
     )
 }
 """Every algorithm by its name, in the order ``metarelabel list`` shows them."""

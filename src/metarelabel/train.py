@@ -153,14 +153,18 @@ class Trainer:
 
     # ------------------------------------------------------------------ collection
 
-    def collect(self, task_ids: np.ndarray, n_steps: int, use_posterior: bool, add_to_enc: bool) -> None:
+    def collect(
+        self, task_ids: np.ndarray, n_steps: int, use_posterior: bool, add_to_enc: bool, phase: str = "prior"
+    ) -> None:
         """oyster ``collect_data`` for several tasks at once.
 
         Collects whole trajectories of each task until it has at least ``n_steps`` new transitions (oyster's
         sampler: on a family whose episodes end early, more trajectories than ``ceil(n_steps / horizon)``). The
         tasks that still need data play together, one trajectory per task per round. z is redrawn before every
         trajectory; the first comes from the prior; with ``use_posterior`` each later one comes from the posterior
-        inferred from a fresh ``embedding_batch_size`` context sample of the task's encoder buffer.
+        inferred from a fresh ``embedding_batch_size`` context sample of the task's encoder buffer (or of the
+        strategy's :meth:`~Relabeler.collection_context`). The strategy's :meth:`~Relabeler.route` may store the
+        episodes under other tasks (collection-time relabeling; ``phase`` names the collect call).
         """
         if n_steps <= 0:
             return
@@ -174,9 +178,11 @@ class Trainer:
                 z = z[torch.as_tensor(np.searchsorted(belief_rows, players), device=z.device)]
             ids = task_ids[players]
             eps = rollout(self.envs.get(len(ids)), self.agent, self.split.train[ids], z, h, self.act_rng)
-            self.rl_buffer.add(ids, eps)
+            routed = self.relabeler.route(ids, eps, self.iteration, phase)
+            rows, stored = (ids, eps) if routed is None else routed
+            self.rl_buffer.add(rows, stored)
             if add_to_enc:
-                self.enc_buffer.add(ids, eps)
+                self.enc_buffer.add(rows, stored)
             self.relabeler.observe(ids, eps)
             self.env_steps += int(eps.valid.sum())
             hit = self.family.episode_success(eps.success, eps.valid)
@@ -190,9 +196,10 @@ class Trainer:
 
     @torch.no_grad()
     def infer_from_buffer(self, task_ids: np.ndarray) -> Belief:
-        ctx = self.enc_buffer.sample_context(
-            task_ids, self.cfg.collect.embedding_batch_size, self.rngs.sample, self.cfg.reward.context
-        )
+        size, kind = self.cfg.collect.embedding_batch_size, self.cfg.reward.context
+        ctx = self.relabeler.collection_context(task_ids, size, self.rngs.sample, kind)
+        if ctx is None:
+            ctx = self.enc_buffer.sample_context(task_ids, size, self.rngs.sample, kind)
         return self.agent.infer(ctx.to_torch(self.device))
 
     def collect_iteration(self) -> None:
@@ -201,13 +208,13 @@ class Trainer:
         self.collect_hits = [0, 0]
         if self.iteration == 0 and c.num_initial_steps > 0:
             everyone = np.arange(n_train)
-            self.collect(everyone, c.num_initial_steps, use_posterior=False, add_to_enc=True)
+            self.collect(everyone, c.num_initial_steps, use_posterior=False, add_to_enc=True, phase="initial")
         # Deviation: tasks of one iteration are drawn without replacement (collected in parallel; see docs)
         ids = np.sort(self.rngs.sample.choice(n_train, size=c.num_tasks_sample, replace=False))
         self.enc_buffer.clear(ids)
         self.collect(ids, c.num_steps_prior, use_posterior=False, add_to_enc=True)
-        self.collect(ids, c.num_steps_posterior, use_posterior=True, add_to_enc=True)
-        self.collect(ids, c.num_extra_rl_steps_posterior, use_posterior=True, add_to_enc=False)
+        self.collect(ids, c.num_steps_posterior, use_posterior=True, add_to_enc=True, phase="posterior")
+        self.collect(ids, c.num_extra_rl_steps_posterior, use_posterior=True, add_to_enc=False, phase="extra")
 
     def collect_metrics(self) -> dict[str, float]:
         """Exploration during meta-training: ``collect/success_episodes`` (share of this iteration's collected

@@ -7,6 +7,10 @@ whose rewards are recomputed with the context's reward function. Optional hooks:
 
 * :meth:`Relabeler.observe` sees every batch of collected episodes after it was stored (Episode Clustering
   relabels at data-generation time and keeps what it derives in its own storage);
+* :meth:`Relabeler.route` sees every batch of collected episodes *before* it is stored and may say which task's
+  buffers receive which (relabelled) episodes instead (HFR, HIPI and random relabeling assign each collected path
+  to a task at collection time); :meth:`Relabeler.collection_context` may then supply the context that the
+  collection-time posterior is inferred from (HFR keeps the original paths for it);
 * :meth:`Relabeler.fit` runs after every gradient step, to train a model of the strategy's own (a dynamics model,
   a value estimate); it returns diagnostics, and :meth:`state_dict` checkpoints whatever it learned.
 
@@ -98,6 +102,32 @@ class Relabeler(ABC):
 
     def observe(self, task_ids: np.ndarray, episodes: Episodes) -> None:  # noqa: B027 - optional hook
         """Called with every batch of collected episodes after it was stored. Default: nothing."""
+
+    def route(
+        self, task_ids: np.ndarray, episodes: Episodes, iteration: int, phase: str
+    ) -> tuple[np.ndarray, Episodes] | None:
+        """Collection-time relabeling: called with every batch of collected episodes before it is stored.
+
+        Args:
+            task_ids: ``[n]`` the train task each episode was collected in.
+            episodes: the ``n`` collected episodes (rewards of the collected task).
+            iteration: the meta-training iteration collecting them.
+            phase: ``initial`` (the initial pool), ``prior``, ``posterior`` (both also written to the encoder
+                buffer) or ``extra`` (RL buffer only), as in oyster's ``collect_data`` calls.
+
+        Returns:
+            ``(rows [m], episodes (m))`` to store in the RL buffer (and the encoder buffer, in the phases that
+            write it) *instead of* the collected ones, or None to store them as collected (default).
+            :meth:`observe` still sees the collected episodes.
+        """
+        return None
+
+    def collection_context(
+        self, task_ids: np.ndarray, size: int, rng: np.random.Generator, reward_kind: str
+    ) -> Transitions | None:
+        """The context ``[len(task_ids), size, ...]`` the collection-time posterior is inferred from, drawn with
+        ``rng``, or None for the encoder buffer's (default)."""
+        return None
 
     @abstractmethod
     def sample(
