@@ -4,6 +4,7 @@ alone, collection stores what importance weighting needs, optional batch fields 
 
 from __future__ import annotations
 
+import dataclasses
 import importlib
 
 import numpy as np
@@ -26,8 +27,14 @@ NAMES = list(ALGORITHMS)
 train_mod = importlib.import_module("metarelabel.train")  # the package re-exports the function `train`
 
 
+def tiny_overrides(algo: str) -> dict[str, str]:
+    """TINY without the agent settings the algorithm's agent does not have (an agent of its own, e.g. MQL)."""
+    have = {f.name for f in dataclasses.fields(get_algorithm(algo).agent_config)}
+    return {k: v for k, v in TINY.items() if not k.startswith("agent.") or k.split(".")[1] in have}
+
+
 def tiny_trainer(algo: str, family: str = "point-robot-far") -> Trainer:
-    cfg = apply_overrides(make_config(family, algo=algo), {**TINY, "device": "cpu"})
+    cfg = apply_overrides(make_config(family, algo=algo), {**tiny_overrides(algo), "device": "cpu"})
     return Trainer.create(cfg)
 
 

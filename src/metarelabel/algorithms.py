@@ -16,6 +16,7 @@ import difflib
 from dataclasses import dataclass
 
 from metarelabel.agents.base import Agent
+from metarelabel.agents.mql import MQLAgent
 from metarelabel.agents.pearl import PearlAgent
 from metarelabel.config.schema import ConfigError, StrategyConfig
 from metarelabel.relabel.base import Relabeler
@@ -24,6 +25,7 @@ from metarelabel.relabel.hipi import HIPIRelabeling
 from metarelabel.relabel.htr_ec import EpisodeClustering
 from metarelabel.relabel.htr_ser import SingleEpisodeRelabeling
 from metarelabel.relabel.identity import NoRelabel
+from metarelabel.relabel.mql_history import HistorySampling
 from metarelabel.relabel.random_task import RandomRelabeling
 
 
@@ -87,6 +89,12 @@ ALGORITHMS: dict[str, Algorithm] = {
         ),
         Algorithm("random-relabel", PearlAgent, RandomRelabeling, "PEARL + collected paths relabelled to random tasks"),
         Algorithm("hipi", PearlAgent, HIPIRelabeling, "PEARL + HIPI per-transition task relabeling (Eysenbach et al.)"),
+        Algorithm(
+            "mql",
+            MQLAgent,
+            HistorySampling,
+            "MQL: multi-task TD3 with a GRU history context, propensity-weighted adaptation (Fakoor et al.)",
+        ),
     )
 }
 """Every algorithm by its name, in the order ``metarelabel list`` shows them."""

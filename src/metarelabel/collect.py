@@ -32,6 +32,7 @@ def rollout(
     horizon: int,
     rng: RolloutRng,
     deterministic: bool = False,
+    context_reward: str | None = None,
 ) -> Episodes:
     """Run one episode in each of ``env.n`` parallel environments with a fixed latent per episode.
 
@@ -43,6 +44,8 @@ def rollout(
         horizon: number of steps (the family's horizon).
         rng: RNGs for the initial state and the policy's noise.
         deterministic: act with the mean action.
+        context_reward: the reward kind :meth:`Agent.advance` sees after every step (None: it is not called; the
+            latent stays fixed, as PEARL's).
 
     Returns:
         The ``n`` episodes, padded to ``horizon`` (``valid`` marks steps before an early termination).
@@ -79,6 +82,9 @@ def rollout(
         trunc[:, t] = res.truncated & alive
         succ[:, t] = res.success & alive
         alive = alive & ~res.terminated
+        if context_reward is not None:
+            r_t = torch.from_numpy(np.asarray(res.rewards[context_reward], np.float32)).to(device)
+            z = agent.advance(z, torch.from_numpy(obs).to(device), out.action, r_t)
         obs = res.next_obs
         if not alive.any():
             break

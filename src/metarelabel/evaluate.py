@@ -16,13 +16,20 @@ reference; reported apart):
   ``ceil(num_steps_per_eval / horizon)`` trajectories that every run plays;
 * ``eval_{set}/success_last``: share of runs whose last trajectory succeeded (``TaskFamily.episode_success``);
 * ``eval_{set}/success_any``: share of runs with a successful trajectory.
+
+An agent that adapts by gradient steps (``Agent.adapts_at_test_time``, MQL) is evaluated one run at a time: after
+the run's ``num_exp_traj_eval`` exploration trajectories, :meth:`Agent.adapt` adapts its weights on their context,
+the run's remaining trajectories are played by the adapted agent, and every weight and optimizer state is restored
+before the next run.
 """
 
 from __future__ import annotations
 
+import copy
 import math
 from collections.abc import Callable
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
+from typing import Any
 
 import numpy as np
 import torch
@@ -122,10 +129,12 @@ def adapt_online(
     context_reward: str,
     eval_reward: str,
     rng: RolloutRng,
+    adapt: Callable[[TorchTransitions, torch.Tensor], Any] | None = None,
 ) -> AdaptationResult:
     """Run the online-adaptation protocol on ``tasks`` ``[n_tasks, task_dim]``, ``cfg.num_evals`` runs each.
 
-    ``env`` must have ``n_tasks * cfg.num_evals`` slots.
+    ``env`` must have ``n_tasks * cfg.num_evals`` slots. ``adapt(context [n, L, ...], valid [n, L])`` is called
+    once, with the exploration trajectories' context, before the first trajectory that uses the belief.
     """
     n_tasks = tasks.shape[0]
     n = n_tasks * cfg.num_evals
@@ -141,6 +150,10 @@ def adapt_online(
     pending: list[tuple[Episodes, np.ndarray]] = []
     k = 0
     while (active := steps < cfg.num_steps_per_eval).any():
+        if adapt is not None and k == cfg.num_exp_traj_eval and pending:
+            ctx = [episode_context(e, context_reward, agent.device) for e, _ in pending]
+            valid = torch.from_numpy(np.concatenate([e.valid & a[:, None] for e, a in pending], 1)).to(agent.device)
+            adapt(_cat_steps(ctx), valid)
         if k >= cfg.num_exp_traj_eval:
             # fold the trajectories gathered since the last inference into the running belief
             for eps, was_active in pending:
@@ -151,7 +164,16 @@ def adapt_online(
         else:
             z = prior.sample(rng.torch)
         # every slot steps (one batched env); the trajectories of runs that already have enough are discarded
-        eps = rollout(env, agent, slot_tasks, z, family.horizon, rng, deterministic=cfg.deterministic)
+        eps = rollout(
+            env,
+            agent,
+            slot_tasks,
+            z,
+            family.horizon,
+            rng,
+            deterministic=cfg.deterministic,
+            context_reward=context_reward,
+        )
         returns.append(np.where(active, (eps.rewards[eval_reward] * eps.valid).sum(1).astype(np.float64), np.nan))
         success.append(family.episode_success(eps.success, eps.valid) & active)
         played.append(active)
@@ -167,6 +189,49 @@ def adapt_online(
     )
 
 
+def _cat_steps(parts: list[TorchTransitions]) -> TorchTransitions:
+    """Context batches ``[n, L_i, ...]`` joined along the step axis."""
+    names = ("obs", "action", "reward", "next_obs", "terminated", "truncated", "log_prob", "pre_tanh")
+    return TorchTransitions(**{f: torch.cat([getattr(p, f) for p in parts], 1) for f in names})
+
+
+def adapt_one_run_at_a_time(
+    family: TaskFamily,
+    make_env: Callable[[int], BatchedEnv],
+    agent: Agent,
+    tasks: np.ndarray,
+    cfg: EvalConfig,
+    context_reward: str,
+    eval_reward: str,
+    rng: RolloutRng,
+    train_data: Any,
+) -> AdaptationResult:
+    """The protocol for an agent that adapts its weights (see the module docstring): one run at a time, each
+    adapted after its exploration trajectories and rolled back (weights and optimizers) after it."""
+    one = replace(cfg, num_evals=1)
+    env = make_env(1)
+    runs: list[AdaptationResult] = []
+    for task in tasks:
+        for _ in range(cfg.num_evals):
+            saved = copy.deepcopy(agent.full_state())
+
+            def adapt(ctx: TorchTransitions, valid: torch.Tensor) -> None:
+                agent.adapt(ctx, valid, train_data, rng.torch)
+
+            runs.append(adapt_online(family, env, agent, task[None], one, context_reward, eval_reward, rng, adapt))
+            agent.load_full_state(saved)
+    k = max(r.returns.shape[-1] for r in runs)
+
+    def stack(name: str, fill: Any) -> np.ndarray:
+        arrs = [getattr(r, name)[0, 0] for r in runs]
+        out = np.stack([np.pad(a, (0, k - a.size), constant_values=fill) for a in arrs])
+        return out.reshape(len(tasks), cfg.num_evals, k)
+
+    return AdaptationResult(
+        stack("returns", np.nan), stack("success", False), stack("played", False), runs[0].n_nominal
+    )
+
+
 def evaluate_train_test(
     family: TaskFamily,
     make_env: Callable[[int], BatchedEnv],
@@ -176,15 +241,22 @@ def evaluate_train_test(
     context_reward: str,
     eval_reward: str,
     rng: RolloutRng,
+    train_data: Any = None,
 ) -> dict[str, AdaptationResult]:
     """The protocol on the test tasks and on train tasks drawn with replacement (``rng.env``), reported apart.
 
     ``make_env(n)`` gives a batched env with ``n`` slots. The train tasks are drawn before any rollout.
+    ``train_data`` is what an agent that adapts at test time adapts with (the strategy's ``adaptation_data``).
     """
     n_train = cfg.n_train_tasks or split.test.shape[0]
     train_ids = rng.env.integers(0, split.train.shape[0], size=n_train)
     results = {}
     for name, tasks in (("test", split.test), ("train", split.train[train_ids])):
+        if agent.adapts_at_test_time:
+            results[name] = adapt_one_run_at_a_time(
+                family, make_env, agent, tasks, cfg, context_reward, eval_reward, rng, train_data
+            )
+            continue
         env = make_env(tasks.shape[0] * cfg.num_evals)
         results[name] = adapt_online(family, env, agent, tasks, cfg, context_reward, eval_reward, rng)
     return results

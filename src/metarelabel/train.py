@@ -177,7 +177,10 @@ class Trainer:
             if belief_rows.size != players.size:  # some tasks have enough: act with the others' latents
                 z = z[torch.as_tensor(np.searchsorted(belief_rows, players), device=z.device)]
             ids = task_ids[players]
-            eps = rollout(self.envs.get(len(ids)), self.agent, self.split.train[ids], z, h, self.act_rng)
+            env = self.envs.get(len(ids))
+            eps = rollout(
+                env, self.agent, self.split.train[ids], z, h, self.act_rng, context_reward=self.cfg.reward.context
+            )
             routed = self.relabeler.route(ids, eps, self.iteration, phase)
             rows, stored = (ids, eps) if routed is None else routed
             self.rl_buffer.add(rows, stored)
@@ -280,6 +283,7 @@ class Trainer:
             self.cfg.reward.context,
             self.cfg.reward.eval,
             RolloutRng(self.rngs.eval, self.rngs.eval_torch),
+            train_data=self.relabeler.adaptation_data(),
         )
         return summarize(results), results
 

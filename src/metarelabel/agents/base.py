@@ -82,6 +82,9 @@ class Agent(nn.Module, ABC):
     device: torch.device
     config_class: ClassVar[type]
     requires: ClassVar[frozenset[str]] = frozenset()
+    adapts_at_test_time: ClassVar[bool] = False
+    """The agent adapts its weights by gradient steps on a test task (MQL): the evaluation runs one task run at a
+    time, calls :meth:`adapt` after the exploration trajectories and restores the weights after the run."""
 
     @classmethod
     def build(
@@ -128,6 +131,24 @@ class Agent(nn.Module, ABC):
     @abstractmethod
     def load_full_state(self, state: dict[str, Any]) -> None:
         """Restore :meth:`full_state`."""
+
+    def advance(self, z: torch.Tensor, obs: torch.Tensor, action: torch.Tensor, reward: torch.Tensor) -> torch.Tensor:
+        """The latent to act with at the next step, after ``obs`` ``[n, obs_dim]``, ``action`` and ``reward``
+        ``[n]`` (context reward kind). Default: ``z`` (a latent fixed per episode); a recurrent-context agent
+        (MQL) updates its history here."""
+        return z
+
+    def adapt(
+        self,
+        context: TorchTransitions,
+        valid: torch.Tensor,
+        train_data: Any,
+        generator: torch.Generator | None = None,
+    ) -> dict[str, float]:
+        """Adapt the weights to one test task from its exploration context ``[1, L, ...]`` (``valid`` ``[1, L]``);
+        ``train_data`` is the strategy's :meth:`~metarelabel.relabel.base.Relabeler.adaptation_data` or None.
+        Only agents with :attr:`adapts_at_test_time`."""
+        raise NotImplementedError(f"{type(self).__name__} does not adapt by gradient steps")
 
     def load_weights(self, state: dict[str, Any]) -> None:
         """Load only the networks of a :meth:`full_state` (for evaluation of a trained run)."""

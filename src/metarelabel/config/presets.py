@@ -16,7 +16,7 @@ from metarelabel.algorithms import ALGORITHMS, get_algorithm
 from metarelabel.config.overrides import config_help, set_key, unknown
 from metarelabel.config.presets_mujoco import MUJOCO_PRESETS
 from metarelabel.config.presets_point_robot import POINT_ROBOT_PRESETS, Preset
-from metarelabel.config.schema import ConfigError, EnvConfig, RunConfig
+from metarelabel.config.schema import AgentConfig, ConfigError, EnvConfig, RunConfig
 
 PRESET_NAMES: tuple[str, ...] = ("paper", "fast")
 PRESETS: dict[str, dict[str, Preset]] = {**POINT_ROBOT_PRESETS, **MUJOCO_PRESETS}
@@ -51,8 +51,12 @@ def make_config(family: str = "point-robot", preset: str = "fast", algo: str = "
         raise ConfigError(unknown("family", family, list(PRESETS)))
     if preset not in PRESETS[family]:
         raise ConfigError(unknown("preset", preset, list(PRESETS[family])))
-    cfg = with_algo(RunConfig(preset=preset, env=EnvConfig(family=family)), algo)
+    # the presets set PEARL's agent settings: an agent with settings of its own (MQL) takes the ones it shares
+    own_agent = not issubclass(get_algorithm(algo).agent_config, AgentConfig)
+    cfg = with_algo(RunConfig(preset=preset, env=EnvConfig(family=family)), "pearl" if own_agent else algo)
     cfg = PRESETS[family][preset](cfg)
+    if own_agent:
+        cfg = with_algo(cfg, algo)
     if top:
         cfg = apply_overrides(cfg, dict(top))
     return cfg

@@ -82,6 +82,8 @@ class Transitions:
         weight: optional ``[T, B]`` per-transition weight of the critic loss (importance weights; None = 1).
         bootstrap: optional ``[T, B]`` value that replaces the critic's bootstrap ``V_target(s', z)`` in its target
             where it is finite (NaN = keep the critic's own); None = nowhere.
+        history: optional ``[T, B, H * (action_dim + 1 + obs_dim)]`` the ``H`` transitions ``(a, r, s)`` of the same
+            episode before each one, oldest first, zero before the episode's start (a recurrent context, MQL).
     """
 
     obs: np.ndarray
@@ -94,6 +96,7 @@ class Transitions:
     pre_tanh: np.ndarray
     weight: np.ndarray | None = None
     bootstrap: np.ndarray | None = None
+    history: np.ndarray | None = None
 
     def to_torch(self, device: torch.device) -> TorchTransitions:
         """Convert every field to a float32 tensor on ``device`` (one copy per field; None stays None)."""
@@ -111,7 +114,7 @@ class Transitions:
         return replace(self, reward=reward)
 
 
-OPTIONAL_FILL: dict[str, float] = {"weight": 1.0, "bootstrap": float("nan")}
+OPTIONAL_FILL: dict[str, float] = {"weight": 1.0, "bootstrap": float("nan"), "history": 0.0}
 """Value of each optional :class:`Transitions` field that means "not given" (used when slots are mixed)."""
 
 
@@ -129,6 +132,7 @@ class TorchTransitions:
     pre_tanh: torch.Tensor
     weight: torch.Tensor | None = None
     bootstrap: torch.Tensor | None = None
+    history: torch.Tensor | None = None
 
 
 @dataclass(frozen=True)

@@ -151,6 +151,13 @@ class Relabeler(ABC):
         """
         return {}
 
+    def adaptation_data(self) -> Callable[[int], Transitions] | None:
+        """For an agent that adapts by gradient steps at test time (``Agent.adapts_at_test_time``): a function that
+        draws ``n`` meta-training transitions per train task, ``[n_train, n, ...]``, in the form the agent trains on
+        (the strategy's own RNG). Default:
+        None (the agent adapts without them, or not at all)."""
+        return None
+
     def state_dict(self) -> dict[str, Any]:
         """Strategy state for checkpoints (default: none)."""
         return {}
@@ -214,9 +221,9 @@ def replace_slots(batch: Transitions, mask: np.ndarray, rows: Transitions) -> Tr
             out[f.name] = None
             continue
         if mine is None:
-            mine = np.full(batch.reward.shape, OPTIONAL_FILL[f.name], np.float32)
+            mine = np.full(batch.reward.shape + theirs.shape[2:], OPTIONAL_FILL[f.name], np.float32)
         if theirs is None:
-            theirs = np.full(rows.reward.shape, OPTIONAL_FILL[f.name], np.float32)
+            theirs = np.full(rows.reward.shape + mine.shape[2:], OPTIONAL_FILL[f.name], np.float32)
         arr = np.array(mine, copy=True)
         arr[mask] = theirs
         out[f.name] = arr

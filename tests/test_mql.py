@@ -1,0 +1,165 @@
+"""MQL: oracle tests of the propensity classifier, beta, ESS, the proximal term, history windows and rollback."""
+
+from __future__ import annotations
+
+import copy
+
+import numpy as np
+import pytest
+import torch
+from scipy.optimize import minimize
+
+from metarelabel import apply_overrides, make_config
+from metarelabel.agents.mql import (
+    effective_sample_size,
+    episode_windows,
+    fit_logistic,
+    propensity,
+    proximal_penalty,
+)
+from metarelabel.collect import rollout
+from metarelabel.relabel.mql_history import history_windows
+from metarelabel.train import Trainer
+from tests.test_algorithms import tiny_overrides
+
+
+@pytest.fixture(autouse=True)
+def one_thread():
+    """The GRU is slower with 2 threads than with 1 on a shared 2-core machine."""
+    n = torch.get_num_threads()
+    torch.set_num_threads(1)
+    yield
+    torch.set_num_threads(n)
+
+
+FAST_ADAPT = {"agent.snap_iter_nums": "2", "agent.main_snap_iter_nums": "3", "agent.adapt_batch_size": "16"}
+
+
+def tiny_mql(**extra: str) -> Trainer:
+    cfg = apply_overrides(
+        make_config("point-robot-far", algo="mql"), {**tiny_overrides("mql"), "device": "cpu", **FAST_ADAPT, **extra}
+    )
+    return Trainer.create(cfg)
+
+
+def test_beta_from_a_fitted_classifier_on_separable_data():
+    x = np.array([[-2.0, 0.5], [-1.5, -0.3], [-1.0, 0.1], [1.0, 0.0], [1.5, 0.4], [3.0, -0.2]])
+    y = np.array([-1.0, -1.0, -1.0, 1.0, 1.0, 1.0])  # -1 = new task, +1 = train tasks
+    c = 0.5
+
+    def objective(p: np.ndarray) -> float:  # scikit-learn's: C * logistic loss + |w|^2 / 2, intercept free
+        f = x @ p[:2] + p[2]
+        return c * np.logaddexp(0.0, -y * f).sum() + 0.5 * (p[:2] ** 2).sum()
+
+    ref = minimize(objective, np.zeros(3), method="BFGS", options={"gtol": 1e-10}).x
+    w, b = fit_logistic(torch.tensor(x), torch.tensor(y), c)
+    np.testing.assert_allclose(w.numpy(), ref[:2], atol=1e-5)
+    np.testing.assert_allclose(float(b), ref[2], atol=1e-5)
+    f = x @ ref[:2] + ref[2]
+    clip, cutoff = 1.0, 0.1
+    want = np.exp(-np.maximum(f, -clip))
+    want[want < cutoff] = 0.0
+    got = propensity(torch.tensor(f), clip, cutoff).numpy()
+    np.testing.assert_allclose(got, want, rtol=1e-12)
+    assert (got[:3] > 1).all() and (got[3:] < 1).all()  # new-task points weigh more than the train points
+    # clipping and the cut-off, on chosen logits
+    np.testing.assert_allclose(propensity(torch.tensor([-5.0, 0.0, 3.0]), 1.0, 0.1).numpy(), [np.e, 1.0, 0.0])
+
+
+def test_effective_sample_size_on_hand_made_weights():
+    assert effective_sample_size(torch.tensor([1.0, 1.0, 0.0, 2.0])) == pytest.approx(16 / 24)
+    assert effective_sample_size(torch.full((5,), 0.3)) == pytest.approx(1.0)
+    assert np.isnan(effective_sample_size(torch.zeros(3)))
+
+
+def test_proximal_gradient():
+    theta = [torch.tensor([1.0, -2.0], requires_grad=True), torch.tensor([[0.5]], requires_grad=True)]
+    anchor = [torch.tensor([0.0, 1.0]), torch.tensor([[2.0]])]
+    loss = proximal_penalty(theta, anchor, 0.1)
+    assert float(loss.detach()) == pytest.approx(0.1 * (1 + 9 + 2.25))
+    loss.backward()
+    for t, a in zip(theta, anchor, strict=True):
+        np.testing.assert_allclose(t.grad.numpy(), 2 * 0.1 * (t.detach() - a).numpy(), rtol=1e-6)
+
+
+def test_history_windows_match_the_rollout_and_the_episode():
+    """The buffer's windows, the windows of one episode sequence and the window the rollout acts with agree."""
+    tr = tiny_mql()
+    agent, h, d = tr.agent, tr.cfg.agent.history_length, tr.agent.d
+    seen: list[torch.Tensor] = []
+    real_act = agent.act
+
+    def spy(obs, z, deterministic=False, generator=None):
+        seen.append(z.clone())
+        return real_act(obs, z, deterministic, generator)
+
+    agent.act = spy  # type: ignore[method-assign]
+    eps = rollout(tr.envs.get(2), agent, tr.split.train[:2], agent.prior(2).sample(), 20, tr.act_rng, False, "dense")
+    agent.act = real_act  # type: ignore[method-assign]
+    tr.rl_buffer.add(np.array([1, 1]), eps)  # two episodes in one task: the second's windows restart
+    slots = np.arange(40)[None]
+    win = history_windows(tr.rl_buffer, np.array([1]), slots, h, "dense")[0]
+    for e in range(2):
+        rows = slice(20 * e, 20 * (e + 1))
+        for t in (0, 1, 7, 19):
+            np.testing.assert_allclose(win[rows][t, :-d], seen[t][e].numpy(), atol=1e-6)  # what the actor read
+        starts = torch.zeros(20, dtype=torch.bool)
+        starts[0] = True
+        own = episode_windows(
+            torch.from_numpy(eps.obs[e]),
+            torch.from_numpy(eps.action[e]),
+            torch.from_numpy(eps.rewards["dense"][e]),
+            starts,
+            h,
+        )
+        np.testing.assert_allclose(win[rows], own.numpy(), atol=1e-6)
+    # by hand: step 3's window ends with steps 0..3 as (a, r, s) and is zero before them
+    el = np.concatenate([eps.action[0], eps.rewards["dense"][0][:, None], eps.obs[0]], -1)
+    w3 = win[3].reshape(h + 1, d)
+    np.testing.assert_allclose(w3[-4:], el[:4], atol=1e-6)
+    assert (w3[:-4] == 0).all()
+
+
+def test_rollback_restores_every_weight_and_optimizer_state():
+    tr = tiny_mql()
+    tr.collect_iteration()
+    tr.train_steps(4)  # optimizer states exist
+    before = copy.deepcopy(tr.agent.full_state())
+    changed = []
+    real_adapt = tr.agent.adapt
+
+    def spy(*args, **kw):
+        out = real_adapt(*args, **kw)
+        now = tr.agent.state_dict()
+        changed.append(any(not torch.equal(now[k], v) for k, v in before["modules"].items()))
+        return out
+
+    tr.agent.adapt = spy  # type: ignore[method-assign]
+    tr.evaluate()
+    assert changed and all(changed)  # every run adapted its weights ...
+    after = tr.agent.full_state()  # ... and every weight and optimizer state is back
+    for k, v in before["modules"].items():
+        assert torch.equal(after["modules"][k], v), k
+    for name in ("actor_optim", "critic_optim"):
+        s0, s1 = before[name]["state"], after[name]["state"]
+        assert s0.keys() == s1.keys() and s0
+        for i in s0:
+            for key in s0[i]:
+                assert torch.equal(torch.as_tensor(s0[i][key]), torch.as_tensor(s1[i][key])), (name, i, key)
+    assert after["total_it"] == before["total_it"]
+
+
+def test_mql_adaptation_smoke():
+    """One adaptation on a test task: the classifier separates, ESS is a share, lambda is prox_coef (or 1 - ESS)."""
+    for ess_clip in ("false", "true"):
+        tr = tiny_mql(**{"agent.use_ess_clipping": ess_clip})
+        tr.collect_iteration()
+        tr.train_steps(3)
+        eps = rollout(tr.envs.get(1), tr.agent, tr.split.test[:1], tr.agent.prior(1).sample(), 20, tr.act_rng)
+        from metarelabel.evaluate import episode_context
+
+        ctx = episode_context(eps, "sparse", tr.device)
+        info = tr.agent.adapt(ctx, torch.from_numpy(eps.valid), tr.relabeler.adaptation_data())
+        assert info["adapt/n_new"] == 20 and 0 < info["adapt/ess"] <= 1
+        want = 1 - info["adapt/ess"] if ess_clip == "true" else 0.1
+        assert info["adapt/prox_coef"] == pytest.approx(want)
