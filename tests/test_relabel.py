@@ -202,11 +202,15 @@ def test_cli_smoke_every_algorithm_and_alias(tmp_path, name):
     from metarelabel.algorithms import get_algorithm
     from metarelabel.cli import main
 
-    overrides = [f"{k}={v}" for k, v in TINY.items()]
+    from metarelabel.relabel.base import RelabelProbabilityConfig
+    from tests.test_algorithms import tiny_overrides
+
+    overrides = [f"{k}={v}" for k, v in tiny_overrides(name).items()]
     args = ["train", "--family", "point-robot-far", "--algo", name, *overrides]
     assert main([*args, "--run-dir", str(tmp_path / "r"), "--quiet"]) == 0
     header = (tmp_path / "r" / "progress.csv").read_text().splitlines()[0]
-    assert ("relabel/k" in header) == (get_algorithm(name).strategy is not NoRelabel)
+    # a strategy with a per-slot relabeling probability K logs it
+    assert ("relabel/k" in header) == issubclass(get_algorithm(name).strategy.config_class, RelabelProbabilityConfig)
 
 
 @pytest.mark.parametrize(("success_radius", "expected"), [(0.5, 1.0), (0.01, 0.0)])
