@@ -201,7 +201,6 @@ def test_k0_runs_are_bit_identical_to_pearl(tmp_path, algo):
 def test_cli_smoke_every_algorithm_and_alias(tmp_path, name):
     from metarelabel.algorithms import get_algorithm
     from metarelabel.cli import main
-
     from metarelabel.relabel.base import RelabelProbabilityConfig
     from tests.test_algorithms import tiny_overrides
 
