@@ -232,3 +232,22 @@ def test_collection_time_relabeling_smoke():
                 np.testing.assert_allclose(d["reward/sparse"][t, :n], want, atol=1e-6, err_msg=algo)
         sampler_steps = tr.relabeler.sampler.total_steps_added
         assert sampler_steps < tr.rl_buffer.total_steps_added  # the extra RL steps are not in the sampler buffer
+
+
+def test_a_task_whose_paths_all_moved_keeps_its_encoder_data():
+    """With every path relabelled, a collected task may receive none of its own: its encoder buffer is cleared only
+    at its first write of the round (HFR's code), so it keeps its last data and PEARL's context draw still works."""
+    cfg = apply_overrides(
+        make_config("point-robot-far", algo="random-relabel"),
+        {**TINY, "device": "cpu", "relabel.relabel_prob": "1", "env.n_train_tasks": "12"},
+    )
+    tr = Trainer.create(cfg)
+    tr.collect_iteration()  # the initial pool: every task has data
+    for it in range(1, 4):
+        tr.iteration = it
+        before = tr.enc_buffer.state_dict()["count"].copy()
+        tr.collect_iteration()
+        written = tr.enc_written
+        assert (tr.enc_buffer.sizes > 0).all()
+        np.testing.assert_array_equal(tr.enc_buffer.state_dict()["count"][~written], before[~written])
+        tr.relabeler.sample(np.arange(12), np.random.default_rng(it), it)  # every task can be sampled

@@ -99,6 +99,8 @@ class Trainer:
     """This iteration's collected episodes: [entered their true task's success region, all]."""
     found: np.ndarray = field(default_factory=lambda: np.zeros(0, bool))
     """[n_train] some collected episode of the train task entered its true success region (exploration metric)."""
+    enc_written: np.ndarray = field(default_factory=lambda: np.zeros(0, bool))
+    """[n_train] the task's encoder buffer was written (hence cleared) in the current collection round."""
 
     @classmethod
     def create(
@@ -145,6 +147,7 @@ class Trainer:
         relabeler = algo.strategy(cfg.relabel, ctx)
         tr = cls(cfg, family, split, agent, rl, enc, rngs, device, EnvPool(family), relabeler)
         tr.found = np.zeros(split.train.shape[0], bool)
+        tr.enc_written = np.zeros(split.train.shape[0], bool)
         return tr
 
     @property
@@ -184,7 +187,10 @@ class Trainer:
             routed = self.relabeler.route(ids, eps, self.iteration, phase)
             rows, stored = (ids, eps) if routed is None else routed
             self.rl_buffer.add(rows, stored)
-            if add_to_enc:
+            if add_to_enc:  # a task's encoder buffer is cleared at its first write of the round (as HFR's code)
+                fresh = np.unique(rows[~self.enc_written[rows]])
+                self.enc_buffer.clear(fresh)
+                self.enc_written[fresh] = True
                 self.enc_buffer.add(rows, stored)
             self.relabeler.observe(ids, eps)
             self.env_steps += int(eps.valid.sum())
@@ -214,7 +220,10 @@ class Trainer:
             self.collect(everyone, c.num_initial_steps, use_posterior=False, add_to_enc=True, phase="initial")
         # Deviation: tasks of one iteration are drawn without replacement (collected in parallel; see docs)
         ids = np.sort(self.rngs.sample.choice(n_train, size=c.num_tasks_sample, replace=False))
-        self.enc_buffer.clear(ids)
+        # PEARL clears the encoder buffers of the tasks it collects; clearing each at its first write of the round
+        # is the same for every strategy that stores what it collects, and keeps the last data of a task whose
+        # paths a collection-time strategy stored under other tasks
+        self.enc_written = np.zeros(n_train, bool)
         self.collect(ids, c.num_steps_prior, use_posterior=False, add_to_enc=True)
         self.collect(ids, c.num_steps_posterior, use_posterior=True, add_to_enc=True, phase="posterior")
         self.collect(ids, c.num_extra_rl_steps_posterior, use_posterior=True, add_to_enc=False, phase="extra")
