@@ -4,8 +4,8 @@ docs_dir: docs
 site_dir: site
 strict: true
 not_in_nav: |
-  results/htr-point-robot/**/*.md
-  results/htr-point-robot/*.md
+  results/*/**/*.md
+  results/*/*.md
 # The theme is mkdocs-material when installed (the docs extra), else MkDocs' own: `metarelabel-docs` picks it.
 theme:
   name: material
@@ -17,6 +17,8 @@ nav:
   - Methods:
       - PEARL: pearl.md
       - HTR (hindsight task relabeling): htr.md
+      - MIER (model identification and experience relabeling): mier.md
+      - "Baselines: HFR, random relabeling, HIPI, MQL": baselines.md
   - Task families: envs.md
   - Bring your own family and strategy: extending.md
   - Python API:
@@ -34,6 +36,8 @@ nav:
   - Results:
       - HTR on the point robot: results/htr-point-robot.md
       - PEARL on HalfCheetah-Vel: results/cheetah-vel-pearl.md
+      - MIER at a reduced budget: results/mier.md
+      - Baselines at a reduced budget: results/baselines.md
   - Changelog: changelog.md
 markdown_extensions:
   - admonition

@@ -201,12 +201,14 @@ def test_k0_runs_are_bit_identical_to_pearl(tmp_path, algo):
 def test_cli_smoke_every_algorithm_and_alias(tmp_path, name):
     from metarelabel.algorithms import get_algorithm
     from metarelabel.cli import main
+    from metarelabel.relabel.base import RelabelProbabilityConfig
 
     overrides = [f"{k}={v}" for k, v in tiny_overrides(name).items()]
     args = ["train", "--family", "point-robot-far", "--algo", name, *overrides]
     assert main([*args, "--run-dir", str(tmp_path / "r"), "--quiet"]) == 0
     header = (tmp_path / "r" / "progress.csv").read_text().splitlines()[0]
-    assert ("relabel/k" in header) == (get_algorithm(name).strategy is not NoRelabel)
+    # a strategy with a per-slot relabeling probability K logs it
+    assert ("relabel/k" in header) == issubclass(get_algorithm(name).strategy.config_class, RelabelProbabilityConfig)
 
 
 @pytest.mark.parametrize(("success_radius", "expected"), [(0.5, 1.0), (0.01, 0.0)])

@@ -18,14 +18,19 @@ from dataclasses import dataclass
 
 from metarelabel.agents.base import Agent
 from metarelabel.agents.mier import MierAgent
+from metarelabel.agents.mql import MQLAgent
 from metarelabel.agents.pearl import PearlAgent
 from metarelabel.config.presets_mier import mier_preset
 from metarelabel.config.schema import ConfigError, RunConfig, StrategyConfig
 from metarelabel.plugins import load_plugins
 from metarelabel.relabel.base import Relabeler
+from metarelabel.relabel.hfr import HindsightForesightRelabeling
+from metarelabel.relabel.hipi import HIPIRelabeling
 from metarelabel.relabel.htr_ec import EpisodeClustering
 from metarelabel.relabel.htr_ser import SingleEpisodeRelabeling
 from metarelabel.relabel.identity import NoRelabel
+from metarelabel.relabel.mql_history import HistorySampling
+from metarelabel.relabel.random_task import RandomRelabeling
 
 
 @dataclass(frozen=True)
@@ -90,6 +95,20 @@ ALGORITHMS: dict[str, Algorithm] = {
             NoRelabel,
             "MIER: model identification by gradient steps on a context, SAC on it (Mendonca et al.)",
             preset=mier_preset,
+        ),
+        Algorithm(
+            "hfr",
+            PearlAgent,
+            HindsightForesightRelabeling,
+            "PEARL + hindsight foresight relabeling at collection time (Wan et al.; relabel.utility=hfr-q|hfr-bellman)",
+        ),
+        Algorithm("random-relabel", PearlAgent, RandomRelabeling, "PEARL + collected paths relabelled to random tasks"),
+        Algorithm("hipi", PearlAgent, HIPIRelabeling, "PEARL + HIPI per-transition task relabeling (Eysenbach et al.)"),
+        Algorithm(
+            "mql",
+            MQLAgent,
+            HistorySampling,
+            "MQL: multi-task TD3 with a GRU history context, propensity-weighted adaptation (Fakoor et al.)",
         ),
     )
 }

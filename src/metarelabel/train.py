@@ -111,6 +111,8 @@ class Trainer:
     """[n_train] some collected episode of the train task entered its true success region (exploration metric)."""
     last_results: dict[str, AdaptationResult] = field(default_factory=dict)
     """Raw results of the latest evaluation (``eval.json`` of a finished run is written from them)."""
+    enc_written: np.ndarray = field(default_factory=lambda: np.zeros(0, bool))
+    """[n_train] the task's encoder buffer was written (hence cleared) in the current collection round."""
 
     @classmethod
     def create(
@@ -157,6 +159,7 @@ class Trainer:
         relabeler = algo.strategy(cfg.relabel, ctx)
         tr = cls(cfg, family, split, agent, rl, enc, rngs, device, EnvPool(family), relabeler)
         tr.found = np.zeros(split.train.shape[0], bool)
+        tr.enc_written = np.zeros(split.train.shape[0], bool)
         return tr
 
     @property
@@ -165,7 +168,9 @@ class Trainer:
 
     # ------------------------------------------------------------------ collection
 
-    def collect(self, task_ids: np.ndarray, n_steps: int, use_posterior: bool, add_to_enc: bool) -> None:
+    def collect(
+        self, task_ids: np.ndarray, n_steps: int, use_posterior: bool, add_to_enc: bool, phase: str = "prior"
+    ) -> None:
         """oyster ``collect_data`` for several tasks at once.
 
         Collects whole trajectories of each task until it has at least ``n_steps`` new transitions (oyster's
@@ -173,7 +178,9 @@ class Trainer:
         tasks that still need data play together, one trajectory per task per round. z is redrawn before every
         trajectory; the first comes from the prior (or, for an agent with ``adapt_before_posterior_phase``, from the
         posterior when ``use_posterior``); with ``use_posterior`` each later one comes from the posterior inferred
-        from a fresh ``embedding_batch_size`` context sample of the task's encoder buffer.
+        from a fresh ``embedding_batch_size`` context sample of the task's encoder buffer (or of the strategy's
+        :meth:`~Relabeler.collection_context`). The strategy's :meth:`~Relabeler.route` may store the episodes under
+        other tasks (collection-time relabeling; ``phase`` names the collect call).
         """
         if n_steps <= 0:
             return
@@ -188,10 +195,19 @@ class Trainer:
             if belief_rows.size != players.size:  # some tasks have enough: act with the others' latents
                 z = z[torch.as_tensor(np.searchsorted(belief_rows, players), device=z.device)]
             ids = task_ids[players]
-            eps = rollout(self.envs.get(len(ids)), self.agent, self.split.train[ids], z, h, self.act_rng)
-            self.rl_buffer.add(ids, eps)
-            if add_to_enc:
-                self.enc_buffer.add(ids, eps)
+            env = self.envs.get(len(ids))
+            eps = rollout(
+                env, self.agent, self.split.train[ids], z, h, self.act_rng, context_reward=self.cfg.reward.context
+            )
+            routed = self.relabeler.route(ids, eps, self.iteration, phase)
+            rows, stored = (ids, eps) if routed is None else routed
+            self.rl_buffer.add(rows, stored)
+            if add_to_enc:  # a task's encoder buffer is cleared at its first write of the round (as HFR's code)
+                fresh = np.unique(rows[~self.enc_written[rows]])
+                if not self.agent.keep_context_history:  # MIER keeps every round's context
+                    self.enc_buffer.clear(fresh)
+                self.enc_written[fresh] = True
+                self.enc_buffer.add(rows, stored)
             self.relabeler.observe(ids, eps)
             self.env_steps += int(eps.valid.sum())
             hit = self.family.episode_success(eps.success, eps.valid)
@@ -205,9 +221,10 @@ class Trainer:
 
     @torch.no_grad()
     def infer_from_buffer(self, task_ids: np.ndarray) -> Belief:
-        ctx = self.enc_buffer.sample_context(
-            task_ids, self.cfg.collect.embedding_batch_size, self.rngs.sample, self.cfg.reward.context
-        )
+        size, kind = self.cfg.collect.embedding_batch_size, self.cfg.reward.context
+        ctx = self.relabeler.collection_context(task_ids, size, self.rngs.sample, kind)
+        if ctx is None:
+            ctx = self.enc_buffer.sample_context(task_ids, size, self.rngs.sample, kind)
         return self.agent.infer(ctx.to_torch(self.device))
 
     def collect_iteration(self) -> None:
@@ -216,14 +233,16 @@ class Trainer:
         self.collect_hits = [0, 0]
         if self.iteration == 0 and c.num_initial_steps > 0:
             everyone = np.arange(n_train)
-            self.collect(everyone, c.num_initial_steps, use_posterior=False, add_to_enc=True)
+            self.collect(everyone, c.num_initial_steps, use_posterior=False, add_to_enc=True, phase="initial")
         # Deviation: tasks of one iteration are drawn without replacement (collected in parallel; see docs)
         ids = np.sort(self.rngs.sample.choice(n_train, size=c.num_tasks_sample, replace=False))
-        if not self.agent.keep_context_history:
-            self.enc_buffer.clear(ids)
+        # PEARL clears the encoder buffers of the tasks it collects; clearing each at its first write of the round
+        # is the same for every strategy that stores what it collects, and keeps the last data of a task whose
+        # paths a collection-time strategy stored under other tasks
+        self.enc_written = np.zeros(n_train, bool)
         self.collect(ids, c.num_steps_prior, use_posterior=False, add_to_enc=True)
-        self.collect(ids, c.num_steps_posterior, use_posterior=True, add_to_enc=True)
-        self.collect(ids, c.num_extra_rl_steps_posterior, use_posterior=True, add_to_enc=False)
+        self.collect(ids, c.num_steps_posterior, use_posterior=True, add_to_enc=True, phase="posterior")
+        self.collect(ids, c.num_extra_rl_steps_posterior, use_posterior=True, add_to_enc=False, phase="extra")
 
     def collect_metrics(self) -> dict[str, float]:
         """Exploration during meta-training: ``collect/success_episodes`` (share of this iteration's collected
@@ -289,6 +308,7 @@ class Trainer:
             self.cfg.reward.context,
             self.cfg.reward.eval,
             RolloutRng(self.rngs.eval, self.rngs.eval_torch),
+            train_data=self.relabeler.adaptation_data(),
         )
         return summarize(results), results
 

@@ -7,6 +7,10 @@ whose rewards are recomputed with the context's reward function. Optional hooks:
 
 * :meth:`Relabeler.observe` sees every batch of collected episodes after it was stored (Episode Clustering
   relabels at data-generation time and keeps what it derives in its own storage);
+* :meth:`Relabeler.route` sees every batch of collected episodes *before* it is stored and may say which task's
+  buffers receive which (relabelled) episodes instead (HFR, HIPI and random relabeling assign each collected path
+  to a task at collection time); :meth:`Relabeler.collection_context` may then supply the context that the
+  collection-time posterior is inferred from (HFR keeps the original paths for it);
 * :meth:`Relabeler.fit` runs after every gradient step, to train a model of the strategy's own (a dynamics model,
   a value estimate); it returns diagnostics, and :meth:`state_dict` checkpoints whatever it learned.
 
@@ -102,6 +106,32 @@ class Relabeler(ABC):
     def observe(self, task_ids: np.ndarray, episodes: Episodes) -> None:  # noqa: B027 - optional hook
         """Called with every batch of collected episodes after it was stored. Default: nothing."""
 
+    def route(
+        self, task_ids: np.ndarray, episodes: Episodes, iteration: int, phase: str
+    ) -> tuple[np.ndarray, Episodes] | None:
+        """Collection-time relabeling: called with every batch of collected episodes before it is stored.
+
+        Args:
+            task_ids: ``[n]`` the train task each episode was collected in.
+            episodes: the ``n`` collected episodes (rewards of the collected task).
+            iteration: the meta-training iteration collecting them.
+            phase: ``initial`` (the initial pool), ``prior``, ``posterior`` (both also written to the encoder
+                buffer) or ``extra`` (RL buffer only), as in oyster's ``collect_data`` calls.
+
+        Returns:
+            ``(rows [m], episodes (m))`` to store in the RL buffer (and the encoder buffer, in the phases that
+            write it) *instead of* the collected ones, or None to store them as collected (default).
+            :meth:`observe` still sees the collected episodes.
+        """
+        return None
+
+    def collection_context(
+        self, task_ids: np.ndarray, size: int, rng: np.random.Generator, reward_kind: str
+    ) -> Transitions | None:
+        """The context ``[len(task_ids), size, ...]`` the collection-time posterior is inferred from, drawn with
+        ``rng``, or None for the encoder buffer's (default)."""
+        return None
+
     @abstractmethod
     def sample(
         self, task_ids: np.ndarray, rng: np.random.Generator, iteration: int
@@ -123,6 +153,13 @@ class Relabeler(ABC):
         Returns scalar diagnostics (averaged per iteration into ``progress.csv``). Default: nothing, no RNG used.
         """
         return {}
+
+    def adaptation_data(self) -> Callable[[int], Transitions] | None:
+        """For an agent that adapts by gradient steps at test time (``Agent.adapts_at_test_time``): a function that
+        draws ``n`` meta-training transitions per train task, ``[n_train, n, ...]``, in the form the agent trains on
+        (the strategy's own RNG). Default:
+        None (the agent adapts without them, or not at all)."""
+        return None
 
     def state_dict(self) -> dict[str, Any]:
         """Strategy state for checkpoints (default: none)."""
@@ -187,9 +224,9 @@ def replace_slots(batch: Transitions, mask: np.ndarray, rows: Transitions) -> Tr
             out[f.name] = None
             continue
         if mine is None:
-            mine = np.full(batch.reward.shape, OPTIONAL_FILL[f.name], np.float32)
+            mine = np.full(batch.reward.shape + theirs.shape[2:], OPTIONAL_FILL[f.name], np.float32)
         if theirs is None:
-            theirs = np.full(rows.reward.shape, OPTIONAL_FILL[f.name], np.float32)
+            theirs = np.full(rows.reward.shape + mine.shape[2:], OPTIONAL_FILL[f.name], np.float32)
         arr = np.array(mine, copy=True)
         arr[mask] = theirs
         out[f.name] = arr
