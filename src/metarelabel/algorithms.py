@@ -19,6 +19,7 @@ from metarelabel.agents.base import Agent
 from metarelabel.agents.pearl import PearlAgent
 from metarelabel.config.schema import ConfigError, StrategyConfig
 from metarelabel.relabel.base import Relabeler
+from metarelabel.relabel.drat import AIRTransfer, DoublyRobustTransfer, ImportanceSampledTransfer
 from metarelabel.relabel.htr_ec import EpisodeClustering
 from metarelabel.relabel.htr_ser import SingleEpisodeRelabeling
 from metarelabel.relabel.identity import NoRelabel
@@ -76,6 +77,9 @@ ALGORITHMS: dict[str, Algorithm] = {
             "PEARL + hindsight task relabeling, Episode Clustering (Packer et al.)",
             aliases=("ec",),
         ),
+        Algorithm("drat", PearlAgent, DoublyRobustTransfer, "PEARL + doubly robust augmented transfer (Jiang et al.)"),
+        Algorithm("ist", PearlAgent, ImportanceSampledTransfer, "PEARL + importance-sampled transfer (DRaT's IST)"),
+        Algorithm("air", PearlAgent, AIRTransfer, "PEARL + approximate-IRL relabeling (Generalized Hindsight's AIR)"),
     )
 }
 """Every algorithm by its name, in the order ``metarelabel list`` shows them."""

@@ -38,6 +38,10 @@ class GaussianPrediction:
 class RunningNorm(nn.Module):
     """Per-dimension running mean and variance (buffers); ``normalize(x) = (x - mean) / sqrt(var + eps)``."""
 
+    count: torch.Tensor
+    mean: torch.Tensor
+    var: torch.Tensor
+
     def __init__(self, dim: int, eps: float = 1e-6) -> None:
         super().__init__()
         self.eps = eps
