@@ -49,7 +49,7 @@ def test_family_capabilities_are_checked_before_any_work(algo, capsys, monkeypat
     a = get_algorithm(algo)
     lacking = [f for f in family_names() if a.requires - make_family(f).capabilities]
     assert a.requires or not lacking
-    if algo != "pearl":
+    if "hindsight_task" in a.requires:
         assert "point-robot-params" in lacking  # its dynamics vary: a reached state names no task
     started = []
     monkeypatch.setattr(train_mod, "Trainer", lambda *a, **k: started.append(1))

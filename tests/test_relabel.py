@@ -206,7 +206,8 @@ def test_cli_smoke_every_algorithm_and_alias(tmp_path, name):
     args = ["train", "--family", "point-robot-far", "--algo", name, *overrides]
     assert main([*args, "--run-dir", str(tmp_path / "r"), "--quiet"]) == 0
     header = (tmp_path / "r" / "progress.csv").read_text().splitlines()[0]
-    assert ("relabel/k" in header) == (get_algorithm(name).strategy is not NoRelabel)
+    has_relabel_columns = any(c.startswith("relabel/") for c in header.split(","))
+    assert has_relabel_columns == (get_algorithm(name).strategy is not NoRelabel)
 
 
 @pytest.mark.parametrize(("success_radius", "expected"), [(0.5, 1.0), (0.01, 0.0)])
