@@ -261,6 +261,18 @@ def rho_var(
     return (rho_pi * gamma * v_next - v_s) / (gamma * rho_pi * v_tilde_next)
 
 
+def floor_statistics(
+    rv: torch.Tensor, v_tilde_next: torch.Tensor, valid: torch.Tensor, done: torch.Tensor, eps: float = 1e-6
+) -> tuple[float, int]:
+    """Sum and count of the ``rho_var`` values that enter the epoch's floor ``rho_d^l`` (their mean).
+
+    Kept: valid, non-terminal steps with a finite ``rho_var`` and ``|V~(s_{t+1})| > eps`` (Eq. 10 divides by it);
+    each value is clipped to ``[0, 1]`` (a dynamics weight is non-negative, and the model ratio is at most 1).
+    """
+    use = valid & (done < 0.5) & torch.isfinite(rv) & (v_tilde_next.abs() > eps)
+    return float(rv[use].clamp(0.0, 1.0).sum()), int(use.sum())
+
+
 # ----------------------------------------------------------------------------------------------- the strategy
 
 
@@ -641,12 +653,10 @@ class DoublyRobustTransfer(TrajectoryTransfer):
             self.target_kind, v_s, q_sa, tail, reward, rho_pi, rho_d, done, valid, self.gamma
         )  # [P, L + 1]
         # diagnostics and the floor's statistics
-        vt_next = out[:, 1:]
-        rv = rho_var(rho_pi, v_s, v_next, vt_next, self.gamma)
-        use = valid & (done < 0.5) & torch.isfinite(rv) & (vt_next.abs() > 1e-6)
-        if bool(use.any()):
-            self.var_sum += float(rv[use].clamp(0.0, 1.0).sum())
-            self.var_count += int(use.sum())
+        rv = rho_var(rho_pi, v_s, v_next, out[:, 1:], self.gamma)
+        total, count = floor_statistics(rv, out[:, 1:], valid, done)
+        self.var_sum += total
+        self.var_count += count
         n_valid = valid.float().sum().clamp_min(1.0)
         mc = sel.mc[sel.target[traj]]
         keep = np.isfinite(mc)

@@ -1,0 +1,427 @@
+"""DRaT, IST and AIR (relabel/drat.py) and the dynamics model (models/dynamics.py): oracle tests against values
+computed independently (closed form, exact dynamic programming in NumPy, hand tables), Monte-Carlo checks of
+unbiasedness, and pipeline properties (own-task rows keep PEARL's target, nothing transferred = PEARL)."""
+
+from __future__ import annotations
+
+import csv
+import math
+
+import numpy as np
+import pytest
+import torch
+
+from metarelabel import apply_overrides, make_config, train
+from metarelabel.collect import rollout
+from metarelabel.config import ConfigError
+from metarelabel.config.validate import validate
+from metarelabel.models.dynamics import TaskDynamicsModel
+from metarelabel.relabel import drat as drat_mod
+from metarelabel.relabel.drat import (
+    air_assign,
+    backward_targets,
+    discounted_returns,
+    dynamics_log_ratio,
+    floor_statistics,
+    policy_log_ratio,
+    rho_var,
+    top_return_assign,
+)
+from metarelabel.train import Trainer
+from tests.test_config_cli import TINY
+
+
+@pytest.fixture(autouse=True)
+def _one_thread():
+    """Small tensors: one intra-op thread is several times faster than two on a shared 2-core machine."""
+    before = torch.get_num_threads()
+    torch.set_num_threads(1)
+    yield
+    torch.set_num_threads(before)
+
+
+# ----------------------------------------------------------------------------------------- a tabular MDP
+
+GAMMA, H = 0.9, 3
+R = np.array([[1.0, 0.0], [0.0, 2.0]])  # r(s, a)
+PI = np.array([[0.8, 0.2], [0.3, 0.7]])  # target policy pi_j(a | s)
+MU = np.array([[0.4, 0.6], [0.5, 0.5]])  # behaviour policy mu(a | s) of the source task
+P_J = np.array([[[0.9, 0.1], [0.2, 0.8]], [[0.5, 0.5], [0.1, 0.9]]])  # p_j(s' | s, a)
+P_I = np.array([[[0.6, 0.4], [0.5, 0.5]], [[0.3, 0.7], [0.4, 0.6]]])  # p_i(s' | s, a): the source dynamics
+
+
+def exact_values() -> tuple[np.ndarray, np.ndarray]:
+    """Finite-horizon V_t(s), Q_t(s, a) of pi under p_j, t = 0..H (V_H = 0), by backward induction."""
+    v = np.zeros((H + 1, 2))
+    q = np.zeros((H, 2, 2))
+    for t in range(H - 1, -1, -1):
+        q[t] = R + GAMMA * P_J @ v[t + 1]
+        v[t] = (PI * q[t]).sum(1)
+    return v, q
+
+
+def sample_source(n: int, rng: np.random.Generator) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """``n`` trajectories of length H from s_0 = 0 under (mu, p_i): states [n, H + 1], actions [n, H]."""
+    s = np.zeros((n, H + 1), np.int64)
+    a = np.zeros((n, H), np.int64)
+    for t in range(H):
+        a[:, t] = (rng.random(n) < MU[s[:, t], 1]).astype(np.int64)
+        s[:, t + 1] = (rng.random(n) < P_I[s[:, t], a[:, t], 1]).astype(np.int64)
+    return s, a, np.zeros(n)
+
+
+def _dr_inputs(s, a, q_offset=0.0):
+    v, q = exact_values()
+    n = s.shape[0]
+    t = np.arange(H)[None, :]
+    v_s = v[t, s[:, :H]]
+    q_sa = q[t, s[:, :H], a] + q_offset
+    r = R[s[:, :H], a]
+    rho_pi = PI[s[:, :H], a] / MU[s[:, :H], a]
+    rho_d = P_J[s[:, :H], a, s[:, 1:]] / P_I[s[:, :H], a, s[:, 1:]]
+    as_t = {
+        k: torch.as_tensor(x, dtype=torch.float64) for k, x in dict(v=v_s, q=q_sa, r=r, rp=rho_pi, rd=rho_d).items()
+    }
+    zeros = torch.zeros(n, H, dtype=torch.float64)
+    valid = torch.ones(n, H, dtype=torch.bool)
+    return v, as_t, zeros, valid
+
+
+@pytest.mark.parametrize("q_offset", [0.0, 0.7])
+def test_dr_target_is_unbiased_with_true_ratios(q_offset):
+    """With the true policy and dynamics ratios the DR estimate of V_j(s_0) is unbiased, with the exact Q and
+    (doubly robust) with a wrong one; Monte-Carlo over 200k source trajectories, within 4 standard errors."""
+    s, a, _ = sample_source(200_000, np.random.default_rng(0))
+    v, x, zeros, valid = _dr_inputs(s, a, q_offset)
+    v_s = x["v"] + q_offset  # V = E_pi[Q]: the offset moves both (a consistent, wrong model)
+    tail = torch.zeros(s.shape[0], dtype=torch.float64)  # V_H = 0: the horizon ends the task
+    out = backward_targets("dr", v_s, x["q"], tail, x["r"], x["rp"], x["rd"], zeros, valid, GAMMA)
+    est = out[:, 0].numpy()
+    se = est.std() / math.sqrt(est.size)
+    assert abs(est.mean() - v[0, 0]) < 4 * se, (est.mean(), v[0, 0], se)
+    # and the naive estimate that ignores the dynamics ratio is biased here (the test can fail)
+    naive = backward_targets("dr", v_s, x["q"], tail, x["r"], x["rp"], torch.ones_like(x["rd"]), zeros, valid, GAMMA)
+    if q_offset:
+        assert abs(naive[:, 0].numpy().mean() - v[0, 0]) > 10 * se
+
+
+def test_is_target_is_unbiased_on_a_bandit():
+    """One-step episodes ending in a terminal: the IS target rho_pi * r is unbiased for E_pi[r]."""
+    rng = np.random.default_rng(1)
+    mu, pi, r = np.array([0.5, 0.3, 0.2]), np.array([0.1, 0.2, 0.7]), np.array([1.0, -2.0, 3.0])
+    n = 200_000
+    a = rng.choice(3, size=n, p=mu)
+    lr, lo, hi = policy_log_ratio(torch.as_tensor(np.log(pi[a])), torch.as_tensor(np.log(mu[a])), -20.0, 20.0)
+    assert not lo.any() and not hi.any()
+    one = torch.ones(n, 1, dtype=torch.float64)
+    est = backward_targets(
+        "is",
+        one * 0,
+        one * 0,
+        one[:, 0] * 0,
+        torch.as_tensor(r[a])[:, None],
+        lr.exp()[:, None],
+        one,
+        one,
+        one.bool(),
+        0.9,
+    )[:, 0].numpy()
+    assert abs(est.mean() - (pi * r).sum()) < 4 * est.std() / math.sqrt(n)
+    assert abs(r[a].mean() - (pi * r).sum()) > 0.5  # unweighted rewards would be far off
+
+
+def test_dr_reduces_to_the_td_target_when_the_ratios_are_one():
+    """rho_pi = rho_d = 1 and a Bellman-consistent Q (Q = r + gamma V(s')): every bootstrap is V(s'), PEARL's TD
+    target; and a one-step cut trajectory bootstraps from V(s_1) whatever Q is."""
+    g = torch.Generator().manual_seed(0)
+    p, length = 5, 4
+    v_all = torch.randn(p, length + 1, generator=g, dtype=torch.float64)
+    r = torch.randn(p, length, generator=g, dtype=torch.float64)
+    q = r + 0.95 * v_all[:, 1:]
+    one, zero = torch.ones(p, length, dtype=torch.float64), torch.zeros(p, length, dtype=torch.float64)
+    valid = torch.ones(p, length, dtype=torch.bool)
+    out = backward_targets("dr", v_all[:, :-1], q, v_all[:, -1], r, one, one, zero, valid, 0.95)
+    torch.testing.assert_close(out, v_all)
+    q_any = torch.randn(p, 1, generator=g, dtype=torch.float64)
+    out1 = backward_targets(
+        "dr", v_all[:, :1], q_any, v_all[:, 1], r[:, :1], one[:, :1], one[:, :1], zero[:, :1], valid[:, :1], 0.95
+    )
+    torch.testing.assert_close(out1[:, 1], v_all[:, 1])
+
+
+def test_backward_targets_by_hand_terminal_cut_and_padding():
+    """Hand-computed: a 2-step trajectory cut by the time limit (tail V(s_2) = 10), and a 1-step trajectory that
+    ends in a true terminal (padded to 2 steps): after the terminal nothing is bootstrapped."""
+    gamma = 0.5
+    v = torch.tensor([[1.0, 2.0], [3.0, 0.0]])
+    q = torch.tensor([[1.5, 2.5], [4.0, 0.0]])
+    r = torch.tensor([[1.0, 1.0], [2.0, 0.0]])
+    rp = torch.tensor([[0.5, 2.0], [0.25, 1.0]])
+    rd = torch.tensor([[0.8, 0.6], [0.9, 1.0]])
+    done = torch.tensor([[0.0, 0.0], [1.0, 0.0]])
+    valid = torch.tensor([[True, True], [True, False]])
+    tail = torch.tensor([10.0, 7.0])
+    out = backward_targets("dr", v, q, tail, r, rp, rd, done, valid, gamma)
+    v1 = 2.0 + 2.0 * (1.0 + 0.5 * 0.6 * 10.0 - 2.5)  # 5.0
+    v0 = 1.0 + 0.5 * (1.0 + 0.5 * 0.8 * v1 - 1.5)  # 1.75
+    w0 = 3.0 + 0.25 * (2.0 + 0.0 - 4.0)  # 2.5: the terminal stops the bootstrap
+    torch.testing.assert_close(out, torch.tensor([[v0, v1, 10.0], [w0, 7.0, 7.0]]))
+    out_is = backward_targets("is", v, q, tail, r, rp, rd, done, valid, gamma)
+    i1 = 2.0 * (1.0 + 0.5 * 0.6 * 10.0)
+    torch.testing.assert_close(out_is[:, :2], torch.tensor([[0.5 * (1.0 + 0.5 * 0.8 * i1), i1], [0.25 * 2.0, 7.0]]))
+
+
+def test_rho_var_and_discounted_returns_by_hand():
+    # Eq. 10: (rho_pi gamma V(s') - V(s)) / (gamma rho_pi V~(s'))
+    got = rho_var(torch.tensor(0.5), torch.tensor(1.0), torch.tensor(4.0), torch.tensor(2.0), 0.9)
+    assert float(got) == pytest.approx((0.5 * 0.9 * 4.0 - 1.0) / (0.9 * 0.5 * 2.0))
+    rew = np.array([[1.0, 2.0, 4.0]])
+    assert discounted_returns(rew, np.array([[True, True, False]]), 0.5)[0] == pytest.approx(1.0 + 1.0)
+
+
+# ----------------------------------------------------------------------------------------- weights
+
+
+def test_stored_action_has_log_ratio_zero_under_its_own_behaviour_distribution():
+    """Episodes collected by PEARL's policy: the stored log-probability and pre-tanh action give log rho_pi = 0
+    under the latent they were collected with (saturated actions included), and not under another latent."""
+    cfg = apply_overrides(make_config("point-robot-far", algo="drat"), {**TINY, "device": "cpu"})
+    tr = Trainer.create(cfg)
+    with torch.no_grad():  # a policy wide enough to saturate some actions
+        tr.agent.policy.log_std_head.bias.fill_(1.5)
+    z = torch.randn(3, tr.agent.latent_dim, generator=torch.Generator().manual_seed(0))
+    eps = rollout(tr.envs.get(3), tr.agent, tr.split.train[:3], z, tr.family.horizon, tr.act_rng)
+    assert (np.abs(eps.action) == 1.0).any(), "the premise: some actions are saturated in float32"
+    obs, pre = torch.from_numpy(eps.obs), torch.from_numpy(eps.pre_tanh)
+    zz = z[:, None, :].expand(3, tr.family.horizon, -1)
+    with torch.no_grad():
+        lr, lo, hi = policy_log_ratio(tr.agent.log_prob(obs, zz, pre), torch.from_numpy(eps.log_prob), -20.0, 2.3)
+        other = tr.agent.log_prob(obs, zz + 3.0, pre) - torch.from_numpy(eps.log_prob)
+    torch.testing.assert_close(lr, torch.zeros_like(lr), atol=1e-4, rtol=0)
+    assert not lo.any() and not hi.any()
+    assert other.abs().max() > 1e-3
+
+
+def test_policy_log_ratio_clamps_and_reports():
+    lr, lo, hi = policy_log_ratio(torch.tensor([0.0, -50.0, 5.0]), torch.tensor([0.0, 0.0, 0.0]), -20.0, math.log(10))
+    torch.testing.assert_close(lr, torch.tensor([0.0, -20.0, math.log(10)]))
+    assert lo.tolist() == [False, True, False] and hi.tolist() == [False, False, True]
+
+
+def test_dynamics_log_ratio_closed_form():
+    """log N(s'; mu, sd) - log N(s'; s', sigma) per the paper's Alg. 1, line 10 (NumPy closed form)."""
+    mu, sd, s1 = np.array([0.1, -0.2, 0.4]), np.array([0.5, 0.2, 1.0]), np.array([0.3, 0.1, 0.0])
+    logn = (-0.5 * ((s1 - mu) / sd) ** 2 - np.log(sd) - 0.5 * np.log(2 * np.pi)).sum()
+    log_p = torch.tensor(logn)
+    log_std = torch.as_tensor(np.log(sd))
+    s1_t = torch.as_tensor(s1)
+    model_sigma = float(dynamics_log_ratio(log_p, log_std, s1_t, None, per_dim=False))
+    assert model_sigma == pytest.approx(-0.5 * (((s1 - mu) / sd) ** 2).sum())
+    fixed = float(dynamics_log_ratio(log_p, log_std, s1_t, 0.3, per_dim=False))
+    assert fixed == pytest.approx(logn + 3 * (np.log(0.3) + 0.5 * np.log(2 * np.pi)))
+    assert float(dynamics_log_ratio(log_p, log_std, s1_t, 0.3, per_dim=True)) == pytest.approx(fixed / 3)
+
+
+# ----------------------------------------------------------------------------------------- selection
+
+
+def test_air_assignment_matches_a_hand_table():
+    """3 candidates (collected in tasks 0, 1, 2) x 3 tasks, plus 2 cached return vectors.
+
+    Reference set = the 3 candidates + the cache; percentile = share of the 5 reference returns strictly below:
+
+    ==========  =======  =======  =======  ==========================================================
+    candidate   task 0   task 1   task 2   assigned
+    ==========  =======  =======  =======  ==========================================================
+    0 (own 0)   4/5      3/5      1/5      task 1 (highest percentile among the other tasks)
+    1 (own 1)   3/5      4/5      3/5      task 2 (tie 3/5 with task 0; return 7 > 1)
+    2 (own 2)   0/5      0/5      4/5      task 0 or 1 (tie in percentile and return: uniform)
+    ==========  =======  =======  =======  ==========================================================
+    """
+    cand = np.array([[9.0, 0.5, 4.0], [1.0, 9.0, 7.0], [0.0, 0.0, 9.0]])
+    cache = np.array([[0.2, 0.4, 1.0], [0.5, 0.3, 6.0]])
+    source = np.array([0, 1, 2])
+    reference = np.concatenate([cand, cache])
+    pct_table = np.array([[4, 3, 1], [3, 4, 3], [0, 0, 4]]) / 5
+    seen = set()
+    for seed in range(20):
+        tgt, pct = air_assign(cand, source, reference, np.random.default_rng(seed))
+        np.testing.assert_allclose(pct, pct_table)
+        assert tgt[:2].tolist() == [1, 2]
+        seen.add(int(tgt[2]))
+    assert seen == {0, 1}
+
+
+def test_top_return_assignment_by_hand():
+    """Every target gets the k best trajectories of the other tasks: returns 3, 7, 5 in tasks 0, 1, 2."""
+    cand, tgt = top_return_assign(np.array([3.0, 7.0, 5.0]), np.array([0, 1, 2]), 3, 1)
+    assert sorted(zip(tgt.tolist(), cand.tolist(), strict=True)) == [(0, 1), (1, 2), (2, 1)]
+    cand, tgt = top_return_assign(np.array([3.0, 7.0, 5.0]), np.array([0, 1, 2]), 3, 2)
+    assert sorted(zip(tgt.tolist(), cand.tolist(), strict=True)) == [(0, 1), (0, 2), (1, 0), (1, 2), (2, 0), (2, 1)]
+
+
+# ----------------------------------------------------------------------------------------- the model
+
+
+def test_dynamics_model_learns_each_tasks_own_dynamics():
+    """Three linear-Gaussian tasks s' = s + A_i a + 0.15 eps: the per-task heads reach the true NLL on held-out
+    data, each head is worse on another task's data, and a state_dict round trip keeps the densities."""
+    g = torch.Generator().manual_seed(0)
+    n_tasks, b, d = 3, 128, 2
+    gain, noise = torch.tensor([1.5, -3.0, 6.0]), 0.15  # state changes of scale ~4: the normaliser matters
+
+    def batch():
+        s = torch.randn(n_tasks, b, d, generator=g)
+        act = torch.rand(n_tasks, b, 1, generator=g) * 2 - 1
+        return s, act, s + gain[:, None, None] * act + noise * torch.randn(n_tasks, b, d, generator=g)
+
+    m = TaskDynamicsModel(n_tasks, d, 1, (32,), 1e-2, torch.device("cpu"), g)
+    ids = torch.arange(n_tasks)
+    for _ in range(300):
+        m.train_step(ids, *batch())
+    s, act, s1 = batch()
+    true_nll = d * (0.5 + math.log(noise) + 0.5 * math.log(2 * math.pi))  # E[-log N(x; mu, noise^2)] per dim
+    nll = m.per_task_nll(ids, s, act, s1, torch.ones(n_tasks, b))
+    assert (nll - true_nll).abs().max() < 0.25, (nll, true_nll)
+    swapped = m.per_task_nll(ids.roll(1), s, act, s1, torch.ones(n_tasks, b))
+    assert (swapped > nll + 5).all()
+    fresh = TaskDynamicsModel(n_tasks, d, 1, (32,), 1e-2, torch.device("cpu"), torch.Generator().manual_seed(9))
+    fresh.load_state_dict(m.state_dict())
+    torch.testing.assert_close(fresh.log_prob(ids, s, act, s1), m.log_prob(ids, s, act, s1))
+
+
+# ----------------------------------------------------------------------------------------- the pipeline
+
+
+def _trainer(algo: str, family: str = "point-robot-far", **extra: str) -> Trainer:
+    cfg = apply_overrides(make_config(family, algo=algo), {**TINY, "device": "cpu", **extra})
+    tr = Trainer.create(cfg)
+    tr.collect_iteration()
+    return tr
+
+
+@pytest.mark.parametrize("algo", ["drat", "ist", "air"])
+def test_own_rows_keep_pearls_target_and_transferred_rows_are_relabelled(algo):
+    """A meta-batch: the own-task rows are exactly PEARL's draw (same stream) with no bootstrap; the transferred
+    rows are another task's transitions with rewards recomputed under the slot's task, and (DRaT, IST) a finite
+    bootstrap. The context is PEARL's own-task context."""
+    tr = _trainer(algo, **{"relabel.mix_ratio": "0.5", "reward.rl": "dense"})  # dense: every task's reward differs
+    pearl = _trainer("pearl", **{"reward.rl": "dense"})
+    ids = np.array([0, 1, 2, 3])
+    batch, info = tr.relabeler.sample(ids, np.random.default_rng(5), 0)
+    ref, _ = pearl.relabeler.sample(ids, np.random.default_rng(5), 0)
+    n_mix = tr.cfg.collect.batch_size // 2
+    got = batch.rl
+    recv = np.flatnonzero(~np.all(got.obs == ref.rl.obs, axis=(1, 2)))
+    assert recv.size and info["relabel/n_transferred"] > 0
+    np.testing.assert_array_equal(got.obs[:, n_mix:], ref.rl.obs[:, n_mix:])
+    np.testing.assert_array_equal(batch.context.obs, ref.context.obs)
+    tasks = tr.split.train[ids]
+    want = tr.family.reward(tasks[:, None], got.obs, got.action, got.next_obs, tr.cfg.reward.rl)
+    np.testing.assert_allclose(got.reward, want, atol=1e-6)
+    if algo == "air":
+        assert got.bootstrap is None
+    else:
+        assert np.isnan(got.bootstrap[:, n_mix:]).all()
+        assert np.isfinite(got.bootstrap[recv, :n_mix]).all()
+        assert np.isnan(got.bootstrap[np.setdiff1d(ids, recv)]).all()
+        assert all(k.startswith("relabel/") for k in info)
+
+
+def test_nothing_transferred_is_pearl(tmp_path):
+    """mix_ratio = 0: every PEARL column of progress.csv is identical to PEARL's run (the strategy's selection and
+    its model use streams of their own)."""
+    base = {**TINY, "reward.rl": "sparse", "reward.context": "sparse", "reward.eval": "sparse", "tensorboard": "false"}
+    train(apply_overrides(make_config("point-robot", algo="pearl"), base), run_dir=tmp_path / "p", quiet=True)
+    cfg = apply_overrides(make_config("point-robot", algo="drat"), {**base, "relabel.mix_ratio": "0"})
+    train(cfg, run_dir=tmp_path / "d", quiet=True)
+    rows = {}
+    for name in ("p", "d"):
+        with (tmp_path / name / "progress.csv").open() as f:
+            rows[name] = list(csv.DictReader(f))
+    keys = [k for k in rows["p"][0] if not k.startswith("time/")]
+    assert [{k: r[k] for k in keys} for r in rows["p"]] == [{k: r[k] for k in keys} for r in rows["d"]]
+    assert "relabel/model_nll" in rows["d"][0] and rows["d"][-1]["relabel/model_nll"] != ""
+
+
+def test_dynamics_only_family_uses_top_return_selection():
+    """On the faithful point-robot-params setting (one goal, dense reward) every task's reward is the same, so
+    the automatic selection transfers the highest-return trajectories without relabelling."""
+    tr = _trainer("drat", "point-robot-params", **{"env.params": '{"fixed_goal": [0.0, 1.0]}'})
+    _, info = tr.relabeler.sample(np.array([0, 1]), np.random.default_rng(0), 0)
+    assert tr.relabeler.shared_reward is True and info["relabel/selection_top_return"] == 1.0
+    tr2 = _trainer("drat", "point-robot-params")
+    tr2.relabeler.sample(np.array([0, 1]), np.random.default_rng(0), 0)
+    assert tr2.relabeler.shared_reward is False
+
+
+@pytest.mark.parametrize(
+    ("key", "value"),
+    [
+        ("relabel.mix_ratio", "1.5"),
+        ("relabel.sigma", "0"),
+        ("relabel.log_ratio_max", "-1"),
+        ("relabel.select_every", "0"),
+        ("relabel.selection", "best"),
+        ("relabel.model_hidden", "(0,)"),
+    ],
+)
+def test_bad_settings_are_config_errors(key, value):
+    with pytest.raises(ConfigError, match=key.split(".")[1]):
+        validate(apply_overrides(make_config("point-robot-far", algo="drat"), {key: value}))
+
+
+def test_floor_statistics_keep_clip_and_drop_by_hand():
+    """Eq. 10's values enter rho_d^l clipped to [0, 1]; padded, terminal, non-finite and V~(s') ~ 0 steps are
+    dropped. Kept here: 0.5, -2 -> 0, 4 -> 1 (mean 0.5)."""
+    rv = torch.tensor([[0.5, -2.0, 4.0, float("nan"), 0.7, 0.9, 0.2]])
+    vt = torch.tensor([[1.0, 1.0, 1.0, 1.0, 0.0, 1.0, 1.0]])
+    valid = torch.tensor([[True, True, True, True, True, True, False]])
+    done = torch.tensor([[0.0, 0.0, 0.0, 0.0, 0.0, 1.0, 0.0]])
+    total, count = floor_statistics(rv, vt, valid, done)
+    assert (total, count) == (pytest.approx(1.5), 3)
+
+
+def test_transferred_rows_bootstrap_from_the_next_step_and_weights_are_floored(monkeypatch):
+    """Plumbing of the mixing: ``backward_targets`` is replaced by a stub whose column t of pair p is
+    1000 p + t, so every transferred row says which pair and which step's bootstrap it got; that row must be
+    step t - 1 of the pair's trajectory (bootstrap = V~(s_{t+1})), in the pair's slot. The stub also records the
+    dynamics weights: at least the floor everywhere, the model's ratio above it, rewards scaled."""
+    tr = _trainer("drat", **{"relabel.mix_ratio": "0.5", "relabel.select_every": "1000", "reward.rl": "dense"})
+    strat = tr.relabeler
+    ids = np.array([0, 1, 2, 3, 0])
+    strat.sample(ids, np.random.default_rng(3), 0)  # selects; later calls keep this selection
+    sel = strat.selection
+    pairs = [(s, m) for s in range(len(ids)) for m in np.flatnonzero(sel.target == ids[s])]
+    traj = np.array([m for _, m in pairs])
+    heads = torch.as_tensor(ids[[s for s, _ in pairs]])
+    obs, act, nxt = (torch.as_tensor(getattr(sel.batch, k)[traj]) for k in ("obs", "action", "next_obs"))
+    with torch.no_grad():
+        pred = strat.model.net.predict(heads, obs, act)
+    zsq = (((nxt - pred.mean) / pred.log_std.exp()) ** 2).numpy()
+    ratio = np.exp(-0.5 * zsq.sum(-1) / zsq.shape[-1])  # the model's per-dimension ratio, by hand
+    valid = sel.valid[traj]
+    floor = float(np.median(ratio[valid]))
+    strat.floor = floor
+    seen = {}
+
+    def stub(target, v_s, q_sa, tail, reward, rho_pi, rho_d, done, valid, gamma):
+        seen.update(reward=reward.clone(), rho_d=rho_d.clone())
+        p, length = reward.shape
+        return (1000.0 * torch.arange(p)[:, None] + torch.arange(length + 1)[None, :]).to(reward.dtype)
+
+    monkeypatch.setattr(drat_mod, "backward_targets", stub)
+    batch, _ = strat.sample(ids, np.random.default_rng(4), 0)
+    boot = batch.rl.bootstrap
+    rows = np.argwhere(np.isfinite(boot))
+    assert rows.size
+    for s, b in rows:
+        p, t1 = divmod(int(round(boot[s, b])), 1000)
+        slot, m = pairs[p]
+        assert slot == s
+        np.testing.assert_array_equal(batch.rl.obs[s, b], sel.batch.obs[m, t1 - 1])
+        np.testing.assert_array_equal(batch.rl.next_obs[s, b], sel.batch.next_obs[m, t1 - 1])
+    # the weights: the model's ratio, floored
+    np.testing.assert_allclose(seen["rho_d"].numpy()[valid], np.maximum(ratio, floor)[valid], rtol=1e-5)
+    assert (ratio[valid] < floor).any()
+    np.testing.assert_allclose(seen["reward"].numpy(), tr.cfg.agent.reward_scale * sel.batch.reward[traj], rtol=1e-6)
