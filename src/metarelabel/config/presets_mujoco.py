@@ -198,6 +198,27 @@ def point_robot_params_fast(cfg: RunConfig) -> RunConfig:
     )
 
 
+DRAT_DENSE_GOAL: tuple[float, float] = (0.0, 1.0)
+"""The one goal of DRaT's dense Point-Robot-Params (the apex of PEARL's goal half-circle; the paper gives none)."""
+_DENSE: dict[str, Any] = {"rl": "dense", "context": "dense", "eval": "dense"}
+
+
+def _dynamics_only(cfg: RunConfig) -> RunConfig:
+    """DRaT's Fig. 3 setting of Point-Robot-Params: only the dynamics vary (one fixed goal), dense reward."""
+    return _set(cfg, env={"params": {**cfg.env.params, "fixed_goal": DRAT_DENSE_GOAL}}, reward=_DENSE)
+
+
+def point_robot_params_dense_paper(cfg: RunConfig) -> RunConfig:
+    """DRaT's dense-family Point-Robot-Params (§5.2, Fig. 3): ``paper``'s protocol with one fixed goal
+    (:data:`DRAT_DENSE_GOAL`) and dense reward for RL, context and evaluation; only mass and damping vary."""
+    return _dynamics_only(point_robot_params_paper(cfg))
+
+
+def point_robot_params_dense_fast(cfg: RunConfig) -> RunConfig:
+    """CPU-sized :func:`point_robot_params_dense_paper`: ``fast``'s sizes, one fixed goal, dense reward."""
+    return _dynamics_only(point_robot_params_fast(cfg))
+
+
 def wheeled_goal_paper(cfg: RunConfig) -> RunConfig:
     """HTR's sparse wheeled robot (PEARL-sparse baseline): oyster has no wheeled config and HTR uses "all other
     PEARL hyperparameters as in the PEARL baselines", so ``ant-goal-semicircle``'s deltas (ant-goal's, meta-batch
@@ -318,7 +339,12 @@ MUJOCO_PRESETS: dict[str, dict[str, Preset]] = {
     "hopper-params": {"paper": hopper_params_paper, "fast": hopper_params_fast},
     "walker2d-params": {"paper": walker2d_params_paper, "fast": walker2d_params_fast},
     "ant-goal-params-sparse": {"paper": ant_goal_params_sparse_paper, "fast": ant_goal_params_sparse_fast},
-    "point-robot-params": {"paper": point_robot_params_paper, "fast": point_robot_params_fast},
+    "point-robot-params": {
+        "paper": point_robot_params_paper,
+        "fast": point_robot_params_fast,
+        "dense": point_robot_params_dense_paper,
+        "dense-fast": point_robot_params_dense_fast,
+    },
     "wheeled-goal": {"paper": wheeled_goal_paper, "fast": wheeled_goal_fast},
     "reacher3d-goal-params": {"paper": reacher3d_goal_params_paper, "fast": reacher3d_goal_params_fast},
     "humanoid-goal-params-sparse": {
@@ -326,4 +352,5 @@ MUJOCO_PRESETS: dict[str, dict[str, Preset]] = {
         "fast": humanoid_goal_params_sparse_fast,
     },
 }
-"""Family -> ``{"paper": fn, "fast": fn}``, merged into :data:`metarelabel.config.presets.PRESETS`."""
+"""Family -> ``{"paper": fn, "fast": fn}`` (``point-robot-params`` also ``dense``, ``dense-fast``: DRaT's dense family),
+merged into :data:`metarelabel.config.presets.PRESETS`."""

@@ -105,7 +105,7 @@ class DRaTConfig(TransferConfig):
     """Hidden widths of the dynamics model's shared trunk."""
     model_lr: float = 1e-3
     """Adam learning rate of the dynamics model."""
-    model_batch_size: int = 256
+    model_batch_size: int = 128
     """Own-task transitions per meta-batch slot in each dynamics-model step."""
     model_holdout_every: int = 10
     """Every n-th stored episode of a task (by serial number) is never trained on and gives the held-out NLL."""
@@ -342,25 +342,30 @@ class TrajectoryTransfer(Relabeler):
             self.shared_reward = all(
                 np.allclose(r, r[:, :1]) for r in (self._rewards_under(batch, tasks, k) for k in v.family.reward_kinds)
             )
-        rew = self._rewards_under(batch, tasks, v.rl_reward)  # [C, N, L]
-        returns = discounted_returns(rew, valid[:, None, :], self.gamma)  # [C, N]
         mode = self.cfg.selection
         top = mode == "top_return" or (mode == "auto" and self.shared_reward)
         pct_mean = float("nan")
-        if top:
-            own = returns[np.arange(have.size), have]
+        if top:  # one reward for every task: the own return ranks, and the stored reward is the target's
+            own = discounted_returns(batch.reward, valid, self.gamma)
             cand, tgt = top_return_assign(own, have, self.n_tasks, self.cfg.top_k)
+            relabelled = batch.reward[cand]
+            if not self.shared_reward:  # forced top_return on a family whose tasks differ: relabel anyway
+                rew = self._rewards_under(batch, tasks, v.rl_reward)
+                relabelled = rew[cand, tgt]
         else:
+            rew = self._rewards_under(batch, tasks, v.rl_reward)  # [C, N, L]
+            returns = discounted_returns(rew, valid[:, None, :], self.gamma)  # [C, N]
             reference = np.concatenate([returns, self.cache], 0)
             tgt, pct = air_assign(returns, have, reference, self.rng)
             cand = np.arange(have.size)
             pct_mean = float(pct[cand, tgt].mean())
             self.cache = np.concatenate([returns, self.cache], 0)[: self.cfg.air_cache_size]
+            relabelled = rew[cand, tgt]
         self._last_select_info = {"relabel/air_percentile": pct_mean, "relabel/selection_top_return": float(top)}
         sel_batch = Transitions(
             obs=batch.obs[cand],
             action=batch.action[cand],
-            reward=rew[cand, tgt] * valid[cand],
+            reward=relabelled * valid[cand],
             next_obs=batch.next_obs[cand],
             terminated=batch.terminated[cand],
             truncated=batch.truncated[cand],
