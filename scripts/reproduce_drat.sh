@@ -1,0 +1,35 @@
+#!/usr/bin/env bash
+# Regenerates docs/results/drat.md: DRaT, IST, AIR and PEARL on DRaT's dense family (point-robot-params in the
+# paper's setting, hopper-params) and sparse family (the 3-D reacher), plus the rho_pi (Fig. 4) and value-error
+# (Fig. 5) curves of one DRaT run.
+#
+#   DRAT_ITERS=N      meta-training iterations of every run (default: the presets' own, 40 / 60 / 60)
+#   DRAT_PARTS="..."  which sweeps to run (default "point-robot-dense hopper reacher3d")
+#   DRAT_WORKERS=N    parallel runs (default 2)
+#
+# The results page states which parts ran at which budget. Rerunning resumes: finished runs are skipped and
+# interrupted ones continue from their checkpoints (a changed DRAT_ITERS starts new run directories).
+set -euo pipefail
+cd "$(dirname "$0")/.."
+export PYTHONPATH="$PWD/src${PYTHONPATH:+:$PYTHONPATH}"
+PY=.venv/bin/python
+PARTS=${DRAT_PARTS:-"point-robot-dense hopper reacher3d"}
+WORKERS=${DRAT_WORKERS:-2}
+SPECS=runs/drat/specs
+mkdir -p "$SPECS"
+for part in $PARTS; do
+  case $part in
+    point-robot-dense) spec=drat_point_robot_dense ;;
+    hopper) spec=drat_hopper ;;
+    reacher3d) spec=drat_reacher3d ;;
+    *) echo "unknown part $part (point-robot-dense, hopper, reacher3d)" >&2; exit 2 ;;
+  esac
+  src=examples/sweeps/$spec.toml
+  if [[ -n "${DRAT_ITERS:-}" ]]; then  # the same spec with fewer iterations, under its own root
+    sed -e "s|^root = \"\(.*\)\"|root = \"\1-it$DRAT_ITERS\"|" -e "s|^\[overrides\]|[overrides]\n\"collect.num_iterations\" = $DRAT_ITERS|" \
+      "$src" > "$SPECS/$spec.toml"
+    src=$SPECS/$spec.toml
+  fi
+  /usr/bin/time -f "$spec: %e s wall" nice .venv/bin/metarelabel sweep "$src" --workers "$WORKERS"
+done
+$PY scripts/drat_results.py --iters "${DRAT_ITERS:-preset}" --parts $PARTS -o docs/results/drat.md
