@@ -406,12 +406,12 @@ def test_transferred_rows_bootstrap_from_the_next_step_and_weights_are_floored(m
     seen = {}
 
     def stub(target, v_s, q_sa, tail, reward, rho_pi, rho_d, done, valid, gamma):
-        seen.update(reward=reward.clone(), rho_d=rho_d.clone())
+        seen.update(reward=reward.clone(), rho_d=rho_d.clone(), rho_pi=rho_pi.clone(), valid=valid.clone())
         p, length = reward.shape
         return (1000.0 * torch.arange(p)[:, None] + torch.arange(length + 1)[None, :]).to(reward.dtype)
 
     monkeypatch.setattr(drat_mod, "backward_targets", stub)
-    batch, _ = strat.sample(ids, np.random.default_rng(4), 0)
+    batch, info = strat.sample(ids, np.random.default_rng(4), 0)
     boot = batch.rl.bootstrap
     rows = np.argwhere(np.isfinite(boot))
     assert rows.size
@@ -421,6 +421,9 @@ def test_transferred_rows_bootstrap_from_the_next_step_and_weights_are_floored(m
         assert slot == s
         np.testing.assert_array_equal(batch.rl.obs[s, b], sel.batch.obs[m, t1 - 1])
         np.testing.assert_array_equal(batch.rl.next_obs[s, b], sel.batch.next_obs[m, t1 - 1])
+    # the policy weight is truncated at rho_pi_max = 1 (the premise: some ratios are above it)
+    assert info["relabel/rho_pi_truncated"] > 0
+    assert (seen["rho_pi"][seen["valid"]] <= 1.0).all()
     # the weights: the model's ratio, floored
     np.testing.assert_allclose(seen["rho_d"].numpy()[valid], np.maximum(ratio, floor)[valid], rtol=1e-5)
     assert (ratio[valid] < floor).any()

@@ -25,10 +25,11 @@ All three share one pipeline (``docs/drat.md``; REFERENCE Part B §2 and §4):
 
    ``rho_pi(t) = pi(a_t | s_t, z_j) / mu(a_t | s_t)``, in log space from the stored behaviour log-probability (or
    re-evaluated under the current policy with the source task's latent, ``relabel.behaviour``), the log clamped to
-   ``[log_ratio_min, log_ratio_max]``. ``rho_d(t) = max(p_psi^j(s_{t+1} | s_t, a_t) / N(s_{t+1}; s_{t+1}, sigma),
-   rho_d^l)`` from the learned dynamics model (``models/dynamics.py``), whose ``sigma`` is by default the model's
-   own predicted standard deviation, so that ``rho_d = exp(-0.5 ||(s' - mu_j) / sigma_j||^2 / d)`` (the log
-   divided by the state size ``d`` with ``relabel.ratio_per_dim``). The floor ``rho_d^l`` is re-estimated once
+   ``[log_ratio_min, log_ratio_max]``, then truncated at ``relabel.rho_pi_max`` (1; the paper: untruncated).
+   ``rho_d(t) = max(p_psi^j(s_{t+1} | s_t, a_t) / N(s_{t+1}; s_{t+1}, sigma), rho_d^l)`` from the learned
+   dynamics model (``models/dynamics.py``), whose ``sigma`` is by default the model's own predicted standard
+   deviation, so that ``rho_d = exp(-0.5 ||(s' - mu_j) / sigma_j||^2 / d)`` (the log divided by the state size
+   ``d`` with ``relabel.ratio_per_dim``). The floor ``rho_d^l`` is re-estimated once
    per iteration (epoch) as the mean of Eq. 10's ``rho_var`` over the previous epoch's transferred transitions,
    each clipped to ``[0, 1]``.
 
@@ -95,7 +96,10 @@ class DRaTConfig(TransferConfig):
     log_ratio_min: float = -20.0
     """Lower clamp of log rho_pi and log rho_d (numerical safety; the clip rate is logged)."""
     log_ratio_max: float = math.log(10.0)
-    """Upper clamp of log rho_pi and log rho_d."""
+    """Upper clamp of log rho_pi and log rho_d (numerical safety)."""
+    rho_pi_max: float = 1.0
+    """Truncation of the policy weight used in the target, rho_pi <- min(rho_pi, rho_pi_max) (as Retrace's c); the
+    paper uses the untruncated ratio (10 = only the numerical clamp). docs/drat.md has the measurement behind 1."""
     behaviour: Literal["stored", "current"] = "stored"
     """mu(a|s): the log-probability stored at collection (the true behaviour policy), or the current policy
     re-evaluated with a latent inferred from the source task's context (Alg. 1's literal pi_theta(a|s, z_i))."""
@@ -118,6 +122,7 @@ class DRaTConfig(TransferConfig):
                 f"log_ratio_min, log_ratio_max: need log_ratio_min < 0 <= log_ratio_max, got "
                 f"{self.log_ratio_min!r}, {self.log_ratio_max!r}"
             )
+        positive("rho_pi_max", self.rho_pi_max)
         if self.behaviour not in ("stored", "current"):
             raise ConfigError(f"behaviour: must be stored or current, got {self.behaviour!r}")
         in_unit_interval("rho_d_floor_init", self.rho_d_floor_init)
@@ -527,6 +532,7 @@ class DoublyRobustTransfer(TrajectoryTransfer):
         "relabel/rho_pi_mean",
         "relabel/rho_pi_clip_low",
         "relabel/rho_pi_clip_high",
+        "relabel/rho_pi_truncated",
         "relabel/rho_d_mean",
         "relabel/rho_d_floored",
         "relabel/rho_d_clip",
@@ -637,7 +643,8 @@ class DoublyRobustTransfer(TrajectoryTransfer):
             z_src = agent.infer(sctx.to_torch(dev)).sample(self.ctx.torch_rng)
             mu = agent.log_prob(obs, z_src[:, None, :].expand(p, length, -1), pre)
         lr_pi, lo_pi, hi_pi = policy_log_ratio(logp, mu, cfg.log_ratio_min, cfg.log_ratio_max)
-        rho_pi = lr_pi.exp()
+        rho_pi_full = lr_pi.exp()  # the ratio (numerically clamped): the diagnostic of the paper's Fig. 4
+        rho_pi = rho_pi_full.clamp_max(cfg.rho_pi_max)  # the weight the target uses
         # dynamics ratio under the target task's model head, floored
         heads = torch.as_tensor(task_ids[slots], device=dev)
         pred = self.model.net.predict(heads, obs, act)
@@ -666,7 +673,8 @@ class DoublyRobustTransfer(TrajectoryTransfer):
         mc = sel.mc[sel.target[traj]]
         keep = np.isfinite(mc)
         info = {
-            "relabel/rho_pi_mean": float(rho_pi[valid].mean()),
+            "relabel/rho_pi_mean": float(rho_pi_full[valid].mean()),
+            "relabel/rho_pi_truncated": float((rho_pi_full > cfg.rho_pi_max)[valid].float().mean()),
             "relabel/rho_pi_clip_low": float((lo_pi & valid).sum() / n_valid),
             "relabel/rho_pi_clip_high": float((hi_pi & valid).sum() / n_valid),
             "relabel/rho_d_mean": float(rho_d[valid].mean()),

@@ -1,0 +1,19 @@
+#!/usr/bin/env bash
+# The measurement behind relabel.rho_pi_max = 1 (docs/drat.md, "truncating rho_pi"): PEARL, DRaT with the paper's
+# untruncated policy ratio (rho_pi_max = 10, the numerical clamp only) and DRaT truncated at 1, on
+# point-robot-params dense-fast, 5 iterations x 150 gradient steps, 10 test tasks, seeds 0-2. Prints the final test
+# return of each run (about 15 min on 2 quiet cores).
+set -euo pipefail
+cd "$(dirname "$0")/.."
+export PYTHONPATH="$PWD/src${PYTHONPATH:+:$PYTHONPATH}"
+COMMON=(--family point-robot-params --preset dense-fast collect.num_iterations=5 collect.num_train_steps_per_itr=150
+  eval.every=100 eval.num_evals=1 env.n_test_tasks=10 tensorboard=false progress_bar=false device=cpu --quiet)
+for seed in 0 1 2; do
+  for variant in "pearl" "drat relabel.rho_pi_max=10" "drat"; do
+    read -r algo extra <<<"$variant"
+    dir=runs/drat/probe-truncation/${algo}${extra:+-untruncated}/s$seed
+    nice .venv/bin/metarelabel train --algo "$algo" ${extra:+"$extra"} seed=$seed "${COMMON[@]}" --run-dir "$dir" --overwrite
+    .venv/bin/python -c "import json,sys; e=json.load(open(sys.argv[1]))['summary']; print(sys.argv[2], round(e['AverageReturn_all_test_tasks'], 3))" \
+      "$dir/eval.json" "$dir"
+  done
+done
