@@ -95,3 +95,35 @@ def test_htr_finds_far_goals_that_pearl_sparse_never_reaches(tmp_path, algo, ove
     found = float(last["collect/train_tasks_found"])
     assert found >= found_threshold, f"{algo} reached {found:.1%} of the train goals (< {found_threshold:.0%})"
     assert final["eval_test/success_any"] > 0.0, f"{algo} found no held-out goal in adaptation"
+
+
+@pytest.mark.slow
+def test_drat_does_not_do_worse_than_pearl_on_the_dense_dynamics_family(tmp_path):
+    """DRaT's dense family (point-robot-params ``dense-fast``: one goal, mass and damping vary), 5 iterations x 150
+    gradient steps, seed 0: DRaT's final test return is at least PEARL's, and it adapts (the last trajectory beats
+    the prior-z first one).
+
+    Calibration (scripts/probe_drat_truncation.sh, the same budget; final test return, seeds 0/1/2): PEARL -11.3 /
+    -10.0 / -8.6, DRaT -5.9 / -7.6 / -5.3 (first trajectory -12.6 / -9.4 / -8.9); DRaT with the paper's
+    untruncated policy ratio -13.1 / -22.0 / -28.6. The test runs seed 0, where the gap is largest (5.5)."""
+    returns = {}
+    for algo in ("pearl", "drat"):
+        cfg = make_config("point-robot-params", preset="dense-fast", algo=algo, seed=0)
+        cfg = apply_overrides(
+            cfg,
+            {
+                "collect.num_iterations": "5",
+                "collect.num_train_steps_per_itr": "150",
+                "eval.every": "100",
+                "eval.num_evals": "1",
+                "env.n_test_tasks": "10",
+                "progress_bar": "false",
+                "tensorboard": "false",
+                "device": "cpu",
+            },
+        )
+        final = train(cfg, run_dir=tmp_path / algo, quiet=True).final_eval
+        returns[algo] = (final["AverageReturn_all_test_tasks"], final["eval_test/return_first"])
+    (drat, drat_first), (pearl, _) = returns["drat"], returns["pearl"]
+    assert drat >= pearl, f"DRaT {drat:.2f} < PEARL {pearl:.2f}"
+    assert drat > drat_first + 1.0, f"DRaT does not adapt: last {drat:.2f} vs first {drat_first:.2f}"
