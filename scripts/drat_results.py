@@ -1,7 +1,7 @@
 """Write docs/results/drat.md from the runs of scripts/reproduce_drat.sh.
 
-Per family: the final test return (mean over seeds, bootstrap CI) and learning curves with bands
-(``metarelabel report``), then the rho_pi curve (paper Fig. 4) and the value-error curves (Fig. 5) of DRaT's seed 0
+Per family: the final test return (mean over seeds, 95% percentile-bootstrap CI of the mean) and learning curves
+with bootstrap bands, then the rho_pi curve (paper Fig. 4) and the value-error curves (Fig. 5) of DRaT's seed 0
 on the dense point robot, and which of the paper's qualitative claims hold at this budget, computed from the table.
 Only runs that exist are reported; a part that was not run says so.
 """
@@ -10,12 +10,13 @@ from __future__ import annotations
 
 import argparse
 import csv
+import json
 import math
 from pathlib import Path
 
 import numpy as np
 
-from metarelabel.experiments.report import write_report
+from metarelabel.experiments.plot import bootstrap_ci, plot_runs
 
 PARTS = {
     "point-robot-dense": ("runs/drat/point-robot-dense", "Point-Robot-Params, dense, one goal (Fig. 3a)"),
@@ -69,22 +70,57 @@ def _figures(run: Path, out: Path) -> list[str]:
     return names
 
 
-def _final_means(report_csv: Path) -> dict[str, tuple[float, float, float, int]]:
-    out = {}
-    with report_csv.open() as f:
-        for r in csv.DictReader(f):
-            lo = float(r["return_ci_low"]) if r["return_ci_low"] else math.nan
-            hi = float(r["return_ci_high"]) if r["return_ci_high"] else math.nan
-            out[r["algo"]] = (float(r["return_mean"]), lo, hi, int(r["n_seeds"]))
-    return out
+def _table(root: Path, out: Path, part: str) -> tuple[list[str], dict[str, tuple[float, float, float, int]]]:
+    """Markdown table of the finished runs under ``root`` (``<algo>/s<seed>``), the learning-curve figure, and
+    per-algorithm ``(mean, ci_low, ci_high, n_seeds)`` of the final test return."""
+    finished: dict[str, list[Path]] = {}
+    unfinished: list[str] = []
+    for algo_dir in sorted(p for p in root.iterdir() if p.is_dir()):
+        for run in sorted(algo_dir.glob("s*")):
+            (finished.setdefault(algo_dir.name, []) if (run / "eval.json").exists() else unfinished).append(
+                run if (run / "eval.json").exists() else str(run)
+            )
+    lines = [
+        "| algorithm | seeds | final test return | 95% CI | first-trajectory return | runs |",
+        "|---|---:|---:|---|---:|---|",
+    ]
+    stats = {}
+    for algo, runs in finished.items():
+        ev = [json.loads((r / "eval.json").read_text())["summary"] for r in runs]
+        ret = np.array([e["AverageReturn_all_test_tasks"] for e in ev])
+        first = np.array([e["eval_test/return_first"] for e in ev])
+        mean, lo, hi = (float(v) for v in bootstrap_ci(ret, n_boot=10_000, rng=np.random.default_rng(0)))
+        if len(runs) < 2:
+            lo = hi = math.nan
+        stats[algo] = (mean, lo, hi, len(runs))
+        ci = f"[{lo:.2f}, {hi:.2f}]" if len(runs) > 1 else "n/a (1 seed)"
+        where = ", ".join(f"`{r}`" for r in runs)
+        lines.append(f"| {algo} | {len(runs)} | {mean:.2f} | {ci} | {first.mean():.2f} | {where} |")
+    lines.append("")
+    if unfinished:
+        lines += ["Unfinished (not in the table): " + ", ".join(f"`{u}`" for u in unfinished) + ".", ""]
+    dirs = [r for runs in finished.values() for r in runs]
+    if dirs:
+        name = f"{part}_test_return.png"
+        plot_runs(
+            dirs,
+            out / name,
+            label_by=lambda d, _cfg: d.parent.name,
+            title="test return (mean and 95% bootstrap band over seeds)",
+            ignore_keys=("seed", "relabel"),
+        )
+        lines += [f"![test return]({out.name}/{name})", ""]
+    return lines, stats
 
 
 def _claim(stats: dict[str, tuple[float, float, float, int]], a: str, b: str) -> str:
     if a not in stats or b not in stats:
         return f"{a} > {b}: not measured"
-    ma, la, ha, _ = stats[a]
-    mb, lb, hb, _ = stats[b]
-    if ma > mb and la > hb:
+    ma, la, ha, na = stats[a]
+    mb, lb, hb, nb = stats[b]
+    if min(na, nb) < 2:
+        verdict = f"{'higher' if ma > mb else 'lower'} mean, but a single seed on one side (no CI)"
+    elif ma > mb and la > hb:
         verdict = "holds (CIs disjoint)"
     elif ma > mb:
         verdict = "higher mean, CIs overlap (not resolved at this budget)"
@@ -118,11 +154,8 @@ def main() -> None:
         if part not in args.parts or not root.exists():
             lines += [f"Not run (`{root}` does not exist).", ""]
             continue
-        res = write_report([root], out_dir / part, group_by=["algo"])
-        body = res.markdown.split("\n", 2)[2]  # drop the report's own title
-        body = body.replace("](curve_", f"]({out_dir.name}/{part}/curve_")
-        lines += [body, "Qualitative claims of the paper at this budget:", ""]
-        stats = _final_means(out_dir / part / "report.csv")
+        table, stats = _table(root, out_dir, part)
+        lines += [*table, "Qualitative claims of the paper at this budget (final test return):", ""]
         lines += [f"- {_claim(stats, a, b)}" for a, b in CLAIMS[part]]
         lines.append("")
         run = root / "drat" / "s0"
