@@ -428,3 +428,16 @@ def test_transferred_rows_bootstrap_from_the_next_step_and_weights_are_floored(m
     np.testing.assert_allclose(seen["rho_d"].numpy()[valid], np.maximum(ratio, floor)[valid], rtol=1e-5)
     assert (ratio[valid] < floor).any()
     np.testing.assert_allclose(seen["reward"].numpy(), tr.cfg.agent.reward_scale * sel.batch.reward[traj], rtol=1e-6)
+
+
+def test_current_behaviour_policy_option_gives_finite_targets():
+    """``relabel.behaviour=current`` re-evaluates mu with a latent from the source task's context: the targets stay
+    finite and differ from the stored-density ones (same streams otherwise)."""
+    boots = {}
+    for behaviour in ("stored", "current"):
+        tr = _trainer("drat", **{"relabel.behaviour": behaviour, "reward.rl": "dense"})
+        batch, _ = tr.relabeler.sample(np.array([0, 1, 2, 3]), np.random.default_rng(5), 0)
+        boots[behaviour] = batch.rl.bootstrap
+    given = np.isfinite(boots["stored"])
+    assert given.any() and np.array_equal(given, np.isfinite(boots["current"]))
+    assert not np.allclose(boots["stored"][given], boots["current"][given])
