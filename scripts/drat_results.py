@@ -93,9 +93,9 @@ def _table(root: Path, out: Path, part: str) -> tuple[list[str], dict[str, tuple
         if len(runs) < 2:
             lo = hi = math.nan
         stats[algo] = (mean, lo, hi, len(runs))
-        ci = f"[{lo:.2f}, {hi:.2f}]" if len(runs) > 1 else "n/a (1 seed)"
+        ci = f"[{lo:.3f}, {hi:.3f}]" if len(runs) > 1 else "n/a (1 seed)"
         where = ", ".join(f"`{r}`" for r in runs)
-        lines.append(f"| {algo} | {len(runs)} | {mean:.2f} | {ci} | {first.mean():.2f} | {where} |")
+        lines.append(f"| {algo} | {len(runs)} | {mean:.3f} | {ci} | {first.mean():.3f} | {where} |")
     lines.append("")
     if unfinished:
         lines += ["Unfinished (not in the table): " + ", ".join(f"`{u}`" for u in unfinished) + ".", ""]
@@ -128,7 +128,7 @@ def _claim(stats: dict[str, tuple[float, float, float, int]], a: str, b: str) ->
         verdict = "does not hold (CIs disjoint, the other way)"
     else:
         verdict = "lower mean, CIs overlap (not resolved at this budget)"
-    return f"{a} > {b}: {verdict}; {a} {ma:.2f} vs {b} {mb:.2f}"
+    return f"{a} > {b}: {verdict}; {a} {ma:.3f} vs {b} {mb:.3f}"
 
 
 def main() -> None:
@@ -139,7 +139,12 @@ def main() -> None:
     args = p.parse_args()
     out_dir = args.output.with_suffix("")
     out_dir.mkdir(parents=True, exist_ok=True)
-    budget = "the presets' own iterations" if args.iters == "preset" else f"{args.iters} iterations per run"
+    budget = (
+        "the presets' own iterations"
+        if args.iters == "preset"
+        else f"{args.iters} iterations per run (the presets' own: 40 for point-robot-params dense-fast, 60 for"
+        " hopper-params and reacher3d-goal-params fast)"
+    )
     lines = [
         "# DRaT reproduction at a reduced budget",
         "",
