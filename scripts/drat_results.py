@@ -31,8 +31,19 @@ CLAIMS = {
 
 
 def _root(part: str, iters: str) -> Path:
+    """The part's sweep root for ``iters``; if that was not run, the root of another budget that was."""
     base = PARTS[part][0]
-    return Path(base if iters == "preset" else f"{base}-it{iters}")
+    want = Path(base if iters == "preset" else f"{base}-it{iters}")
+    if want.exists():
+        return want
+    others = sorted(p for p in [Path(base), *Path(base).parent.glob(Path(base).name + "-it*")] if p.exists())
+    return others[-1] if others else want
+
+
+def _iterations(root: Path) -> str:
+    """The ``collect.num_iterations`` of the runs under ``root`` (from their config.json)."""
+    found = {json.loads(c.read_text())["collect"]["num_iterations"] for c in root.rglob("config.json")}
+    return ", ".join(str(n) for n in sorted(found)) or "?"
 
 
 def _curve(run: Path, key: str) -> tuple[np.ndarray, np.ndarray]:
@@ -134,15 +145,12 @@ def _claim(stats: dict[str, tuple[float, float, float, int]], a: str, b: str) ->
 def main() -> None:
     p = argparse.ArgumentParser(description=__doc__)
     p.add_argument("--iters", default="preset", help="DRAT_ITERS of the runs ('preset': the presets' own)")
-    p.add_argument("--parts", nargs="+", default=list(PARTS))
     p.add_argument("-o", "--output", type=Path, default=Path("docs/results/drat.md"))
     args = p.parse_args()
     out_dir = args.output.with_suffix("")
     out_dir.mkdir(parents=True, exist_ok=True)
     budget = (
-        "the presets' own iterations"
-        if args.iters == "preset"
-        else f"{args.iters} iterations per run (the presets' own: 40 for point-robot-params dense-fast, 60 for"
+        "reduced budgets stated per part (the presets' own: 40 iterations for point-robot-params dense-fast, 60 for"
         " hopper-params and reacher3d-goal-params fast)"
     )
     lines = [
@@ -156,10 +164,11 @@ def main() -> None:
         root = _root(part, args.iters)
         title = PARTS[part][1]
         lines += [f"## {title}", ""]
-        if part not in args.parts or not root.exists():
+        if not root.exists():
             lines += [f"Not run (`{root}` does not exist).", ""]
             continue
         table, stats = _table(root, out_dir, part)
+        lines += [f"Budget: {_iterations(root)} iterations per run (`{root}`).", ""]
         lines += [*table, "Qualitative claims of the paper at this budget (final test return):", ""]
         lines += [f"- {_claim(stats, a, b)}" for a, b in CLAIMS[part]]
         lines.append("")

@@ -32,4 +32,4 @@ for part in $PARTS; do
   fi
   /usr/bin/time -f "$spec: %e s wall" nice .venv/bin/metarelabel sweep "$src" --workers "$WORKERS"
 done
-$PY scripts/drat_results.py --iters "${DRAT_ITERS:-preset}" --parts $PARTS -o docs/results/drat.md
+$PY scripts/drat_results.py --iters "${DRAT_ITERS:-preset}" -o docs/results/drat.md  # every part with runs
