@@ -129,7 +129,9 @@ def _claim(stats: dict[str, tuple[float, float, float, int]], a: str, b: str) ->
         return f"{a} > {b}: not measured"
     ma, la, ha, na = stats[a]
     mb, lb, hb, nb = stats[b]
-    if min(na, nb) < 2:
+    if ma == mb:
+        verdict = "equal means (not resolved at this budget)"
+    elif min(na, nb) < 2:
         verdict = f"{'higher' if ma > mb else 'lower'} mean, but a single seed on one side (no CI)"
     elif ma > mb and la > hb:
         verdict = "holds (CIs disjoint)"
