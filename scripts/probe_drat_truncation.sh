@@ -6,13 +6,15 @@
 set -euo pipefail
 cd "$(dirname "$0")/.."
 export PYTHONPATH="$PWD/src${PYTHONPATH:+:$PYTHONPATH}"
-COMMON=(--family point-robot-params --preset dense-fast collect.num_iterations=5 collect.num_train_steps_per_itr=150
-  eval.every=100 eval.num_evals=1 env.n_test_tasks=10 tensorboard=false progress_bar=false device=cpu --quiet)
+OPTS=(--family point-robot-params --preset dense-fast --quiet --overwrite)
+OVERRIDES=(collect.num_iterations=5 collect.num_train_steps_per_itr=150 eval.every=100 eval.num_evals=1
+  env.n_test_tasks=10 tensorboard=false progress_bar=false device=cpu)
 for seed in 0 1 2; do
   for variant in "pearl" "drat relabel.rho_pi_max=10" "drat"; do
     read -r algo extra <<<"$variant"
     dir=runs/drat/probe-truncation/${algo}${extra:+-untruncated}/s$seed
-    nice .venv/bin/metarelabel train --algo "$algo" ${extra:+"$extra"} seed=$seed "${COMMON[@]}" --run-dir "$dir" --overwrite
+    nice .venv/bin/metarelabel train "${OPTS[@]}" --algo "$algo" --run-dir "$dir" seed=$seed ${extra:+"$extra"} \
+      "${OVERRIDES[@]}"
     .venv/bin/python -c "import json,sys; e=json.load(open(sys.argv[1]))['summary']; print(sys.argv[2], round(e['AverageReturn_all_test_tasks'], 3))" \
       "$dir/eval.json" "$dir"
   done
