@@ -17,6 +17,8 @@ nav:
   - Methods:
       - PEARL: pearl.md
       - HTR (hindsight task relabeling): htr.md
+      - DRaT (doubly robust augmented transfer), IST: drat.md
+      - AIR (approximate-IRL relabeling): air.md
       - MIER (model identification and experience relabeling): mier.md
       - "Baselines: HFR, random relabeling, HIPI, MQL": baselines.md
   - Task families: envs.md
@@ -36,6 +38,7 @@ nav:
   - Results:
       - HTR on the point robot: results/htr-point-robot.md
       - PEARL on HalfCheetah-Vel: results/cheetah-vel-pearl.md
+      - DRaT at a reduced budget: results/drat.md
       - MIER at a reduced budget: results/mier.md
       - Baselines at a reduced budget: results/baselines.md
   - Changelog: changelog.md

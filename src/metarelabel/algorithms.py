@@ -24,6 +24,13 @@ from metarelabel.config.presets_mier import mier_preset
 from metarelabel.config.schema import ConfigError, RunConfig, StrategyConfig
 from metarelabel.plugins import load_plugins
 from metarelabel.relabel.base import Relabeler
+from metarelabel.relabel.drat import (
+    AIRTransfer,
+    DoublyRobustTransfer,
+    ImportanceSampledTransfer,
+    TruncatedDoublyRobustTransfer,
+    TruncatedImportanceSampledTransfer,
+)
 from metarelabel.relabel.hfr import HindsightForesightRelabeling
 from metarelabel.relabel.hipi import HIPIRelabeling
 from metarelabel.relabel.htr_ec import EpisodeClustering
@@ -89,13 +96,16 @@ ALGORITHMS: dict[str, Algorithm] = {
             "PEARL + hindsight task relabeling, Episode Clustering (Packer et al.)",
             aliases=("ec",),
         ),
+        Algorithm("drat", PearlAgent, DoublyRobustTransfer, "PEARL + doubly robust augmented transfer (Jiang et al.)"),
+        Algorithm("ist", PearlAgent, ImportanceSampledTransfer, "PEARL + importance-sampled transfer (DRaT's IST)"),
         Algorithm(
-            "mier",
-            MierAgent,
-            NoRelabel,
-            "MIER: model identification by gradient steps on a context, SAC on it (Mendonca et al.)",
-            preset=mier_preset,
+            "drat-trunc",
+            PearlAgent,
+            TruncatedDoublyRobustTransfer,
+            "DRaT with the policy weight of its target truncated at 1 (our variant; docs/drat.md)",
         ),
+        Algorithm("ist-trunc", PearlAgent, TruncatedImportanceSampledTransfer, "IST with the same truncation at 1"),
+        Algorithm("air", PearlAgent, AIRTransfer, "PEARL + approximate-IRL relabeling (Generalized Hindsight's AIR)"),
         Algorithm(
             "hfr",
             PearlAgent,
@@ -104,6 +114,13 @@ ALGORITHMS: dict[str, Algorithm] = {
         ),
         Algorithm("random-relabel", PearlAgent, RandomRelabeling, "PEARL + collected paths relabelled to random tasks"),
         Algorithm("hipi", PearlAgent, HIPIRelabeling, "PEARL + HIPI per-transition task relabeling (Eysenbach et al.)"),
+        Algorithm(
+            "mier",
+            MierAgent,
+            NoRelabel,
+            "MIER: model identification by gradient steps on a context, SAC on it (Mendonca et al.)",
+            preset=mier_preset,
+        ),
         Algorithm(
             "mql",
             MQLAgent,
