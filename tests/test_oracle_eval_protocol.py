@@ -1,0 +1,127 @@
+"""Oracle tests of the online-adaptation protocol with a recording stub agent: which trajectories act with the
+prior, which with the belief given which context, and what the reported returns are made of."""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+import torch
+
+import metarelabel.evaluate as evaluate_mod
+from metarelabel.agents.base import Action
+from metarelabel.collect import RolloutRng
+from metarelabel.config.schema import EvalConfig
+from metarelabel.envs.point_robot import PointRobot
+
+PRIOR_Z = -1.0
+
+
+class ConstBelief:
+    def __init__(self, z: torch.Tensor) -> None:
+        self.z = z
+
+    def sample(self, generator: torch.Generator | None = None) -> torch.Tensor:
+        return self.z.clone()
+
+
+class RecordingBelief:
+    """Online belief whose latent is the number of context transitions it has been given (per episode slot)."""
+
+    def __init__(self, n: int) -> None:
+        self.count = torch.zeros(n, 1)
+        self.observed: list[tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]] = []
+
+    def observe(self, context, valid: torch.Tensor) -> None:
+        self.observed.append(
+            (context.obs.numpy().copy(), context.reward.numpy().copy(), context.next_obs.numpy().copy(), valid.numpy())
+        )
+        self.count += valid.sum(1, keepdim=True).float()
+
+    def current(self) -> ConstBelief:
+        return ConstBelief(self.count.clone())
+
+
+class StubAgent:
+    """Acts deterministically from the observation; records every latent it is asked to act with."""
+
+    action_dim, latent_dim = 2, 1
+    device = torch.device("cpu")
+
+    def __init__(self) -> None:
+        self.beliefs: list[RecordingBelief] = []
+        self.prior_calls = 0
+
+    def prior(self, n: int) -> ConstBelief:
+        self.prior_calls += 1
+        return ConstBelief(torch.full((n, 1), PRIOR_Z))
+
+    def online_belief(self, n: int) -> RecordingBelief:
+        self.beliefs.append(RecordingBelief(n))
+        return self.beliefs[-1]
+
+    def act(self, obs, z, deterministic=False, generator=None) -> Action:
+        a = torch.tanh(0.3 - obs)  # moves every slot towards (0.3, 0.3)
+        return Action(a, torch.zeros(obs.shape[0]), a)
+
+
+@pytest.mark.parametrize("n_exp", [0, 2])
+def test_prior_then_posterior_of_all_earlier_trajectories_of_the_same_run(monkeypatch, n_exp):
+    fam = PointRobot(horizon=5, success_radius=0.5)
+    h = fam.horizon
+    cfg = EvalConfig(num_evals=2, num_steps_per_eval=3 * h + 1, num_exp_traj_eval=n_exp, deterministic=True)
+    tasks = np.array([[0.3, 0.3], [-0.5, 0.8]])  # the first goal is reached, the second not
+    played: list[tuple[np.ndarray, object]] = []
+    real_rollout = evaluate_mod.rollout
+
+    def recording_rollout(env, agent, slot_tasks, z, horizon, rng, deterministic=False):
+        eps = real_rollout(env, agent, slot_tasks, z, horizon, rng, deterministic)
+        played.append((z.numpy().copy(), eps))
+        return eps
+
+    monkeypatch.setattr(evaluate_mod, "rollout", recording_rollout)
+    agent = StubAgent()
+    rng = RolloutRng(np.random.default_rng(0), torch.Generator().manual_seed(0))
+    res = evaluate_mod.adapt_online(fam, fam.make_env(4), agent, tasks, cfg, "sparse", "dense", rng)
+
+    n_traj = math.ceil(cfg.num_steps_per_eval / h)
+    assert len(played) == n_traj == 4 and res.n_nominal == 4 and res.returns.shape == (2, 2, 4)
+    belief = agent.beliefs[0]
+    for k, (z, _) in enumerate(played):
+        # the first n_exp trajectories draw z from the prior; trajectory k >= n_exp from the belief given the
+        # k earlier trajectories of the same run (k * h context transitions), never from another run's
+        want = PRIOR_Z if k < n_exp else k * h
+        np.testing.assert_array_equal(z, np.full((4, 1), want), err_msg=f"trajectory {k}")
+    # the context folded in is exactly the earlier trajectories, in order, with the *context* reward kind
+    eps_seen = [e for _, e in played[:-1]]
+    assert len(belief.observed) == len(eps_seen)
+    for (obs, rew, nxt, valid), eps in zip(belief.observed, eps_seen, strict=True):
+        np.testing.assert_array_equal(obs, eps.obs)
+        np.testing.assert_array_equal(nxt, eps.next_obs)
+        np.testing.assert_array_equal(rew, eps.rewards["sparse"])
+        assert valid.all()
+    # returns are per-trajectory sums of the *eval* reward kind, slot s = task * num_evals + run
+    for k, (_, eps) in enumerate(played):
+        per_slot = eps.rewards["dense"].sum(1).reshape(2, 2)
+        np.testing.assert_allclose(res.returns[..., k], per_slot, rtol=1e-6)
+        np.testing.assert_array_equal(res.success[..., k], fam.episode_success(eps.success, eps.valid).reshape(2, 2))
+    np.testing.assert_allclose(res.last_return, res.returns[..., -1])
+    summary = res.summary("eval_test", "AverageReturn_all_test_tasks")
+    np.testing.assert_allclose(summary["AverageReturn_all_test_tasks"], res.returns[..., -1].mean(), rtol=1e-9)
+    np.testing.assert_allclose(summary["eval_test/return_first"], res.returns[..., 0].mean(), rtol=1e-9)
+    assert res.success[0].all() and not res.success[1].any()
+    np.testing.assert_allclose(summary["eval_test/success_last"], 0.5)
+
+
+def test_eval_reward_and_context_reward_are_not_swapped(monkeypatch):
+    """Dense and sparse rewards differ on every step here, so swapping the two kinds changes the numbers."""
+    fam = PointRobot(horizon=4, success_radius=0.2)
+    cfg = EvalConfig(num_evals=1, num_steps_per_eval=8, num_exp_traj_eval=1, deterministic=True)
+    agent = StubAgent()
+    rng = RolloutRng(np.random.default_rng(1), torch.Generator().manual_seed(1))
+    res = evaluate_mod.adapt_online(fam, fam.make_env(1), agent, np.array([[1.0, 0.0]]), cfg, "dense", "sparse", rng)
+    # the goal (1, 0) is never within 0.2 of the path to (0.3, 0.3): sparse return 0, dense context < 0
+    np.testing.assert_array_equal(res.returns, 0.0)
+    (_, rew, nxt, _) = agent.beliefs[0].observed[0]
+    np.testing.assert_allclose(rew, -np.linalg.norm(nxt - np.array([1.0, 0.0]), axis=-1), rtol=1e-6)
