@@ -1,0 +1,142 @@
+"""Oracle tests of relabelled rewards and hindsight tasks on transitions where ``obs`` and ``next_obs`` give
+different rewards (the point robot rewards the *new* state), with expectations computed by hand."""
+
+from __future__ import annotations
+
+import numpy as np
+import torch
+
+from metarelabel.data.replay import TaskReplay
+from metarelabel.data.types import Episodes, Transitions
+from metarelabel.envs.point_robot import PointRobot
+from metarelabel.relabel import ECConfig, EpisodeClustering, SERConfig, SingleEpisodeRelabeling, StrategyContext
+from metarelabel.relabel.base import relabel_rewards, replace_slots
+
+FAM = PointRobot(goal_radius=1.0, success_radius=0.2)
+TRAIN = np.array([[1.0, 0.0], [0.0, 1.0]])
+
+
+def sparse(pos: np.ndarray, goal: np.ndarray) -> np.ndarray:
+    d = np.linalg.norm(pos - goal, axis=-1)
+    return np.where(d <= 0.2, 1.0 - d, 0.0)
+
+
+def ctx_of(rl: TaskReplay, seed: int = 0, batch: int = 12, context: int = 6) -> StrategyContext:
+    return StrategyContext(
+        family=FAM,
+        train_tasks=TRAIN,
+        rl=rl,
+        encoder=rl,
+        batch_size=batch,
+        context_size=context,
+        rl_reward="sparse",
+        context_reward="dense",
+        reward_fn=FAM.reward,
+        device=torch.device("cpu"),
+        rng=np.random.default_rng(seed),
+        torch_rng=torch.Generator().manual_seed(seed),
+    )
+
+
+def episodes(paths: list[np.ndarray], horizon: int) -> Episodes:
+    """Episodes through the given positions (path i has len(paths[i]) - 1 valid steps); padding is junk that sits
+    exactly on the goals, so any use of it shows up as a reward."""
+    n = len(paths)
+    obs = np.tile(TRAIN[0].astype(np.float32), (n, horizon, 1))
+    nxt = obs.copy()
+    valid = np.zeros((n, horizon), bool)
+    for i, p in enumerate(paths):
+        k = len(p) - 1
+        obs[i, :k], nxt[i, :k], valid[i, :k] = p[:-1], p[1:], True
+    act = np.clip((nxt - obs) / FAM.max_action, -1, 1).astype(np.float32)
+    tasks = TRAIN[np.arange(n) % 2][:, None, :]
+    z = np.zeros((n, horizon), bool)
+    return Episodes(
+        obs=obs,
+        action=act,
+        pre_tanh=act.copy(),
+        rewards={k: FAM.reward(tasks, obs, act, nxt, k) * valid for k in FAM.reward_kinds},
+        next_obs=nxt,
+        terminated=z,
+        truncated=z.copy(),
+        log_prob=np.zeros((n, horizon), np.float32),
+        success=FAM.success(tasks, obs, act, nxt) & valid,
+        valid=valid,
+    )
+
+
+def test_relabelled_rewards_are_computed_on_next_obs():
+    # row 0 starts on the goal and leaves it (reward 0); row 1 arrives 0.1 from it (reward 0.9)
+    goal = np.array([[0.5, 0.5]])
+    obs = np.array([[[0.5, 0.5], [0.5, 0.9]]], np.float32)
+    nxt = np.array([[[0.5, 0.9], [0.5, 0.6]]], np.float32)
+    z = np.zeros((1, 2), np.float32)
+    batch = Transitions(obs, np.zeros((1, 2, 2), np.float32), z, nxt, z, z, z, np.zeros((1, 2, 2), np.float32))
+    out = relabel_rewards(ctx_of(TaskReplay(1, 10, 2, 2, FAM.reward_kinds)), batch, goal, "sparse")
+    np.testing.assert_allclose(out.reward, [[0.0, 0.9]], atol=1e-6)
+    dense = relabel_rewards(ctx_of(TaskReplay(1, 10, 2, 2, FAM.reward_kinds)), batch, goal, "dense")
+    np.testing.assert_allclose(dense.reward, [[-0.4, -0.1]], atol=1e-6)
+    assert out.reward.dtype == np.float32
+
+
+def test_replace_slots_swaps_exactly_the_masked_slots_and_fills_optional_fields():
+    def tr(v: float, t: int) -> Transitions:
+        a = np.full((t, 2), v, np.float32)
+        return Transitions(a[..., None], a[..., None], a, a[..., None], a, a, a, a[..., None])
+
+    base = tr(0.0, 3)
+    rows = Transitions(**{**tr(1.0, 2).__dict__, "weight": np.full((2, 2), 5.0, np.float32)})
+    out = replace_slots(base, np.array([True, False, True]), rows)
+    np.testing.assert_array_equal(out.reward, [[1, 1], [0, 0], [1, 1]])
+    np.testing.assert_array_equal(out.weight, [[5, 5], [1, 1], [5, 5]])  # "not given" weight is 1
+    assert out.bootstrap is None
+    np.testing.assert_array_equal(base.reward, 0.0)  # the input is not modified
+
+
+def test_ser_hindsight_task_is_the_final_next_obs_and_every_reward_is_recomputed():
+    rl = TaskReplay(2, 100, 2, 2, FAM.reward_kinds)
+    # task 0: 0 -> (0.3, 0) -> (0.6, 0) -> (0.6, 0.4); task 1: 0 -> (0, -0.5) -> (-0.2, -0.5)
+    p0 = np.array([[0, 0], [0.3, 0], [0.6, 0], [0.6, 0.4]], np.float32)
+    p1 = np.array([[0, 0], [0, -0.5], [-0.2, -0.5]], np.float32)
+    rl.add(np.array([0, 1]), episodes([p0, p1], horizon=4))
+    r = SingleEpisodeRelabeling(SERConfig(k=1.0), ctx_of(rl, seed=3))
+    batch, _ = r.sample(np.array([0, 1, 0]), np.random.default_rng(4), 0)
+    np.testing.assert_allclose(batch.tasks, [[0.6, 0.4], [-0.2, -0.5], [0.6, 0.4]], atol=1e-6)
+    for i, path in enumerate([p0, p1, p0]):
+        goal = batch.tasks[i]
+        # every transition is one of the slot's episode's valid steps
+        steps = {tuple(np.round(x, 4)) for x in path[1:]}
+        assert {tuple(np.round(x, 4)) for x in batch.rl.next_obs[i]} <= steps
+        assert {tuple(np.round(x, 4)) for x in batch.context.next_obs[i]} <= steps
+        np.testing.assert_allclose(batch.rl.reward[i], sparse(batch.rl.next_obs[i], goal), atol=1e-6)
+        np.testing.assert_allclose(
+            batch.context.reward[i], -np.linalg.norm(batch.context.next_obs[i] - goal, axis=-1), atol=1e-6
+        )
+        # the step into the hindsight goal (reward 1) and the one before it (0.4 / 0.2 away: reward 0) differ
+        # although that step's obs is the same point: reward is a function of next_obs
+    assert np.isclose(batch.rl.reward, 1.0).any()
+
+
+def test_ec_relabels_valid_steps_under_the_cell_centre_from_the_last_valid_transition():
+    rl = TaskReplay(2, 100, 2, 2, FAM.reward_kinds)
+    ctx = ctx_of(rl, seed=5, batch=40, context=10)
+    ec = EpisodeClustering(ECConfig(k=1.0, ec_cell_size=0.5, ec_exploration_ratio=0.0), ctx)
+    # two valid steps of a 4-step horizon, ending at (0.3, 0.2): cell (0, 0), centre (0.25, 0.25)
+    p = np.array([[0, 0], [0.3, 0.6], [0.3, 0.2]], np.float32)
+    eps = episodes([p], horizon=4)
+    rl.add(np.array([0, 1]), episodes([p, p], horizon=4))  # the real buffers (PEARL's half of the batch)
+    ec.observe(np.array([0]), eps)
+    assert ec.cell_keys == {(0, 0): 0}
+    np.testing.assert_allclose(ec.cell_tasks[0], [0.25, 0.25])
+    assert ec.buffers.sizes[0] == 2, "only the valid steps are stored"
+    centre = np.array([0.25, 0.25])
+    stored = ec.buffers.gather(np.array([0]), np.array([[0, 1]]), "sparse")
+    # step 1 starts near the centre (0.3, 0.6 is 0.35 away) and ends 0.07 from it: reward from next_obs only
+    np.testing.assert_allclose(stored.reward[0], sparse(p[1:], centre), atol=1e-6)
+    assert stored.reward[0, 0] == 0.0 and stored.reward[0, 1] > 0.9
+    batch, _ = ec.sample(np.array([1]), np.random.default_rng(0), 0)
+    np.testing.assert_allclose(batch.tasks, [centre])
+    np.testing.assert_allclose(batch.rl.reward[0], sparse(batch.rl.next_obs[0], centre), atol=1e-6)
+    np.testing.assert_allclose(
+        batch.context.reward[0], -np.linalg.norm(batch.context.next_obs[0] - centre, axis=-1), atol=1e-6
+    )

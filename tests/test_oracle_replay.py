@@ -1,0 +1,76 @@
+"""Oracle tests of replay sampling: uniformity (chi-square, fixed seeds), per-task isolation with tasks of unequal
+sizes, and episode bounds after the ring wraps. Steps are tagged as in ``tests/test_replay.py``."""
+
+from __future__ import annotations
+
+import numpy as np
+
+from metarelabel.data import TaskReplay
+from tests.test_replay import ACT_DIM, OBS_DIM, TAG, make_episodes, tags
+
+
+def chi2_critical(df: int, z: float = 3.09) -> float:
+    """Upper 0.1% point of the chi-square distribution (Wilson-Hilferty approximation)."""
+    return df * (1 - 2 / (9 * df) + z * np.sqrt(2 / (9 * df))) ** 3
+
+
+def chi2(counts: np.ndarray) -> float:
+    expected = counts.sum() / counts.size
+    return float(((counts - expected) ** 2 / expected).sum())
+
+
+def unequal_buffer() -> TaskReplay:
+    """Task 0: 30 steps (not wrapped), task 1: 7 steps, task 2: 55 steps written into capacity 40 (wrapped)."""
+    buf = TaskReplay(3, 40, OBS_DIM, ACT_DIM, initial_capacity=4)
+    counters: dict[int, int] = {}
+    buf.add(np.array([0, 1, 2, 0, 2]), make_episodes([0, 1, 2, 0, 2], [20, 7, 25, 10, 30], counters))
+    return buf
+
+
+def test_transitions_are_drawn_uniformly_and_only_from_their_own_task():
+    buf = unequal_buffer()
+    assert buf.sizes.tolist() == [30, 7, 40]
+    rng = np.random.default_rng(0)
+    ids = np.array([0, 1, 2, 1])
+    t = tags(buf.sample(ids, 6000, rng))
+    retained = {0: range(0, 30), 1: range(0, 7), 2: range(15, 55)}  # task 2 keeps its most recent 40 steps
+    for row, task in enumerate(ids.tolist()):
+        assert (t[row] // TAG == task).all(), "a task's batch holds only its own transitions"
+        steps = t[row] - task * TAG
+        lo, hi = retained[task].start, retained[task].stop
+        assert steps.min() >= lo and steps.max() < hi
+        counts = np.bincount(steps - lo, minlength=hi - lo)
+        assert (counts > 0).all(), "every retained transition can be drawn"
+        assert chi2(counts) < chi2_critical(hi - lo - 1), (task, chi2(counts))
+
+
+def test_context_sampling_is_uniform_with_replacement_too():
+    buf = unequal_buffer()
+    t = tags(buf.sample_context(np.array([1]), 7000, np.random.default_rng(1), "sparse"))
+    counts = np.bincount(t[0] - TAG, minlength=7)
+    assert counts.size == 7 and chi2(counts) < chi2_critical(6)
+
+
+def test_whole_episodes_are_picked_uniformly_and_read_within_their_bounds():
+    buf = TaskReplay(2, 24, OBS_DIM, ACT_DIM, initial_capacity=4)
+    counters: dict[int, int] = {}
+    # task 0: episodes [0,5) [5,10) [10,16) [16,20) [20,26) [26,30); the ring keeps [6, 30): [5,10) is cut
+    lens0 = [5, 5, 6, 4, 6, 4]
+    buf.add(np.zeros(6, np.int64), make_episodes([0] * 6, lens0, counters))
+    buf.add(np.array([1, 1]), make_episodes([1, 1], [3, 2], counters))
+    assert buf.n_episodes(0) == 4 and buf.n_episodes(1) == 2
+    rng = np.random.default_rng(2)
+    start, length = buf.episode_index(np.zeros(4000, np.int64), rng)
+    whole = {10: 6, 16: 4, 20: 6, 26: 4}
+    assert set(start.tolist()) == set(whole)
+    assert all(whole[s] == n for s, n in zip(start.tolist(), length.tolist(), strict=True))
+    counts = np.array([np.sum(start == s) for s in whole])
+    assert chi2(counts) < chi2_critical(3), counts
+    batch, mask = buf.sample_episodes(np.array([0, 1] * 50), rng)
+    t = tags(batch)
+    for i in range(100):
+        n = int(mask[i].sum())
+        task = i % 2
+        first = int(t[i, 0] - task * TAG)
+        np.testing.assert_array_equal(t[i, :n], task * TAG + first + np.arange(n))
+        assert {0: whole, 1: {0: 3, 3: 2}}[task][first] == n
