@@ -73,6 +73,13 @@ def test_each_phase_stores_whole_trajectories_in_the_right_buffers(monkeypatch):
     want_enc[sampled] = (n_traj["num_steps_prior"] + n_traj["num_steps_posterior"]) * h
     np.testing.assert_array_equal(tr.enc_buffer.sizes, want_enc)
     assert tr.env_steps == want_rl.sum()
+    # every stored episode ends with a horizon cut (truncated, not terminated) on its last step only
+    slots = np.arange(int(tr.rl_buffer.sizes.max()))[None, :]
+    for t in range(5):
+        n = int(tr.rl_buffer.sizes[t])
+        trunc = tr.rl_buffer.gather_field("truncated", np.array([t]), slots[:, :n])[0]
+        np.testing.assert_array_equal(trunc, (np.arange(n) % h) == h - 1)
+        assert not tr.rl_buffer.gather_field("terminated", np.array([t]), slots[:, :n]).any()
 
     # latents per trajectory, phase by phase: initial (all 5 tasks) and prior phases act with the prior; the
     # posterior and extra phases start from the prior, then use the posterior inferred from the encoder buffer
@@ -106,3 +113,38 @@ def test_later_iterations_collect_no_initial_pool_and_clear_only_the_sampled_enc
     hit = grew > 0
     np.testing.assert_array_equal(tr.enc_buffer.sizes[hit], 20)  # cleared, then this round only
     np.testing.assert_array_equal(tr.enc_buffer.sizes[~hit], enc0[~hit])
+
+
+class StraightAgent:
+    """Always pushes +x at full speed."""
+
+    action_dim, latent_dim = 2, 1
+    device = torch.device("cpu")
+
+    def act(self, obs, z, deterministic=False, generator=None):
+        from metarelabel.agents.base import Action
+
+        a = torch.zeros(obs.shape[0], 2)
+        a[:, 0] = 1.0
+        return Action(a, torch.full((obs.shape[0],), -0.5), a * 2)
+
+
+def test_rollout_marks_a_horizon_cut_as_truncation_and_stores_what_was_played():
+    from metarelabel.collect import RolloutRng, rollout
+    from metarelabel.envs.point_robot import PointRobot
+
+    fam = PointRobot(horizon=20)
+    env = fam.make_env(2)
+    tasks = np.array([[1.0, 0.0], [0.0, 1.0]])
+    rng = RolloutRng(np.random.default_rng(0), torch.Generator().manual_seed(0))
+    eps = rollout(env, StraightAgent(), tasks, torch.zeros(2, 1), 3, rng)  # cut at 3 of the family's 20 steps
+    np.testing.assert_array_equal(eps.truncated, [[False, False, True]] * 2)
+    assert not eps.terminated.any() and eps.valid.all()
+    x = fam.max_action * np.arange(4)
+    np.testing.assert_allclose(eps.obs[0, :, 0], x[:3], rtol=1e-6)
+    np.testing.assert_allclose(eps.next_obs[0, :, 0], x[1:], rtol=1e-6)
+    pos = np.stack([x[1:], np.zeros(3)], -1)
+    for i in range(2):
+        np.testing.assert_allclose(eps.rewards["dense"][i], -np.linalg.norm(pos - tasks[i], axis=-1), rtol=1e-6)
+    np.testing.assert_array_equal(eps.log_prob, -0.5)
+    np.testing.assert_array_equal(eps.pre_tanh[..., 0], 2.0)

@@ -85,9 +85,11 @@ def test_replace_slots_swaps_exactly_the_masked_slots_and_fills_optional_fields(
         return Transitions(a[..., None], a[..., None], a, a[..., None], a, a, a, a[..., None])
 
     base = tr(0.0, 3)
-    rows = Transitions(**{**tr(1.0, 2).__dict__, "weight": np.full((2, 2), 5.0, np.float32)})
+    two = tr(1.0, 2)
+    two.reward[1] = 2.0  # rows are placed in order: the first masked slot gets the first row
+    rows = Transitions(**{**two.__dict__, "weight": np.full((2, 2), 5.0, np.float32)})
     out = replace_slots(base, np.array([True, False, True]), rows)
-    np.testing.assert_array_equal(out.reward, [[1, 1], [0, 0], [1, 1]])
+    np.testing.assert_array_equal(out.reward, [[1, 1], [0, 0], [2, 2]])
     np.testing.assert_array_equal(out.weight, [[5, 5], [1, 1], [5, 5]])  # "not given" weight is 1
     assert out.bootstrap is None
     np.testing.assert_array_equal(base.reward, 0.0)  # the input is not modified

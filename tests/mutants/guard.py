@@ -1,0 +1,169 @@
+"""The mutant guard: apply each curated mutant of ``core.toml`` to a copy of ``src/`` and require its tests to fail.
+
+The real source files are never edited: the package is copied once into a temporary folder, one file of the copy
+is rewritten per mutant (and restored afterwards), and pytest runs in a subprocess with the copy first on
+``PYTHONPATH``. Each mutant runs only the test files listed for it, with ``-x -q -m "not slow"``.
+
+Usage (from the repository root)::
+
+    PYTHONPATH=$PWD/src python -m tests.mutants.guard            # every mutant, a table of the outcomes
+    PYTHONPATH=$PWD/src python -m tests.mutants.guard ID [ID...]  # only these
+
+``tests/test_mutants.py`` runs the same checks inside the test suite.
+"""
+
+from __future__ import annotations
+
+import os
+import shutil
+import subprocess
+import sys
+import tempfile
+import time
+import tomllib
+from collections.abc import Iterator
+from contextlib import contextmanager
+from dataclasses import dataclass
+from pathlib import Path
+
+ROOT = Path(__file__).resolve().parents[2]
+PACKAGE = ROOT / "src" / "metarelabel"
+MUTANTS_FILE = Path(__file__).with_name("core.toml")
+
+
+@dataclass(frozen=True)
+class Mutant:
+    id: str
+    file: str
+    """Path under ``src/metarelabel/``."""
+    original: str
+    replacement: str
+    tests: tuple[str, ...]
+
+
+def load(path: Path = MUTANTS_FILE) -> list[Mutant]:
+    data = tomllib.loads(path.read_text())
+    groups: dict[str, list[str]] = data.get("defaults", {})
+    out = []
+    for m in data["mutant"]:
+        tests = m["tests"]
+        out.append(
+            Mutant(
+                m["id"],
+                m["file"],
+                m["original"],
+                m["replacement"],
+                tuple(groups[tests] if isinstance(tests, str) else tests),
+            )
+        )
+    return out
+
+
+def problems(mutants: list[Mutant]) -> list[str]:
+    """What is wrong with the list itself: unknown files, snippets that do not occur exactly once, ids repeated."""
+    out = []
+    ids = [m.id for m in mutants]
+    out += [f"duplicate id {i}" for i in sorted({i for i in ids if ids.count(i) > 1})]
+    for m in mutants:
+        src = PACKAGE / m.file
+        if not src.is_file():
+            out.append(f"{m.id}: no file src/metarelabel/{m.file}")
+            continue
+        n = src.read_text().count(m.original)
+        if n != 1:
+            out.append(f"{m.id}: the original snippet occurs {n} times in {m.file} (must be exactly once)")
+        if m.original == m.replacement:
+            out.append(f"{m.id}: replacement equals the original")
+        for t in m.tests:
+            if not (ROOT / t).is_file():
+                out.append(f"{m.id}: no test file {t}")
+            if Path(t).name == "test_mutants.py":
+                out.append(f"{m.id}: the guard must not run itself")
+    return out
+
+
+@contextmanager
+def source_copy() -> Iterator[Path]:
+    """A temporary ``src`` folder holding a copy of the package (caches left out)."""
+    with tempfile.TemporaryDirectory(prefix="mutants-") as tmp:
+        dst = Path(tmp) / "src"
+        shutil.copytree(PACKAGE, dst / "metarelabel", ignore=shutil.ignore_patterns("__pycache__", "*.pyc"))
+        yield dst
+
+
+def _env(src: Path) -> dict[str, str]:
+    env = dict(os.environ)
+    env["PYTHONPATH"] = os.pathsep.join([str(src), str(ROOT)])
+    env["PYTHONDONTWRITEBYTECODE"] = "1"
+    env.setdefault("OMP_NUM_THREADS", "1")
+    return env
+
+
+def imported_from(src: Path) -> str:
+    """Where a subprocess with the copy on its path imports the package from (a sanity check of the setup)."""
+    code = "import metarelabel, sys; sys.stdout.write(metarelabel.__file__)"
+    return subprocess.run(
+        [sys.executable, "-c", code], env=_env(src), capture_output=True, text=True, check=True
+    ).stdout
+
+
+@dataclass(frozen=True)
+class Outcome:
+    mutant: Mutant
+    returncode: int
+    seconds: float
+    output: str
+
+    @property
+    def killed(self) -> bool:
+        """pytest's exit code 1: some test failed. 0 means the mutant survived; anything else is an error."""
+        return self.returncode == 1
+
+
+def run(m: Mutant, src: Path, timeout: float = 300.0) -> Outcome:
+    """Apply ``m`` to the copy under ``src``, run its tests, restore the file."""
+    target = src / "metarelabel" / m.file
+    text = target.read_text()
+    assert text.count(m.original) == 1, f"{m.id}: snippet not found once in the copy"
+    target.write_text(text.replace(m.original, m.replacement))
+    try:
+        t0 = time.perf_counter()
+        cmd = [sys.executable, "-m", "pytest", "-x", "-q", "-m", "not slow", "-p", "no:cacheprovider", *m.tests]
+        try:
+            p = subprocess.run(cmd, cwd=ROOT, env=_env(src), capture_output=True, text=True, timeout=timeout)
+            rc, out = p.returncode, p.stdout + p.stderr
+        except subprocess.TimeoutExpired:
+            rc, out = -1, f"timed out after {timeout} s"
+        return Outcome(m, rc, time.perf_counter() - t0, out)
+    finally:
+        target.write_text(text)
+
+
+def main(argv: list[str]) -> int:
+    mutants = load()
+    bad = problems(mutants)
+    if bad:
+        print("\n".join(bad))
+        return 2
+    if argv:
+        mutants = [m for m in mutants if m.id in argv]
+    survived = 0
+    t_all = time.perf_counter()
+    with source_copy() as src:
+        where = imported_from(src)
+        if not where.startswith(str(src)):
+            print(f"the copy is not what gets imported ({where})")
+            return 2
+        for m in mutants:
+            o = run(m, src)
+            status = "killed" if o.killed else ("SURVIVED" if o.returncode == 0 else f"ERROR rc={o.returncode}")
+            survived += not o.killed
+            print(f"{status:10s} {o.seconds:6.1f}s  {m.id}  ({m.file})", flush=True)
+            if not o.killed:
+                print(o.output[-2000:])
+    print(f"{len(mutants) - survived}/{len(mutants)} killed in {time.perf_counter() - t_all:.0f} s")
+    return 1 if survived else 0
+
+
+if __name__ == "__main__":
+    sys.exit(main(sys.argv[1:]))
