@@ -134,3 +134,29 @@ def test_sample_is_mean_plus_standard_deviation_times_noise_and_the_prior_is_uni
     p = prior(3, 2, CPU)
     np.testing.assert_array_equal(p.mean.numpy(), np.zeros((3, 2)))
     np.testing.assert_array_equal(p.var.numpy(), np.ones((3, 2)))
+
+
+def test_sample_in_double_precision_draws_double_noise():
+    mean = torch.tensor([[0.3, -1.0]], dtype=torch.float64)
+    var = torch.tensor([[2.0, 0.5]], dtype=torch.float64)
+    eps = torch.randn(1, 2, generator=torch.Generator().manual_seed(3), dtype=torch.float64)
+    z = Posterior(mean, var).sample(torch.Generator().manual_seed(3))
+    assert z.dtype == torch.float64
+    np.testing.assert_allclose(z.numpy(), mean.numpy() + np.sqrt(var.numpy()) * eps.numpy(), rtol=1e-12)
+
+
+def test_detach_keeps_values_and_kind_and_drops_the_graph():
+    mean = torch.tensor([[1.0, 2.0]], requires_grad=True)
+    var = torch.tensor([[0.5, 3.0]], requires_grad=True)
+    for point in (False, True):
+        d = Posterior(mean * 2, var + 1, point_estimate=point).detach()
+        np.testing.assert_array_equal(d.mean.numpy(), [[2.0, 4.0]])
+        np.testing.assert_array_equal(d.var.numpy(), [[1.5, 4.0]])
+        assert d.point_estimate is point and not d.mean.requires_grad and not d.var.requires_grad
+
+
+def test_online_mean_embedding_of_a_single_transition_is_that_embedding():
+    online = OnlinePosterior(1, 3, False, CPU)
+    e = torch.tensor([[[0.5, -2.0, 4.0], [9.0, 9.0, 9.0]]])
+    online.add(e, torch.tensor([[True, False]]))
+    np.testing.assert_allclose(online.posterior().mean.numpy(), [[0.5, -2.0, 4.0]])
