@@ -3,9 +3,6 @@ the fast tests of its module fail. See ``tests/mutants/guard.py`` and ``docs/tes
 
 from __future__ import annotations
 
-from collections.abc import Iterator
-from pathlib import Path
-
 import pytest
 
 from tests.mutants import guard
@@ -21,16 +18,23 @@ def test_the_mutant_list_is_current():
 
 
 @pytest.fixture(scope="module")
-def source_copy() -> Iterator[Path]:
+def outcomes(request: pytest.FixtureRequest) -> dict[str, guard.Outcome]:
+    """Run the selected mutants once, in one forking worker (see ``guard.run_forked``)."""
+    selected = {
+        item.callspec.params["mutant"].id
+        for item in request.session.items
+        if hasattr(item, "callspec") and "mutant" in item.callspec.params
+    }
+    todo = [m for m in MUTANTS if m.id in selected and not guard.problems([m])]
     with guard.source_copy() as src:
         assert guard.imported_from(src).startswith(str(src)), "the copy must be what the subprocess imports"
-        yield src
+        return {o.mutant.id: o for o in guard.run_forked(todo, src)}
 
 
 @pytest.mark.parametrize("mutant", MUTANTS, ids=[m.id for m in MUTANTS])
-def test_mutant_is_caught_by_its_module_tests(mutant: guard.Mutant, source_copy: Path):
-    if guard.PACKAGE.joinpath(mutant.file).read_text().count(mutant.original) != 1:
-        pytest.fail(f"{mutant.id}: snippet is stale (see test_the_mutant_list_is_current)")
-    out = guard.run(mutant, source_copy)
+def test_mutant_is_caught_by_its_module_tests(mutant: guard.Mutant, outcomes: dict[str, guard.Outcome]):
+    if mutant.id not in outcomes:
+        pytest.fail(f"{mutant.id}: not run, its entry is stale: {guard.problems([mutant])}")
+    out = outcomes[mutant.id]
     assert out.returncode != 0, f"mutant {mutant.id} of {mutant.file} survived {', '.join(mutant.tests)}"
     assert out.killed, f"mutant {mutant.id}: pytest exited {out.returncode} (not a test failure):\n{out.output[-1500:]}"

@@ -32,8 +32,10 @@ class RecordingBelief:
     def __init__(self, n: int) -> None:
         self.count = torch.zeros(n, 1)
         self.observed: list[tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]] = []
+        self.contexts: list = []
 
     def observe(self, context, valid: torch.Tensor) -> None:
+        self.contexts.append(context)
         self.observed.append(
             (context.obs.numpy().copy(), context.reward.numpy().copy(), context.next_obs.numpy().copy(), valid.numpy())
         )
@@ -62,7 +64,7 @@ class StubAgent:
         return self.beliefs[-1]
 
     def act(self, obs, z, deterministic=False, generator=None) -> Action:
-        a = torch.tanh(0.3 - obs)  # moves every slot towards (0.3, 0.3)
+        a = torch.tanh(0.3 - obs + 0.01 * z)  # towards (0.3, 0.3), a little differently for every latent
         return Action(a, torch.zeros(obs.shape[0]), a)
 
 
@@ -96,8 +98,10 @@ def test_prior_then_posterior_of_all_earlier_trajectories_of_the_same_run(monkey
     # the context folded in is exactly the earlier trajectories, in order, with the *context* reward kind
     eps_seen = [e for _, e in played[:-1]]
     assert len(belief.observed) == len(eps_seen)
-    for (obs, rew, nxt, valid), eps in zip(belief.observed, eps_seen, strict=True):
+    for (obs, rew, nxt, valid), ctx, eps in zip(belief.observed, belief.contexts, eps_seen, strict=True):
         np.testing.assert_array_equal(obs, eps.obs)
+        for f in ("action", "terminated", "truncated", "log_prob", "pre_tanh"):
+            np.testing.assert_array_equal(getattr(ctx, f).numpy(), getattr(eps, f), err_msg=f)
         np.testing.assert_array_equal(nxt, eps.next_obs)
         np.testing.assert_array_equal(rew, eps.rewards["sparse"])
         assert valid.all()
@@ -110,6 +114,13 @@ def test_prior_then_posterior_of_all_earlier_trajectories_of_the_same_run(monkey
     summary = res.summary("eval_test", "AverageReturn_all_test_tasks")
     np.testing.assert_allclose(summary["AverageReturn_all_test_tasks"], res.returns[..., -1].mean(), rtol=1e-9)
     np.testing.assert_allclose(summary["eval_test/return_first"], res.returns[..., 0].mean(), rtol=1e-9)
+    assert not np.allclose(res.returns[..., 0], res.returns[..., -1]), "trajectories differ: the checks can fail"
+    curve = [summary[f"eval_test/return_ep{k:02d}"] for k in range(1, 5)]
+    np.testing.assert_allclose(curve, res.returns.mean(axis=(0, 1)), rtol=1e-9)
+    assert "eval_test/return_ep05" not in summary and "eval_test/return_ep00" not in summary
+    js = res.to_json()
+    np.testing.assert_allclose(np.array(js["returns"]), res.returns)
+    np.testing.assert_array_equal(np.array(js["success"]), res.success)
     assert res.success[0].all() and not res.success[1].any()
     np.testing.assert_allclose(summary["eval_test/success_last"], 0.5)
 
@@ -125,3 +136,35 @@ def test_eval_reward_and_context_reward_are_not_swapped(monkeypatch):
     np.testing.assert_array_equal(res.returns, 0.0)
     (_, rew, nxt, _) = agent.beliefs[0].observed[0]
     np.testing.assert_allclose(rew, -np.linalg.norm(nxt - np.array([1.0, 0.0]), axis=-1), rtol=1e-6)
+
+
+def test_train_and_test_sets_and_their_summary(monkeypatch):
+    """Test tasks as given; train tasks drawn with replacement from rng.env before any rollout; reported apart."""
+    from metarelabel.envs.base import TaskSplit
+
+    fam = PointRobot(horizon=3)
+    split = TaskSplit(train=np.array([[1.0, 0.0], [0.0, 1.0], [-1.0, 0.0]]), test=np.array([[0.6, 0.8], [0.8, 0.6]]))
+    cfg = EvalConfig(num_evals=1, num_steps_per_eval=6, num_exp_traj_eval=1, n_train_tasks=4)
+    seen: list[np.ndarray] = []
+    real = evaluate_mod.adapt_online
+
+    def recording(family, env, agent, tasks, cfg_, context_reward, eval_reward, rng):
+        seen.append(tasks.copy())
+        assert env.n == len(tasks) * cfg_.num_evals
+        return real(family, env, agent, tasks, cfg_, context_reward, eval_reward, rng)
+
+    monkeypatch.setattr(evaluate_mod, "adapt_online", recording)
+    rng = RolloutRng(np.random.default_rng(7), torch.Generator().manual_seed(0))
+    res = evaluate_mod.evaluate_train_test(fam, fam.make_env, StubAgent(), split, cfg, "dense", "dense", rng)
+    train_ids = np.random.default_rng(7).integers(0, 3, size=4)
+    np.testing.assert_array_equal(seen[0], split.test)
+    np.testing.assert_array_equal(seen[1], split.train[train_ids])
+    assert list(res) == ["test", "train"] and res["train"].returns.shape == (4, 1, 2)
+    row = evaluate_mod.summarize(res)
+    for name in ("test", "train"):
+        np.testing.assert_allclose(row[f"AverageReturn_all_{name}_tasks"], res[name].returns[..., -1].mean())
+        np.testing.assert_allclose(row[f"eval_{name}/return_ep02"], res[name].returns[..., 1].mean())
+    default = EvalConfig(num_evals=1, num_steps_per_eval=3, num_exp_traj_eval=1)
+    seen.clear()
+    evaluate_mod.evaluate_train_test(fam, fam.make_env, StubAgent(), split, default, "dense", "dense", rng)
+    assert len(seen[1]) == len(split.test), "without n_train_tasks, as many train tasks as test tasks"

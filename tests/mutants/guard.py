@@ -139,7 +139,78 @@ def run(m: Mutant, src: Path, timeout: float = 300.0) -> Outcome:
         target.write_text(text)
 
 
+PRELOAD = ("numpy", "torch", "pytest", "hypothesis", "gymnasium", "mujoco", "matplotlib", "tqdm")
+"""Heavy third-party modules the forking runner imports once; ``metarelabel`` itself is never imported there."""
+
+
+def run_forked(mutants: list[Mutant], src: Path, timeout: float = 300.0) -> list[Outcome]:
+    """:func:`run` for many mutants in one process: import the heavy libraries once, then fork one child per mutant
+    that puts the copy first on ``sys.path`` and runs pytest in-process (about 2 s less per mutant than a fresh
+    interpreter). Falls back to :func:`run` where ``os.fork`` is missing."""
+    if not hasattr(os, "fork"):
+        return [run(m, src, timeout) for m in mutants]
+    proc = subprocess.run(
+        [sys.executable, "-m", "tests.mutants.guard", "--forked-worker", str(src), *[m.id for m in mutants]],
+        cwd=ROOT,
+        env=_env(src),
+        capture_output=True,
+        text=True,
+        timeout=timeout * len(mutants),
+    )
+    by_id = {m.id: m for m in mutants}
+    out = []
+    for line in proc.stdout.splitlines():
+        if line.startswith("@@ "):
+            _, mid, rc, secs, log = line.split(" ", 4)
+            out.append(Outcome(by_id[mid], int(rc), float(secs), Path(log).read_text() if Path(log).exists() else ""))
+    if len(out) != len(mutants):
+        raise RuntimeError(f"forked worker failed:\n{proc.stdout[-2000:]}\n{proc.stderr[-2000:]}")
+    return out
+
+
+def _forked_worker(src: Path, ids: list[str], timeout: float = 300.0) -> None:
+    import importlib
+    import signal
+
+    for name in PRELOAD:
+        try:
+            importlib.import_module(name)
+        except ImportError:
+            pass
+    assert "metarelabel" not in sys.modules
+    by_id = {m.id: m for m in load()}
+    logs = Path(tempfile.mkdtemp(prefix="mutant-logs-"))
+    for mid in ids:
+        m = by_id[mid]
+        target = src / "metarelabel" / m.file
+        text = target.read_text()
+        target.write_text(text.replace(m.original, m.replacement))
+        log = logs / f"{mid}.log"
+        t0 = time.perf_counter()
+        sys.stdout.flush()
+        pid = os.fork()
+        if pid == 0:  # child: fresh import of the mutated copy, pytest in-process
+            fd = os.open(log, os.O_WRONLY | os.O_CREAT | os.O_TRUNC)
+            os.dup2(fd, 1)
+            os.dup2(fd, 2)
+            signal.alarm(int(timeout))
+            sys.path.insert(0, str(src))
+            import pytest
+
+            rc = pytest.main(["-x", "-q", "-m", "not slow", "-p", "no:cacheprovider", *m.tests])
+            sys.stdout.flush()
+            sys.stderr.flush()
+            os._exit(int(rc))
+        _, status = os.waitpid(pid, 0)
+        rc = os.waitstatus_to_exitcode(status)
+        target.write_text(text)
+        print(f"@@ {mid} {rc} {time.perf_counter() - t0:.2f} {log}", flush=True)
+
+
 def main(argv: list[str]) -> int:
+    if argv[:1] == ["--forked-worker"]:
+        _forked_worker(Path(argv[1]), argv[2:])
+        return 0
     mutants = load()
     bad = problems(mutants)
     if bad:
@@ -154,8 +225,8 @@ def main(argv: list[str]) -> int:
         if not where.startswith(str(src)):
             print(f"the copy is not what gets imported ({where})")
             return 2
-        for m in mutants:
-            o = run(m, src)
+        for o in run_forked(mutants, src):
+            m = o.mutant
             status = "killed" if o.killed else ("SURVIVED" if o.returncode == 0 else f"ERROR rc={o.returncode}")
             survived += not o.killed
             print(f"{status:10s} {o.seconds:6.1f}s  {m.id}  ({m.file})", flush=True)

@@ -1,0 +1,69 @@
+#!/usr/bin/env bash
+# Mutation testing of the numeric core with mutmut, one module at a time, each against its own fast test files.
+#
+#   scripts/mutation.sh                 # every module below
+#   scripts/mutation.sh losses posterior  # only these (names of the MODULES table)
+#
+# Each module runs in a scratch folder .mutation/<name>/ (git-ignored by its own .gitignore) holding a copy of src/,
+# tests/ and pyproject.toml plus a setup.cfg with mutmut's settings for that module, so that the repository itself
+# is never touched. mutmut runs one mutant at a time (--max-children 1) under nice; results land in
+# .mutation/<name>/results.txt (`mutmut results --all true` output) and a summary line per module on stdout.
+set -euo pipefail
+cd "$(dirname "$0")/.."
+ROOT=$PWD
+PY=${PY:-$ROOT/.venv/bin/python}
+MUTMUT=${MUTMUT:-$ROOT/.venv/bin/mutmut}
+
+# name | file under src/metarelabel | test files (fast ones only: -m "not slow")
+MODULES=(
+  "losses|agents/losses.py|tests/test_oracle_losses.py tests/test_agent.py"
+  "posterior|agents/posterior.py|tests/test_oracle_posterior.py tests/test_agent.py"
+  "pearl|agents/pearl.py|tests/test_oracle_pearl.py tests/test_oracle_losses.py tests/test_agent.py"
+  "networks|agents/networks.py|tests/test_agent.py"
+  "relabel_base|relabel/base.py|tests/test_oracle_relabel.py tests/test_relabel.py"
+  "htr_ser|relabel/htr_ser.py|tests/test_oracle_relabel.py tests/test_relabel.py"
+  "htr_ec|relabel/htr_ec.py|tests/test_oracle_relabel.py tests/test_relabel.py"
+  "evaluate|evaluate.py|tests/test_oracle_eval_protocol.py tests/test_collection.py"
+  "replay|data/replay.py|tests/test_oracle_replay.py tests/test_replay.py"
+  "types|data/types.py|tests/test_oracle_replay.py tests/test_replay.py tests/test_agent.py"
+  "collect|collect.py|tests/test_oracle_collection.py tests/test_collection.py"
+  "validate|config/validate.py|tests/test_config_cli.py tests/test_presets.py"
+)
+
+want=("$@")
+for row in "${MODULES[@]}"; do
+  IFS='|' read -r name file tests <<<"$row"
+  if ((${#want[@]})) && [[ ! " ${want[*]} " =~ " $name " ]]; then continue; fi
+  dir=$ROOT/.mutation/$name
+  rm -rf "$dir"
+  mkdir -p "$dir"
+  echo '*' >"$ROOT/.mutation/.gitignore"
+  cp -r src tests pyproject.toml "$dir"/
+  find "$dir" -name __pycache__ -prune -exec rm -rf {} +
+  # the guard test runs mutants of its own; mutmut must not collect it
+  rm -f "$dir/tests/test_mutants.py"
+  {
+    echo "[mutmut]"
+    echo "source_paths = src/"
+    echo "only_mutate = src/metarelabel/$file"
+    printf 'pytest_add_cli_args =\n    -q\n    -p\n    no:cacheprovider\n    -m\n    not slow\n'
+    echo "pytest_add_cli_args_test_selection ="
+    for t in $tests; do echo "    $t"; done
+    # a mutant's run is stopped after 30x the clean run's time + 10 s of CPU (the machine is shared)
+    echo "timeout_multiplier = 30"
+    echo "timeout_constant = 10"
+  } >"$dir/setup.cfg"
+  start=$(date +%s)
+  (cd "$dir" && OMP_NUM_THREADS=1 nice -n 10 "$MUTMUT" run --max-children 1 \
+      >"$dir/run.log" 2>&1) || true
+  (cd "$dir" && "$MUTMUT" results --all true >"$dir/results.txt" 2>&1) || true
+  # the diff of every surviving mutant, for docs/testing.md (each must get a test or be argued equivalent)
+  (cd "$dir" && for m in $(grep ': survived' results.txt | sed 's/: survived//'); do
+     echo "== $m"; "$MUTMUT" show "$m" 2>/dev/null | grep '^[-+][^-+]' || true
+   done >survivors.txt)
+  total=$(grep -c ': ' "$dir/results.txt" || true)
+  killed=$(grep -c ': killed' "$dir/results.txt" || true)
+  survived=$(grep -c ': survived' "$dir/results.txt" || true)
+  other=$((total - killed - survived))
+  echo "$name ($file): $total mutants, $killed killed, $survived survived, $other other (timeout/suspicious/not checked); $(( $(date +%s) - start )) s"
+done
