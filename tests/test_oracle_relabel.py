@@ -4,6 +4,7 @@ different rewards (the point robot rewards the *new* state), with expectations c
 from __future__ import annotations
 
 import numpy as np
+import pytest
 import torch
 
 from metarelabel.data.replay import TaskReplay
@@ -142,3 +143,81 @@ def test_ec_relabels_valid_steps_under_the_cell_centre_from_the_last_valid_trans
     np.testing.assert_allclose(
         batch.context.reward[0], -np.linalg.norm(batch.context.next_obs[0] - centre, axis=-1), atol=1e-6
     )
+
+
+def _transitions(next_obs: np.ndarray) -> Transitions:
+    t, b = next_obs.shape[:2]
+    z = np.zeros((t, b), np.float32)
+    a = np.zeros((t, b, 2), np.float32)
+    return Transitions(next_obs.astype(np.float32), a, z, next_obs.astype(np.float32), z, z, z, a)
+
+
+def test_reward_diagnostics_by_hand():
+    from metarelabel.relabel.base import reward_diagnostics
+
+    ctx = ctx_of(TaskReplay(1, 10, 2, 2, FAM.reward_kinds))
+    tasks = np.array([[0.0, 0.0], [1.0, 0.0], [0.0, 1.0]])
+    relabeled = np.array([True, False, True])
+    nxt = np.array([[[0, 0], [0.5, 0]], [[1, 0], [1, 0.1]], [[5, 5], [0, 1]]])  # success: [1 0] [1 1] [0 1]
+    info = reward_diagnostics(ctx, _transitions(nxt), relabeled, tasks)
+    assert info == pytest.approx(
+        {
+            "relabel/fraction": 2 / 3,
+            "relabel/success_hindsight": 2 / 6,
+            "relabel/success_true": 2 / 6,
+            "relabel/hindsight_success_share": 0.5,
+            "relabel/task_distance": 0.5,  # mean norm of the relabelled tasks (0, 0) and (0, 1)
+        }
+    )
+    one = reward_diagnostics(ctx, _transitions(nxt[:1]), relabeled[:1], tasks[:1])  # a single rewarded transition
+    assert one["relabel/hindsight_success_share"] == 1.0
+    none = reward_diagnostics(ctx, _transitions(nxt[:1] + 3.0), np.array([False]), tasks[:1])
+    assert none["relabel/hindsight_success_share"] == 0.0 and np.isnan(none["relabel/task_distance"])
+
+
+def test_standard_batches_use_the_rl_and_context_reward_kinds_and_buffers():
+    from metarelabel.relabel.base import standard_batches
+
+    rl = TaskReplay(2, 100, 2, 2, FAM.reward_kinds)
+    enc = TaskReplay(2, 100, 2, 2, FAM.reward_kinds)
+    p = np.array([[0, 0], [0.5, 0], [1.0, 0]], np.float32)
+    rl.add(np.array([0, 1]), episodes([p, p], horizon=2))
+    enc.add(np.array([0, 1]), episodes([p[:2], p[:2]], horizon=2))  # the encoder buffer holds only the first step
+    ctx = StrategyContext(**{**ctx_of(rl).__dict__, "encoder": enc})
+    r, c = standard_batches(ctx, np.array([1, 0]), np.random.default_rng(0))
+    np.testing.assert_allclose(r.reward, sparse(r.next_obs, TRAIN[[1, 0]][:, None, :]), atol=1e-6)  # rl: sparse
+    np.testing.assert_allclose(c.next_obs[..., 0], 0.5)
+    np.testing.assert_allclose(c.reward, -np.linalg.norm(c.next_obs - TRAIN[[1, 0]][:, None, :], axis=-1), atol=1e-6)
+
+
+def test_relabelled_rewards_are_float32_whatever_the_reward_function_returns():
+    ctx = ctx_of(TaskReplay(1, 10, 2, 2, FAM.reward_kinds))
+    ctx = StrategyContext(**{**ctx.__dict__, "reward_fn": lambda t, o, a, n, k: np.ones(o.shape[:2], np.float64)})
+    out = relabel_rewards(ctx, _transitions(np.zeros((1, 3, 2))), np.zeros((1, 2)), "sparse")
+    assert out.reward.dtype == np.float32
+
+
+def test_replace_slots_optional_fields_given_on_either_side():
+    base = _transitions(np.zeros((2, 2, 2)))
+    rows = _transitions(np.ones((1, 2, 2)))
+    boot = Transitions(**{**rows.__dict__, "bootstrap": np.full((1, 2), 7.0, np.float32)})
+    out = replace_slots(base, np.array([False, True]), boot)  # no weight on either side, bootstrap on one
+    assert out.weight is None
+    np.testing.assert_array_equal(out.bootstrap[1], 7.0)
+    assert np.isnan(out.bootstrap[0]).all() and out.bootstrap.dtype == np.float32
+    weighted = Transitions(**{**base.__dict__, "weight": np.full((2, 2), 3.0, np.float32)})
+    out = replace_slots(weighted, np.array([True, False]), rows)  # weight on the batch side only
+    np.testing.assert_array_equal(out.weight, [[1, 1], [3, 3]])
+    assert out.weight.dtype == np.float32
+
+
+def test_relabeler_settings_are_checked_with_clear_messages():
+    rl = TaskReplay(2, 10, 2, 2, FAM.reward_kinds)
+    with pytest.raises(TypeError, match=r"^SingleEpisodeRelabeling takes a SERConfig, got ECConfig$"):
+        SingleEpisodeRelabeling(ECConfig(), ctx_of(rl))
+    from metarelabel.config import ConfigError
+
+    with pytest.raises(ConfigError, match=r"^k_anneal_iterations: must be >= 0, got -1$"):
+        SERConfig(k_anneal_iterations=-1).check()
+    one = SERConfig(k=0.6, k_anneal_iterations=1)
+    assert (one.k_at(0), one.k_at(1), one.k_at(5)) == (0.6, 0.0, 0.0)
