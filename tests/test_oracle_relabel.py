@@ -221,3 +221,54 @@ def test_relabeler_settings_are_checked_with_clear_messages():
         SERConfig(k_anneal_iterations=-1).check()
     one = SERConfig(k=0.6, k_anneal_iterations=1)
     assert (one.k_at(0), one.k_at(1), one.k_at(5)) == (0.6, 0.0, 0.0)
+
+
+class RecordingRobot(PointRobot):
+    """The point robot, recording what its hindsight_task was given."""
+
+    def __init__(self) -> None:
+        super().__init__(goal_radius=1.0, success_radius=0.2)
+        self.calls: list[tuple[np.ndarray, np.ndarray, np.ndarray]] = []
+
+    def hindsight_task(self, obs, action, next_obs):
+        self.calls.append((np.array(obs), np.array(action), np.array(next_obs)))
+        return super().hindsight_task(obs, action, next_obs)
+
+
+def _ser_buffer() -> tuple[TaskReplay, np.ndarray]:
+    rl = TaskReplay(2, 100, 2, 2, FAM.reward_kinds)
+    p = np.array([[0, 0], [0.3, 0], [0.6, 0], [0.6, 0.4]], np.float32)
+    rl.add(np.array([0, 1]), episodes([p, p[:3]], horizon=3))
+    return rl, p
+
+
+def test_ser_gives_the_family_the_whole_final_transition_and_draws_batches_across_the_episode():
+    rl, p = _ser_buffer()
+    fam = RecordingRobot()
+    ctx = StrategyContext(**{**ctx_of(rl, seed=1).__dict__, "family": fam})
+    batch, _ = SingleEpisodeRelabeling(SERConfig(k=1.0), ctx).sample(np.array([0, 1]), np.random.default_rng(0), 0)
+    ((obs, act, nxt),) = fam.calls
+    np.testing.assert_allclose(obs, [p[2], p[1]], atol=1e-6)  # the last valid transition of each episode
+    np.testing.assert_allclose(nxt, [p[3], p[2]], atol=1e-6)
+    np.testing.assert_allclose(act, np.clip([(p[3] - p[2]) / FAM.max_action, (p[2] - p[1]) / FAM.max_action], -1, 1))
+    for part in (batch.rl, batch.context):
+        for i in range(2):  # uniform over the episode's steps: several distinct steps, first and last included
+            xs = {tuple(np.round(x, 4)) for x in part.next_obs[i]}
+            assert len(xs) >= 2
+    assert {tuple(np.round(x, 4)) for x in batch.rl.next_obs[0]} == {tuple(np.round(x, 4)) for x in p[1:]}
+
+
+def test_ser_annealing_is_read_at_the_given_iteration_and_state_round_trips():
+    rl, _ = _ser_buffer()
+    r = SingleEpisodeRelabeling(SERConfig(k=1.0, k_anneal_iterations=4), ctx_of(rl))
+    assert r.sample(np.array([0, 1]), np.random.default_rng(0), 0)[0].relabeled.all()
+    assert not r.sample(np.array([0, 1]), np.random.default_rng(0), 4)[0].relabeled.any()
+    r.observe(np.array([1]), episodes([np.array([[0, 0], [1.0, 0]], np.float32)], horizon=1))  # success
+    state = r.state_dict()
+    np.testing.assert_array_equal(state["true_rewarded"], [False, True])
+    fresh = SingleEpisodeRelabeling(SERConfig(k=1.0, only_unrewarded=True), ctx_of(rl))
+    fresh.load_state_dict(state)
+    np.testing.assert_array_equal(fresh.true_rewarded, [False, True])
+    state["true_rewarded"][0] = True
+    assert not fresh.true_rewarded[0], "the loaded state is a copy"
+    np.testing.assert_array_equal(fresh.sample(np.array([0, 1]), np.random.default_rng(0), 0)[0].relabeled, [1, 0])
