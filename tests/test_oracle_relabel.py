@@ -272,3 +272,101 @@ def test_ser_annealing_is_read_at_the_given_iteration_and_state_round_trips():
     state["true_rewarded"][0] = True
     assert not fresh.true_rewarded[0], "the loaded state is a copy"
     np.testing.assert_array_equal(fresh.sample(np.array([0, 1]), np.random.default_rng(0), 0)[0].relabeled, [1, 0])
+
+
+def _one_step_paths(xs: list[float]) -> list[np.ndarray]:
+    """One-step episodes from the origin to (x, 0.25): with cells of 0.5, episode i ends in its own cell."""
+    return [np.array([[0, 0], [x, 0.25]], np.float32) for x in xs]
+
+
+def _ec(seed: int = 0, **cfg) -> EpisodeClustering:
+    rl = TaskReplay(2, 100, 2, 2, FAM.reward_kinds)
+    settings = {"k": 1.0, "ec_cell_size": 0.5, "ec_exploration_ratio": 1.0, **cfg}
+    return EpisodeClustering(ECConfig(**settings), ctx_of(rl, seed=seed))
+
+
+def test_ec_settings_accept_one_and_reject_zero_with_the_field_named():
+    from metarelabel.config import ConfigError
+
+    ECConfig(ec_max_cells=1, ec_buffer_size=1, ec_exploration_ratio=0.0).check()
+    for name in ("ec_max_cells", "ec_buffer_size"):
+        with pytest.raises(ConfigError, match=rf"^{name}: must be > 0, got 0$"):
+            ECConfig(**{name: 0}).check()
+    with pytest.raises(ConfigError, match="ec_exploration_ratio"):
+        ECConfig(ec_exploration_ratio=-0.5).check()
+
+
+def test_ec_exploratory_episodes_are_other_episodes_uniformly():
+    shifts = []
+    for seed in range(30):
+        ec = _ec(seed)
+        n = 4
+        ec.observe(np.zeros(n, np.int64), episodes(_one_step_paths([0.25 + 0.5 * i for i in range(n)]), horizon=1))
+        assert ec.buffers.sizes[:n].tolist() == [2] * n  # its own episode plus one other
+        got = []
+        for row in range(n):
+            x = ec.buffers.gather(np.array([row]), np.array([[0, 1]]), "dense").next_obs[0, :, 0]
+            src = sorted(int(v // 0.5) for v in x)
+            assert row in src
+            other = src[0] if src[1] == row else src[1]
+            got.append((other - row) % n)
+        shifts.append(got)
+    s = np.array(shifts)
+    assert (s != 0).all(), "an episode is never its own exploratory partner"
+    counts = np.bincount(s.ravel(), minlength=4)[1:]
+    assert ((counts - 40) ** 2 / 40).sum() < 13.8  # chi-square, 2 dof, 0.1%: uniform over the other episodes
+    assert (s == s[:, :1]).all(1).sum() < 10, "partners are drawn independently per episode"
+
+
+def test_ec_exploration_ratio_counts_single_episodes_and_consumes_no_randomness_at_zero():
+    ec = _ec(0, ec_exploration_ratio=1.5)
+    n = 40
+    ec.observe(np.zeros(n, np.int64), episodes(_one_step_paths([0.25] * n), horizon=1))
+    assert 48 <= ec.buffers.sizes[0] - n <= 72  # 1.5 extra per episode on average (all into the one cell)
+    two = _ec(0)  # ratio 1 with two episodes: each cell gets the other one too
+    two.observe(np.zeros(2, np.int64), episodes(_one_step_paths([0.25, 0.75]), horizon=1))
+    assert two.buffers.sizes[:2].tolist() == [2, 2]
+    single = _ec(0)
+    single.observe(np.zeros(1, np.int64), episodes(_one_step_paths([0.25]), horizon=1))
+    assert single.buffers.sizes[0] == 1
+    none = _ec(0, ec_exploration_ratio=0.0)
+    before = none.rng.bit_generator.state
+    none.observe(np.zeros(3, np.int64), episodes(_one_step_paths([0.25, 0.75, 1.25]), horizon=1))
+    assert none.rng.bit_generator.state == before and none.buffers.sizes[:3].tolist() == [1, 1, 1]
+
+
+def test_ec_drops_episodes_beyond_max_cells_and_counts_them():
+    ec = _ec(0, ec_max_cells=2, ec_exploration_ratio=0.0)
+    assert ec.dropped == 0
+    ec.observe(np.zeros(3, np.int64), episodes(_one_step_paths([0.25, 0.75, 1.25]), horizon=1))
+    assert ec.cell_keys == {(0, 0): 0, (1, 0): 1} and ec.buffers.sizes.tolist() == [1, 1]
+    ec.observe(np.zeros(2, np.int64), episodes(_one_step_paths([1.75, 0.25]), horizon=1))
+    assert ec.dropped == 2 and ec.buffers.sizes.tolist() == [2, 1]
+
+
+def test_ec_gives_the_family_the_last_valid_transition_and_its_state_round_trips():
+    fam = RecordingRobot()
+    rl = TaskReplay(2, 100, 2, 2, FAM.reward_kinds)
+    rl.add(np.array([0, 1]), episodes(_one_step_paths([0.25, 0.75]), horizon=1))
+    ctx = StrategyContext(**{**ctx_of(rl, seed=2).__dict__, "family": fam})
+    ec = EpisodeClustering(ECConfig(k=1.0, ec_cell_size=0.5, ec_max_cells=2), ctx)
+    p = np.array([[0, 0], [0.2, 0.1], [0.3, 0.2]], np.float32)
+    ec.observe(np.array([0, 1, 0, 1]), episodes([p, p[:2], *_one_step_paths([1.25, 1.75])], horizon=2))
+    obs, act, nxt = fam.calls[0]  # the fourth episode's cell (3, 0) is one too many: dropped
+    np.testing.assert_allclose(obs, [p[1], p[0], [0, 0], [0, 0]], atol=1e-6)
+    np.testing.assert_allclose(nxt, [p[2], p[1], [1.25, 0.25], [1.75, 0.25]], atol=1e-6)
+    np.testing.assert_allclose(
+        act[:2], np.clip(np.stack([p[2] - p[1], p[1] - p[0]]) / FAM.max_action, -1, 1), atol=1e-6
+    )
+    state = ec.state_dict()
+    fresh = EpisodeClustering(ECConfig(k=1.0, ec_cell_size=0.5, ec_max_cells=2), ctx_of(rl, seed=2))
+    fresh.load_state_dict(state)
+    assert fresh.cell_keys == ec.cell_keys and fresh.dropped == ec.dropped == 1
+    np.testing.assert_array_equal(fresh.cell_tasks, ec.cell_tasks)
+    np.testing.assert_array_equal(fresh.buffers.sizes, ec.buffers.sizes)
+    fresh.rng = np.random.default_rng(0)
+    ec.rng = np.random.default_rng(0)
+    a, _ = ec.sample(np.array([0, 1]), np.random.default_rng(5), 0)
+    b, _ = fresh.sample(np.array([0, 1]), np.random.default_rng(5), 0)
+    np.testing.assert_array_equal(a.tasks, b.tasks)
+    np.testing.assert_array_equal(a.rl.next_obs, b.rl.next_obs)
