@@ -370,3 +370,26 @@ def test_ec_gives_the_family_the_last_valid_transition_and_its_state_round_trips
     b, _ = fresh.sample(np.array([0, 1]), np.random.default_rng(5), 0)
     np.testing.assert_array_equal(a.tasks, b.tasks)
     np.testing.assert_array_equal(a.rl.next_obs, b.rl.next_obs)
+
+
+def test_ec_sample_relabels_only_its_slots_with_both_reward_kinds_and_anneals():
+    rl = TaskReplay(2, 100, 2, 2, FAM.reward_kinds)
+    rl.add(np.array([0, 1]), episodes(_one_step_paths([0.25, 0.75]), horizon=1))
+    ctx = StrategyContext(**{**ctx_of(rl, seed=4).__dict__, "context_reward": "sparse", "rl_reward": "dense"})
+    ec = EpisodeClustering(ECConfig(k=0.5, ec_cell_size=0.5, ec_exploration_ratio=0.0, k_anneal_iterations=10), ctx)
+    empty, _ = ec.sample(np.array([0, 1, 0]), np.random.default_rng(0), 0)
+    assert not empty.relabeled.any(), "no hindsight buffer yet: nothing to relabel into"
+    ec.observe(np.array([0]), episodes([np.array([[0, 0], [0.3, 0.3]], np.float32)], horizon=1))
+    assert ec.buffers.sizes[0] == 1  # a buffer with a single transition is usable
+    ids = np.arange(20) % 2
+    batch, _ = ec.sample(ids, np.random.default_rng(1), 0)
+    m = batch.relabeled
+    assert 0 < m.sum() < 20
+    centre = np.array([0.25, 0.25])
+    np.testing.assert_allclose(batch.tasks[m], np.tile(centre, (m.sum(), 1)))
+    np.testing.assert_allclose(batch.rl.next_obs[m], 0.3, atol=1e-6)  # the one hindsight transition
+    np.testing.assert_allclose(batch.rl.reward[m], -np.linalg.norm([0.05, 0.05]), atol=1e-6)  # dense
+    np.testing.assert_allclose(batch.context.reward[m], 1 - np.linalg.norm([0.05, 0.05]), atol=1e-6)  # sparse
+    np.testing.assert_allclose(batch.tasks[~m], TRAIN[ids[~m]])
+    np.testing.assert_allclose(batch.rl.next_obs[~m][..., 1], 0.25)  # the real buffers' transitions
+    assert not ec.sample(ids, np.random.default_rng(1), 10)[0].relabeled.any(), "K annealed to 0 at iteration 10"
