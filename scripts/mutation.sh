@@ -30,6 +30,46 @@ MODULES=(
   "validate|config/validate.py|tests/test_config_cli.py tests/test_presets.py"
 )
 
+# --survivors NAME...: rerun the survivors (and untested mutants) of an earlier run of these modules against the current tests
+# (the tests are copied in again; mutmut re-collects which tests cover what for the changed test files)
+if [[ "${1:-}" == "--survivors" ]]; then
+  shift
+  for name in "$@"; do
+    dir=$ROOT/.mutation/$name
+    [[ -f $dir/results.txt ]] || { echo "$name: no earlier run in $dir"; continue; }
+    names=$(grep -E ': (survived|no tests)' "$dir/results.txt" | sed -E 's/: (survived|no tests)//')
+    for d in "$dir" "$dir/mutants"; do
+      rm -rf "$d/tests" && cp -r tests "$d/" && rm -f "$d/tests/test_mutants.py"
+      find "$d/tests" -name __pycache__ -prune -exec rm -rf {} +
+    done
+    start=$(date +%s)
+    # shellcheck disable=SC2086
+    (cd "$dir" && OMP_NUM_THREADS=1 nice -n 10 "$MUTMUT" run --max-children 1 $names >"$dir/rerun.log" 2>&1) || true
+    cp "$dir/results.txt" "$dir/results.before.txt"
+    (cd "$dir" && "$MUTMUT" results --all true >"$dir/results.rerun.txt" 2>&1) || true
+    # mutmut forgets the other results when tests change: keep them from the earlier run (adding tests cannot
+    # make a killed mutant survive), take the rerun's status for the rerun mutants
+    "$PY" - "$dir" $names <<'PYEOF'
+import sys
+from pathlib import Path
+d, rerun = Path(sys.argv[1]), set(sys.argv[2:])
+def read(p):
+    return dict(line.strip().rsplit(": ", 1) for line in p.read_text().splitlines() if ": " in line)
+before, after = read(d / "results.before.txt"), read(d / "results.rerun.txt")
+merged = {k: (after.get(k, v) if k in rerun else v) for k, v in before.items()}
+(d / "results.txt").write_text("".join(f"    {k}: {v}\n" for k, v in merged.items()))
+PYEOF
+    (cd "$dir" && for m in $(grep ': survived' results.txt | sed 's/: survived//'); do
+       echo "== $m"; "$MUTMUT" show "$m" 2>/dev/null | grep '^[-+][^-+]' || true
+     done >survivors.txt)
+    total=$(grep -c ': ' "$dir/results.txt" || true)
+    killed=$(grep -c ': killed' "$dir/results.txt" || true)
+    survived=$(grep -c ': survived' "$dir/results.txt" || true)
+    echo "$name (rerun of $(wc -w <<<"$names") survivors): $total mutants, $killed killed, $survived survived, $((total - killed - survived)) other; $(( $(date +%s) - start )) s"
+  done
+  exit 0
+fi
+
 want=("$@")
 for row in "${MODULES[@]}"; do
   IFS='|' read -r name file tests <<<"$row"

@@ -4,9 +4,10 @@ sizes, and episode bounds after the ring wraps. Steps are tagged as in ``tests/t
 from __future__ import annotations
 
 import numpy as np
+import pytest
 
 from metarelabel.data import TaskReplay
-from tests.test_replay import ACT_DIM, OBS_DIM, TAG, make_episodes, tags
+from tests.test_replay import ACT_DIM, OBS_DIM, TAG, dense_of, make_episodes, tags
 
 
 def chi2_critical(df: int, z: float = 3.09) -> float:
@@ -74,3 +75,72 @@ def test_whole_episodes_are_picked_uniformly_and_read_within_their_bounds():
         first = int(t[i, 0] - task * TAG)
         np.testing.assert_array_equal(t[i, :n], task * TAG + first + np.arange(n))
         assert {0: whole, 1: {0: 3, 3: 2}}[task][first] == n
+
+
+def test_errors_name_what_is_wrong():
+    buf = unequal_buffer()
+    rng = np.random.default_rng(0)
+    with pytest.raises(ValueError, match=r"^batch_size must be a positive integer, got 0$"):
+        buf.sample(np.array([0]), 0, rng)
+    empty = TaskReplay(2, 10, OBS_DIM, ACT_DIM)
+    with pytest.raises(ValueError, match=r"^cannot sample from task\(s\) \[1\]: no transitions stored$"):
+        empty.sample_indices(np.array([1]), 3, rng)
+    with pytest.raises(ValueError, match=r"^unknown field 'nope'; known fields: \['action', "):
+        buf.gather_field("nope", np.array([0]), np.array([[0]]))
+    with pytest.raises(ValueError, match=r"^task_id 3 out of range \[0, 3\)$"):
+        buf.size(3)
+    with pytest.raises(ValueError, match=r"^task_id must be an integer, got True$"):
+        buf.size(True)
+    assert buf.size(2) == 40
+
+
+def test_context_sampling_defaults_to_the_dense_reward():
+    buf = unequal_buffer()
+    batch = buf.sample_context(np.array([0]), 50, np.random.default_rng(0))
+    np.testing.assert_array_equal(batch.reward, dense_of(tags(batch)))
+
+
+def test_load_state_dict_checks_and_copies():
+    buf = unequal_buffer()
+    state = buf.state_dict()
+    other = TaskReplay(3, 40, OBS_DIM, ACT_DIM)
+    wide = {k: (v.astype(np.float64) if isinstance(v, np.ndarray) else v) for k, v in state.items()}
+    other.load_state_dict(wide)  # values given in another dtype are stored in the buffer's own
+    for k, v in other.state_dict().items():
+        if isinstance(v, np.ndarray):
+            assert v.dtype == state[k].dtype, k
+            np.testing.assert_array_equal(v, state[k])
+    for k in ("obs", "count", "log"):
+        wide[k] += 1  # the buffer holds copies
+    np.testing.assert_array_equal(other.state_dict()["obs"], state["obs"])
+    np.testing.assert_array_equal(other.state_dict()["count"], state["count"])
+    np.testing.assert_array_equal(other.state_dict()["log"], state["log"])
+
+    with pytest.raises(ValueError, match=r"^state_dict capacity=40 does not match this buffer's 50$"):
+        TaskReplay(3, 50, OBS_DIM, ACT_DIM).load_state_dict(state)
+    with pytest.raises(ValueError, match=r"^state_dict is missing \['log'\]$"):
+        other.load_state_dict({k: v for k, v in state.items() if k != "log"})
+    bad = dict(state, obs=state["obs"][:, :0])
+    with pytest.raises(ValueError, match=r"^state_dict slot axes \(0, \d+\) must lie in \[1, 40\]$"):
+        other.load_state_dict(bad)
+    bad = dict(state, log=state["log"][:, :0])
+    with pytest.raises(ValueError, match=r"^state_dict slot axes \(\d+, 0\) must lie in \[1, 40\]$"):
+        other.load_state_dict(bad)
+    alloc = state["obs"].shape[1]
+    bad = dict(state, obs=state["obs"][:, :, :2])
+    with pytest.raises(
+        ValueError, match=rf"^state_dict\['obs'\] has shape \(3, {alloc}, 2\), expected \(3, {alloc}, 3\)$"
+    ):
+        other.load_state_dict(bad)
+    bad = dict(state, count=state["count"][:2])
+    with pytest.raises(ValueError, match=r"^state_dict count/ep_head/ep_first must have shape \[n_tasks\]$"):
+        other.load_state_dict(bad)
+    log_alloc = state["log"].shape[1]
+    bad = dict(state, log=state["log"][:2])
+    with pytest.raises(
+        ValueError, match=rf"^state_dict\['log'\] has shape \(2, {log_alloc}\), expected \(3, {log_alloc}\)$"
+    ):
+        other.load_state_dict(bad)
+    tiny = TaskReplay(1, 1, OBS_DIM, ACT_DIM, initial_capacity=1)  # slot axes of length 1 are valid
+    tiny.add(np.array([0]), make_episodes([0], [1], {}))
+    TaskReplay(1, 1, OBS_DIM, ACT_DIM, initial_capacity=1).load_state_dict(tiny.state_dict())
