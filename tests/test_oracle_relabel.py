@@ -137,6 +137,8 @@ def test_ec_relabels_valid_steps_under_the_cell_centre_from_the_last_valid_trans
     # step 1 starts near the centre (0.3, 0.6 is 0.35 away) and ends 0.07 from it: reward from next_obs only
     np.testing.assert_allclose(stored.reward[0], sparse(p[1:], centre), atol=1e-6)
     assert stored.reward[0, 0] == 0.0 and stored.reward[0, 1] > 0.9
+    # success is stored under the cell's task too: only the step that ends 0.07 from the centre
+    np.testing.assert_array_equal(ec.buffers.gather_field("success", np.array([0]), np.array([[0, 1]]))[0], [0, 1])
     batch, _ = ec.sample(np.array([1]), np.random.default_rng(0), 0)
     np.testing.assert_allclose(batch.tasks, [centre])
     np.testing.assert_allclose(batch.rl.reward[0], sparse(batch.rl.next_obs[0], centre), atol=1e-6)
@@ -292,7 +294,7 @@ def test_ec_settings_accept_one_and_reject_zero_with_the_field_named():
     for name in ("ec_max_cells", "ec_buffer_size"):
         with pytest.raises(ConfigError, match=rf"^{name}: must be > 0, got 0$"):
             ECConfig(**{name: 0}).check()
-    with pytest.raises(ConfigError, match="ec_exploration_ratio"):
+    with pytest.raises(ConfigError, match="^ec_exploration_ratio: "):
         ECConfig(ec_exploration_ratio=-0.5).check()
 
 
