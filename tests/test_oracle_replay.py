@@ -144,3 +144,42 @@ def test_load_state_dict_checks_and_copies():
     tiny = TaskReplay(1, 1, OBS_DIM, ACT_DIM, initial_capacity=1)  # slot axes of length 1 are valid
     tiny.add(np.array([0]), make_episodes([0], [1], {}))
     TaskReplay(1, 1, OBS_DIM, ACT_DIM, initial_capacity=1).load_state_dict(tiny.state_dict())
+
+
+def test_episode_log_grows_past_its_initial_size_and_wraps_with_the_ring():
+    buf = TaskReplay(2, 300, OBS_DIM, ACT_DIM, initial_capacity=4)
+    counters: dict[int, int] = {}
+    for _ in range(10):  # 100 two-step episodes for task 0: more than the log's initial 64 entries
+        buf.add(np.zeros(10, np.int64), make_episodes([0] * 10, [2] * 10, counters))
+    buf.add(np.array([1]), make_episodes([1], [3], counters))
+    assert buf.n_episodes(0) == 100 and buf.n_episodes(1) == 1
+    rng = np.random.default_rng(0)
+    start, length = buf.episode_index(np.zeros(20000, np.int64), rng)
+    assert set(start.tolist()) == set(range(0, 200, 2)) and (length == 2).all()
+    counts = np.bincount(start // 2, minlength=100)
+    assert chi2(counts) < chi2_critical(99)
+    for _ in range(6):  # 60 more: 320 steps into 300 slots, the first 10 episodes are overwritten
+        buf.add(np.zeros(10, np.int64), make_episodes([0] * 10, [2] * 10, counters))
+    assert buf.n_episodes(0) == 150
+    start, length = buf.episode_index(np.zeros(30000, np.int64), rng)
+    assert set(start.tolist()) == set(range(20, 320, 2)) and (length == 2).all()
+    assert chi2(np.bincount(start // 2 - 10, minlength=150)) < chi2_critical(149)
+    batch, mask = buf.sample_episodes(np.zeros(50, np.int64), rng)
+    t = tags(batch)
+    assert mask.all() and (t[:, 1] == t[:, 0] + 1).all() and (t[:, 0] % 2 == 0).all() and t.min() >= 20
+    assert buf.episode_index(np.array([1]), rng)[0].tolist() == [0]  # the other task's log is untouched
+
+
+def test_slot_axis_grows_by_doubling_to_exactly_what_is_needed():
+    buf = TaskReplay(1, 100, OBS_DIM, ACT_DIM, initial_capacity=4)
+    counters: dict[int, int] = {}
+    buf.add(np.array([0]), make_episodes([0], [4], counters))
+    assert buf.allocated_slots == 4
+    buf.add(np.array([0]), make_episodes([0], [4], counters))
+    assert buf.allocated_slots == 8
+    buf.add(np.array([0]), make_episodes([0], [1], counters))
+    assert buf.allocated_slots == 16
+    with pytest.raises(ValueError, match=r"^slots must lie in \[0, 16\), got \[0, 16\]$"):
+        buf.gather(np.array([0]), np.array([[0, 16]]))
+    with pytest.raises(ValueError, match=r"^slots must lie in \[0, 16\), got \[-1, 3\]$"):
+        buf.gather(np.array([0]), np.array([[-1, 3]]))
