@@ -183,3 +183,46 @@ def test_slot_axis_grows_by_doubling_to_exactly_what_is_needed():
         buf.gather(np.array([0]), np.array([[0, 16]]))
     with pytest.raises(ValueError, match=r"^slots must lie in \[0, 16\), got \[-1, 3\]$"):
         buf.gather(np.array([0]), np.array([[-1, 3]]))
+
+
+def test_one_step_episodes_and_row_order_of_many_episodes_in_one_add():
+    buf = TaskReplay(3, 1000, OBS_DIM, ACT_DIM, initial_capacity=4)
+    counters: dict[int, int] = {}
+    ids = np.array([2, 0, 1] * 20)  # 60 one-step episodes, interleaved tasks: stored in row order per task
+    buf.add(ids, make_episodes(ids.tolist(), [1] * 60, counters))
+    assert buf.sizes.tolist() == [20, 20, 20] and buf.episode_counts.tolist() == [20, 20, 20]
+    for task in range(3):
+        got = tags(buf.gather(np.array([task]), np.arange(20)[None, :]))[0]
+        np.testing.assert_array_equal(got, task * TAG + np.arange(20))
+
+
+@pytest.mark.parametrize(
+    ("kwargs", "message"),
+    [
+        ({"n_tasks": 0}, "n_tasks must be a positive integer, got 0"),
+        ({"capacity": 0}, "capacity must be a positive integer, got 0"),
+        ({"obs_dim": 0}, "obs_dim must be a positive integer, got 0"),
+        ({"action_dim": 0}, "action_dim must be a positive integer, got 0"),
+        ({"initial_capacity": 0}, "initial_capacity must be a positive integer, got 0"),
+        ({"reward_kinds": ()}, "reward_kinds must name at least one reward kind"),
+        ({"reward_kinds": ("dense", "")}, "reward_kinds must be non-empty strings, got ('dense', '')"),
+        ({"reward_kinds": ("dense", 3)}, "reward_kinds must be non-empty strings, got ('dense', 3)"),
+        ({"reward_kinds": ("a", "a")}, "reward_kinds must be unique, got ('a', 'a')"),
+    ],
+)
+def test_constructor_errors_name_the_argument(kwargs, message):
+    args = {"n_tasks": 2, "capacity": 10, "obs_dim": OBS_DIM, "action_dim": ACT_DIM, **kwargs}
+    with pytest.raises(ValueError) as err:
+        TaskReplay(**args)
+    assert str(err.value) == message
+
+
+def test_storage_dtypes_are_compact():
+    buf = unequal_buffer()
+    state = buf.state_dict()
+    assert state["obs"].dtype == np.float32 and state["terminated"].dtype == np.bool_
+    assert (
+        state["ep_start"].dtype == np.int64 and state["ep_len"].dtype == np.int32 and state["ep_id"].dtype == np.int64
+    )
+    assert state["ep_first"].dtype == np.int64
+    assert buf.episode_index(np.array([0]), np.random.default_rng(0))[1].dtype == np.int64
