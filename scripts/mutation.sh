@@ -30,6 +30,23 @@ MODULES=(
   "validate|config/validate.py|tests/test_config_cli.py tests/test_presets.py"
 )
 
+# mutmut's settings for one module: what to mutate, which test files to run
+write_setup_cfg() {
+  local dir=$1 file=$2 tests=$3
+  {
+    echo "[mutmut]"
+    echo "source_paths = src/"
+    echo "only_mutate = src/metarelabel/$file"
+    printf 'pytest_add_cli_args =\n    -q\n    -p\n    no:cacheprovider\n    -m\n    not slow\n'
+    echo "pytest_add_cli_args_test_selection ="
+    for t in $tests; do echo "    $t"; done
+    # a mutant's run is stopped after 30x the clean run's time + 10 s of CPU (the machine is shared)
+    echo "timeout_multiplier = 30"
+    echo "timeout_constant = 10"
+  } >"$dir/setup.cfg"
+  cp "$dir/setup.cfg" "$dir/mutants/setup.cfg" 2>/dev/null || true
+}
+
 # --survivors NAME...: rerun the survivors (and untested mutants) of an earlier run of these modules against the current tests
 # (the tests are copied in again; mutmut re-collects which tests cover what for the changed test files)
 if [[ "${1:-}" == "--survivors" ]]; then
@@ -38,6 +55,10 @@ if [[ "${1:-}" == "--survivors" ]]; then
     dir=$ROOT/.mutation/$name
     [[ -f $dir/results.txt ]] || { echo "$name: no earlier run in $dir"; continue; }
     names=$(grep -E ': (survived|no tests)' "$dir/results.txt" | sed -E 's/: (survived|no tests)//')
+    for row in "${MODULES[@]}"; do
+      IFS='|' read -r n file tests <<<"$row"
+      if [[ $n == "$name" ]]; then write_setup_cfg "$dir" "$file" "$tests"; fi
+    done
     for d in "$dir" "$dir/mutants"; do
       rm -rf "$d/tests" && cp -r tests "$d/" && rm -f "$d/tests/test_mutants.py"
       find "$d/tests" -name __pycache__ -prune -exec rm -rf {} +
@@ -82,17 +103,7 @@ for row in "${MODULES[@]}"; do
   find "$dir" -name __pycache__ -prune -exec rm -rf {} +
   # the guard test runs mutants of its own; mutmut must not collect it
   rm -f "$dir/tests/test_mutants.py"
-  {
-    echo "[mutmut]"
-    echo "source_paths = src/"
-    echo "only_mutate = src/metarelabel/$file"
-    printf 'pytest_add_cli_args =\n    -q\n    -p\n    no:cacheprovider\n    -m\n    not slow\n'
-    echo "pytest_add_cli_args_test_selection ="
-    for t in $tests; do echo "    $t"; done
-    # a mutant's run is stopped after 30x the clean run's time + 10 s of CPU (the machine is shared)
-    echo "timeout_multiplier = 30"
-    echo "timeout_constant = 10"
-  } >"$dir/setup.cfg"
+  write_setup_cfg "$dir" "$file" "$tests"
   start=$(date +%s)
   (cd "$dir" && OMP_NUM_THREADS=1 nice -n 10 "$MUTMUT" run --max-children 1 \
       >"$dir/run.log" 2>&1) || true

@@ -143,7 +143,9 @@ def test_train_and_test_sets_and_their_summary(monkeypatch):
     from metarelabel.envs.base import TaskSplit
 
     fam = PointRobot(horizon=3)
-    split = TaskSplit(train=np.array([[1.0, 0.0], [0.0, 1.0], [-1.0, 0.0]]), test=np.array([[0.6, 0.8], [0.8, 0.6]]))
+    split = TaskSplit(
+        train=np.array([[1.0, 0.0], [0.0, 1.0], [-1.0, 0.0]]), test=np.array([[0.6, 0.8], [0.8, 0.6], [0.0, 1.0]])
+    )
     cfg = EvalConfig(num_evals=1, num_steps_per_eval=6, num_exp_traj_eval=1, n_train_tasks=4)
     seen: list[np.ndarray] = []
     real = evaluate_mod.adapt_online
