@@ -190,6 +190,10 @@ def test_standard_batches_use_the_rl_and_context_reward_kinds_and_buffers():
     np.testing.assert_allclose(r.reward, sparse(r.next_obs, TRAIN[[1, 0]][:, None, :]), atol=1e-6)  # rl: sparse
     np.testing.assert_allclose(c.next_obs[..., 0], 0.5)
     np.testing.assert_allclose(c.reward, -np.linalg.norm(c.next_obs - TRAIN[[1, 0]][:, None, :], axis=-1), atol=1e-6)
+    swapped = StrategyContext(**{**ctx.__dict__, "rl_reward": "dense", "context_reward": "sparse"})
+    r, c = standard_batches(swapped, np.array([1, 0]), np.random.default_rng(0))
+    np.testing.assert_allclose(r.reward, -np.linalg.norm(r.next_obs - TRAIN[[1, 0]][:, None, :], axis=-1), atol=1e-6)
+    np.testing.assert_allclose(c.reward, sparse(c.next_obs, TRAIN[[1, 0]][:, None, :]), atol=1e-6)
 
 
 def test_relabelled_rewards_are_float32_whatever_the_reward_function_returns():
