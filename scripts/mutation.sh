@@ -77,7 +77,8 @@ d, rerun = Path(sys.argv[1]), set(sys.argv[2:])
 def read(p):
     return dict(line.strip().rsplit(": ", 1) for line in p.read_text().splitlines() if ": " in line)
 before, after = read(d / "results.before.txt"), read(d / "results.rerun.txt")
-merged = {k: (after.get(k, v) if k in rerun else v) for k, v in before.items()}
+final = {"killed", "survived", "no tests", "timeout", "suspicious", "segfault"}
+merged = {k: (after[k] if k in rerun and after.get(k) in final else v) for k, v in before.items()}
 (d / "results.txt").write_text("".join(f"    {k}: {v}\n" for k, v in merged.items()))
 PYEOF
     (cd "$dir" && for m in $(grep ': survived' results.txt | sed 's/: survived//'); do
