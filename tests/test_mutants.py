@@ -1,0 +1,40 @@
+"""The mutant guard in the suite: every curated mutant of the numeric core (``tests/mutants/core.toml``) must make
+the fast tests of its module fail. See ``tests/mutants/guard.py`` and ``docs/testing.md``."""
+
+from __future__ import annotations
+
+import pytest
+
+from tests.mutants import guard
+
+MUTANTS = guard.load()
+
+
+def test_the_mutant_list_is_current():
+    """Every original snippet occurs exactly once in its file (a refactor that moves a line must update the list),
+    the test files exist, and there are at least the 30 mutants the guard promises."""
+    assert guard.problems(MUTANTS) == []
+    assert len(MUTANTS) >= 30
+
+
+@pytest.fixture(scope="module")
+def outcomes(request: pytest.FixtureRequest) -> dict[str, guard.Outcome]:
+    """Run the selected mutants once, in one forking worker (see ``guard.run_forked``)."""
+    selected = {
+        item.callspec.params["mutant"].id
+        for item in request.session.items
+        if hasattr(item, "callspec") and "mutant" in item.callspec.params
+    }
+    todo = [m for m in MUTANTS if m.id in selected and not guard.problems([m])]
+    with guard.source_copy() as src:
+        assert guard.imported_from(src).startswith(str(src)), "the copy must be what the subprocess imports"
+        return {o.mutant.id: o for o in guard.run_forked(todo, src)}
+
+
+@pytest.mark.parametrize("mutant", MUTANTS, ids=[m.id for m in MUTANTS])
+def test_mutant_is_caught_by_its_module_tests(mutant: guard.Mutant, outcomes: dict[str, guard.Outcome]):
+    if mutant.id not in outcomes:
+        pytest.fail(f"{mutant.id}: not run, its entry is stale: {guard.problems([mutant])}")
+    out = outcomes[mutant.id]
+    assert out.returncode != 0, f"mutant {mutant.id} of {mutant.file} survived {', '.join(mutant.tests)}"
+    assert out.killed, f"mutant {mutant.id}: pytest exited {out.returncode} (not a test failure):\n{out.output[-1500:]}"
