@@ -37,7 +37,16 @@ TINY = {
 }
 
 
-TINY_AGENT: dict[str, dict[str, str]] = {"mier": {"agent.model_hidden": "(16,)"}}
+TINY_AGENT: dict[str, dict[str, str]] = {
+    "mier": {"agent.model_hidden": "(16,)"},
+    "mql": {
+        "agent.net_size": "16",
+        "agent.context_hidden": "8",
+        "agent.snap_iter_nums": "2",
+        "agent.main_snap_iter_nums": "2",
+        "agent.adapt_batch_size": "32",
+    },
+}
 """Tiny sizes of agent settings that only some algorithms have (TINY's agent keys are PEARL's)."""
 
 
