@@ -441,3 +441,45 @@ def test_current_behaviour_policy_option_gives_finite_targets():
     given = np.isfinite(boots["stored"])
     assert given.any() and np.array_equal(given, np.isfinite(boots["current"]))
     assert not np.allclose(boots["stored"][given], boots["current"][given])
+
+
+def test_running_norm_folds_batches_into_the_moments_of_their_union():
+    from metarelabel.models.dynamics import RunningNorm
+
+    rng = np.random.default_rng(3)
+    a, b = rng.normal(2.0, 1.0, (7, 3)), rng.normal(-1.0, 3.0, (5, 3))
+    norm = RunningNorm(3)
+    norm.update(torch.as_tensor(a))
+    norm.update(torch.as_tensor(b))
+    both = np.concatenate([a, b])
+    np.testing.assert_allclose(norm.mean.numpy(), both.mean(0), rtol=1e-5)
+    np.testing.assert_allclose(norm.var.numpy(), both.var(0), rtol=1e-5)
+
+
+def test_dynamics_losses_ignore_masked_rows():
+    """Masked rows (here huge garbage) change neither the training NLL nor the per-task held-out NLL."""
+    d = 2
+    m = TaskDynamicsModel(2, d, 1, (8,), 1e-2, torch.device("cpu"), torch.Generator().manual_seed(0))
+    g = torch.Generator().manual_seed(1)
+    obs, act, nxt = (
+        torch.randn(2, 6, d, generator=g),
+        torch.randn(2, 6, 1, generator=g),
+        torch.randn(2, 6, d, generator=g),
+    )
+    m.net.in_norm.update(torch.cat([obs, act], -1))
+    m.net.out_norm.update(nxt - obs)
+    mask = torch.ones(2, 6)
+    mask[:, 4:] = 0.0
+    bad = [x.clone() for x in (obs, act, nxt)]
+    for x in bad:
+        x[:, 4:] = 1e3
+    ids = torch.arange(2)
+    with torch.no_grad():
+        got = m.net.nll(ids, *bad, mask)
+        want = m.net.nll(ids, obs[:, :4], act[:, :4], nxt[:, :4])
+    torch.testing.assert_close(got, want)
+    lp = m.log_prob(ids, obs, act, nxt).numpy()  # [T, B]
+    per_task = m.per_task_nll(
+        ids, *[torch.cat([x[:, :4], y[:, 4:]], 1) for x, y in zip((obs, act, nxt), bad, strict=True)], mask
+    )
+    np.testing.assert_allclose(per_task.numpy(), -lp[:, :4].mean(1), rtol=1e-5)

@@ -251,3 +251,32 @@ def test_a_task_whose_paths_all_moved_keeps_its_encoder_data():
         assert (tr.enc_buffer.sizes > 0).all()
         np.testing.assert_array_equal(tr.enc_buffer.state_dict()["count"][~written], before[~written])
         tr.relabeler.sample(np.arange(12), np.random.default_rng(it), it)  # every task can be sampled
+
+
+def test_sample_rows_draws_each_task_with_its_probability():
+    from metarelabel.relabel.hfr import sample_rows
+
+    prob = np.tile([0.2, 0.5, 0.3], (20000, 1))
+    pick = sample_rows(prob, np.random.default_rng(0))
+    freq = np.bincount(pick, minlength=3) / len(pick)
+    np.testing.assert_allclose(freq, [0.2, 0.5, 0.3], atol=0.015)  # > 4 standard errors
+
+
+def test_random_relabel_routes_every_path_at_prob_one_none_at_zero_and_clears_each_round():
+    from metarelabel.relabel.random_task import CollectionRelabelConfig, RandomRelabeling
+
+    tasks = np.array([[1.0, 0.0], [0.0, 1.0], [-1.0, 0.0], [0.0, -1.0]])
+    ctx, _ = _context(tasks)
+    ids = np.arange(4).repeat(3)  # three paths per task, each at a distinct place
+    eps = _episodes(np.random.default_rng(0).normal(size=(12, 3, 2)), n_valid=2)
+    always = RandomRelabeling(CollectionRelabelConfig(relabel_prob=1.0), ctx)
+    always.route(ids, eps, iteration=0, phase="initial")
+    assert always.sampler.sizes.tolist() == [6, 6, 6, 6]  # valid steps of the initial pool
+    rows, moved = always.route(ids, eps, iteration=1, phase="posterior")
+    assert always.sampler.sizes.tolist() == [6, 6, 6, 6]  # the round's first write cleared the initial pool
+    assert len(rows) == 12 and (rows != ids).any()
+    want = relabel_episodes(ctx, eps, tasks[rows])  # rewards of the task each path went to
+    np.testing.assert_array_equal(moved.rewards["dense"], want.rewards["dense"])
+    assert not np.array_equal(moved.rewards["dense"], relabel_episodes(ctx, eps, tasks[ids]).rewards["dense"])
+    never = RandomRelabeling(CollectionRelabelConfig(relabel_prob=0.0), ctx)
+    assert never.route(ids, eps, iteration=1, phase="posterior") is None

@@ -471,3 +471,29 @@ def test_extrapolation_modes_and_the_same_data_baseline_run_from_the_cli(tmp_pat
     assert main([str(tmp_path / "m"), "--relabel", "dyna"]) == 2
     err = capsys.readouterr().err.strip()
     assert len(err.splitlines()) == 1 and "relabel" in err
+
+
+def test_sac_update_target_uses_exp_log_alpha_and_discount_and_polyak_moves_target_by_tau():
+    from metarelabel.agents.losses import flatten
+
+    agent = tiny_agent(discount=0.5, soft_target_tau=0.1)
+    with torch.no_grad():
+        agent.log_alpha.fill_(0.7)
+        for p in agent.target_qf.parameters():  # a target that differs from the critic
+            p.add_(0.05)
+    _, batch, _ = relabel_setup(joint=True)
+    phi = torch.randn(2, 2, generator=torch.Generator().manual_seed(5))
+    fb = flatten(batch, phi)
+    g = torch.Generator().manual_seed(3)
+    g_copy = torch.Generator().manual_seed(3)
+    with torch.no_grad():
+        nxt = torch.cat([fb.next_obs, fb.z], -1)
+        out = agent.policy(nxt, generator=g_copy)
+        q_next = agent.target_qf(torch.cat([nxt, out.action], -1)).squeeze(-1).numpy()
+        soft_v = q_next.min(0) - np.exp(0.7) * out.log_prob.numpy()
+        y = fb.reward.numpy() + (1.0 - fb.terminated.numpy()) * 0.5 * soft_v
+    target_before = [p.detach().clone() for p in agent.target_qf.parameters()]
+    info = agent.sac_update(batch, phi, generator=g)
+    assert float(info["train/q_target"]) == pytest.approx(float(y.mean()), rel=1e-5)
+    for t_new, t_old, q in zip(agent.target_qf.parameters(), target_before, agent.qf.parameters(), strict=True):
+        torch.testing.assert_close(t_new.detach(), 0.9 * t_old + 0.1 * q.detach())

@@ -18,6 +18,7 @@ from metarelabel.agents.mql import (
     proximal_penalty,
 )
 from metarelabel.collect import rollout
+from metarelabel.data.types import TorchTransitions
 from metarelabel.relabel.mql_history import history_windows
 from metarelabel.train import Trainer
 from tests.test_algorithms import tiny_overrides
@@ -163,3 +164,57 @@ def test_mql_adaptation_smoke():
         assert info["adapt/n_new"] == 20 and 0 < info["adapt/ess"] <= 1
         want = 1 - info["adapt/ess"] if ess_clip == "true" else 0.1
         assert info["adapt/prox_coef"] == pytest.approx(want)
+
+
+def test_episode_windows_restart_at_an_episode_start_by_hand():
+    """Two episodes in one sequence (the second starts at step 2), h = 2: a window never reaches into the
+    previous episode."""
+    obs = torch.tensor([[1.0], [2.0], [3.0], [4.0]])
+    action = torch.tensor([[10.0], [20.0], [30.0], [40.0]])
+    reward = torch.tensor([100.0, 200.0, 300.0, 400.0])
+    starts = torch.tensor([True, False, True, False])
+    el = np.array([[10, 100, 1], [20, 200, 2], [30, 300, 3], [40, 400, 4]], np.float32)  # (a, r, s) per step
+    zero = np.zeros(3, np.float32)
+    want = np.stack(
+        [
+            np.concatenate([zero, zero, el[0]]),
+            np.concatenate([zero, el[0], el[1]]),
+            np.concatenate([zero, zero, el[2]]),
+            np.concatenate([zero, el[2], el[3]]),
+        ]
+    )
+    np.testing.assert_array_equal(episode_windows(obs, action, reward, starts, 2).numpy(), want)
+
+
+def test_td3_critic_loss_is_the_weighted_clipped_double_q_regression():
+    """``qf_loss = sum_i mean_n w_n (Q_i - y_n)^2`` with ``y = r + (1 - done) gamma min_i Q'_i(s', a'~)``, the
+    target action drawn with the same generator state; recomputed here from the agent's own network outputs."""
+    tr = tiny_mql()
+    agent, cfg = tr.agent, tr.cfg.agent
+    d, h, n = agent.d, cfg.history_length, 6
+    with torch.no_grad():  # targets that differ from the online networks
+        for mod in agent.target.values():
+            for p in mod.parameters():
+                p.add_(0.05)
+    g = torch.Generator().manual_seed(0)
+
+    def r(*s):
+        return torch.randn(*s, generator=g)
+
+    obs_dim, act_dim = tr.family.obs_dim, tr.family.action_dim
+    batch = TorchTransitions(
+        r(n, obs_dim), r(n, act_dim).tanh(), r(n), r(n, obs_dim), torch.tensor([0.0, 1.0, 0.0, 1.0, 0.0, 0.0]),
+        torch.zeros(n), torch.zeros(n), r(n, act_dim), history=r(n, (h + 2) * d),
+    )  # fmt: skip
+    w = torch.tensor([0.1, 2.0, 0.5, 1.0, 3.0, 0.0])
+    with torch.no_grad():
+        hist, nxt_hist = batch.history[:, :-d], batch.history[:, d:]
+        mean2 = agent.policy_mean(batch.next_obs, nxt_hist, target=True)
+        noise = torch.randn(mean2.shape, generator=torch.Generator().manual_seed(7))
+        a2 = (mean2 + (noise * cfg.target_noise).clamp(-cfg.noise_clip, cfg.noise_clip)).clamp(-1.0, 1.0)
+        qn = agent.q_values(batch.next_obs, a2, nxt_hist, target=True).numpy()  # [2, N]
+        y = batch.reward.numpy() + (1.0 - batch.terminated.numpy()) * cfg.discount * qn.min(0)
+        q = agent.q_values(batch.obs, batch.action, hist).numpy()
+    want = (w.numpy() * (q - y) ** 2).mean(-1).sum()
+    info = agent.td3_step(batch, weight=w, generator=torch.Generator().manual_seed(7))
+    assert float(info["train/qf_loss"]) == pytest.approx(float(want), rel=1e-5)
