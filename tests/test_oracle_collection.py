@@ -42,9 +42,9 @@ def trainer(monkeypatch, **steps: int) -> tuple[Trainer, list[tuple[np.ndarray, 
     played: list[tuple[np.ndarray, np.ndarray]] = []
     real = collect_mod.rollout
 
-    def recording(env, agent, tasks, z, horizon, rng, deterministic=False):
+    def recording(env, agent, tasks, z, horizon, rng, deterministic=False, **kw):
         played.append((tasks.copy(), z[:, 0].numpy().copy()))
-        return real(env, agent, tasks, z, horizon, rng, deterministic)
+        return real(env, agent, tasks, z, horizon, rng, deterministic, **kw)
 
     monkeypatch.setattr(train_mod, "rollout", recording)
     return tr, played, inferred

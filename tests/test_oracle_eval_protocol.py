@@ -50,6 +50,7 @@ class StubAgent:
 
     action_dim, latent_dim = 2, 1
     device = torch.device("cpu")
+    adapts_at_test_time = False  # the protocol of an agent that adapts by inference only (PEARL's)
 
     def __init__(self) -> None:
         self.beliefs: list[RecordingBelief] = []
@@ -62,6 +63,9 @@ class StubAgent:
     def online_belief(self, n: int) -> RecordingBelief:
         self.beliefs.append(RecordingBelief(n))
         return self.beliefs[-1]
+
+    def advance(self, z, obs, action, reward):
+        return z  # a latent fixed per episode
 
     def act(self, obs, z, deterministic=False, generator=None) -> Action:
         a = torch.tanh(0.3 - obs + 0.01 * z)  # towards (0.3, 0.3), a little differently for every latent
@@ -77,8 +81,8 @@ def test_prior_then_posterior_of_all_earlier_trajectories_of_the_same_run(monkey
     played: list[tuple[np.ndarray, object]] = []
     real_rollout = evaluate_mod.rollout
 
-    def recording_rollout(env, agent, slot_tasks, z, horizon, rng, deterministic=False):
-        eps = real_rollout(env, agent, slot_tasks, z, horizon, rng, deterministic)
+    def recording_rollout(env, agent, slot_tasks, z, horizon, rng, deterministic=False, **kw):
+        eps = real_rollout(env, agent, slot_tasks, z, horizon, rng, deterministic, **kw)
         played.append((z.numpy().copy(), eps))
         return eps
 
