@@ -34,6 +34,7 @@ nav:
   - Sweeps and reports: sweeps.md
   - Performance: performance.md
   - Reliability: reliability.md
+  - Testing (oracle tests, the mutant guard, mutation testing): testing.md
   - Libraries we use and do not use: libraries.md
   - Results:
       - HTR on the point robot: results/htr-point-robot.md
