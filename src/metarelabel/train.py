@@ -8,6 +8,7 @@ a phase are collected together and that the evaluation is batched over tasks and
 
 from __future__ import annotations
 
+import contextlib
 import dataclasses
 import hashlib
 import io
@@ -16,7 +17,7 @@ import math
 import signal
 import threading
 import time
-from collections.abc import Callable
+from collections.abc import Callable, Iterator, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -32,6 +33,7 @@ from metarelabel.collect import RolloutRng, rollout
 from metarelabel.config.schema import ConfigError, RunConfig, to_dict
 from metarelabel.config.validate import validate
 from metarelabel.data.replay import TaskReplay
+from metarelabel.data.types import MetaBatch, TorchMetaBatch
 from metarelabel.envs.base import BatchedEnv, TaskFamily, TaskSplit
 from metarelabel.envs.registry import make_family
 from metarelabel.evaluate import AdaptationResult, evaluate_train_test, summarize
@@ -258,10 +260,20 @@ class Trainer:
 
     def train_step(self) -> None:
         """One gradient step on a fresh meta-batch; its diagnostics are added to :attr:`loss_sums`."""
+        batch, diag, torch_batch = self.sample_step()
+        self.record_step(batch, diag, self.agent.update(torch_batch, self.rngs.train))
+
+    def sample_step(self) -> tuple[MetaBatch, dict[str, float], TorchMetaBatch]:
+        """The first half of :meth:`train_step`: the strategy's meta-batch (numpy and on the device) and its
+        diagnostics. The seed-batched loop samples every run's, then takes one vectorised step."""
         c = self.cfg.collect
         ids = self.rngs.sample.integers(0, self.split.train.shape[0], size=c.meta_batch)
         batch, diag = self.relabeler.sample(ids, self.rngs.sample, self.iteration)
-        info = self.agent.update(batch.to_torch(self.device), self.rngs.train)
+        return batch, diag, batch.to_torch(self.device)
+
+    def record_step(self, batch: MetaBatch, diag: dict[str, float], info: dict[str, torch.Tensor]) -> None:
+        """The second half of :meth:`train_step`: the strategy's :meth:`~Relabeler.fit` and the step's
+        diagnostics, once the agent has stepped on ``batch`` (``info`` is what its update returned)."""
         for k, v in info.items():
             self.loss_sums[k] = self.loss_sums[k] + v if k in self.loss_sums else v.clone()
         diag = {**diag, **self.relabeler.fit(batch, self.iteration)}
@@ -371,11 +383,13 @@ class NonFiniteError(RuntimeError):
 class TrainingInterrupted(RuntimeError):
     """SIGINT or SIGTERM arrived; a checkpoint was written and the run can be resumed."""
 
-    def __init__(self, signum: int, run_dir: Path) -> None:
+    def __init__(self, signum: int, run_dir: Path | Sequence[Path]) -> None:
         self.signum = signum
+        dirs = [run_dir] if isinstance(run_dir, Path) else list(run_dir)
+        written = "checkpoint written" if len(dirs) == 1 else f"checkpoints of {len(dirs)} runs written"
         super().__init__(
-            f"interrupted by {signal.Signals(signum).name}; checkpoint written; "
-            f"resume with: metarelabel train --resume {run_dir}"
+            f"interrupted by {signal.Signals(signum).name}; {written}; "
+            f"resume with: metarelabel train --resume {' '.join(str(d) for d in dirs)}"
         )
 
 
@@ -504,8 +518,16 @@ def train(
             written stays intact.
     """
     guard = RunGuard()
-    try:
+    with _faults([guard]):
         return _train(cfg, run_dir, overwrite, resume, on_iteration, quiet, guard)
+
+
+@contextlib.contextmanager
+def _faults(guards: Sequence[RunGuard]) -> Iterator[None]:
+    """Environment failures become one-line :class:`EnvironmentFault` s naming the run; the run locks are released."""
+    guard = next((g for g in guards if g.run_dir is not None), guards[0])
+    try:
+        yield
     except (FileExistsError, FileNotFoundError) as e:
         if e.filename is None:  # raised by this module: bad input
             raise
@@ -519,19 +541,15 @@ def train(
             raise EnvironmentFault(fault_message(e, guard)) from e
         raise
     finally:
-        if guard.lock is not None:
-            guard.lock.release()
+        for g in guards:
+            if g.lock is not None:
+                g.lock.release()
 
 
-def _train(
-    cfg: RunConfig | None,
-    run_dir: Path | str | None,
-    overwrite: bool,
-    resume: bool,
-    on_iteration: Callable[[int, dict[str, float]], None] | None,
-    quiet: bool,
-    guard: RunGuard,
-) -> TrainResult:
+def _prepare(
+    cfg: RunConfig | None, run_dir: Path | str | None, overwrite: bool, resume: bool, guard: RunGuard
+) -> tuple[RunConfig, Path, dict[str, Any] | None]:
+    """Check a run's input before any work: its config, run directory and (to resume) checkpoint."""
     state = None
     if resume:
         if run_dir is None:
@@ -554,132 +572,347 @@ def _train(
             raise ConfigError("train() needs a config")
         cfg = validate(cfg)
         run_dir = check_run_dir(run_dir) if run_dir is not None else default_run_dir(cfg)
-        exists = FileExistsError(
-            f"run directory {run_dir} exists; pass --resume to continue it or --overwrite to replace it"
-        )
         if run_dir.exists() and has_run_files(run_dir) and not overwrite:
-            raise exists
-    torch.set_num_threads(cfg.num_threads)
-    tr = Trainer.create(cfg, validated=True)
-    if state is not None:
-        tr.restore(state)
-    if not resume:
-        run_dir.mkdir(parents=True, exist_ok=True)
-        guard.lock = RunLock.acquire(run_dir)
-        if has_run_files(run_dir) and not overwrite:  # another process started it meanwhile
-            raise exists
+            raise _exists(run_dir)
+    return cfg, run_dir, state
+
+
+def _exists(run_dir: Path) -> FileExistsError:
+    return FileExistsError(f"run directory {run_dir} exists; pass --resume to continue it or --overwrite to replace it")
+
+
+class _RunLoop:
+    """One run's meta-training loop (see the module docstring), in the pieces the seed-batched loop interleaves:
+    :meth:`collect`, gradient steps (:meth:`step`, or the batched step's :meth:`Trainer.sample_step` and
+    :meth:`Trainer.record_step`), :meth:`end_iteration`, :meth:`finish`."""
+
+    def __init__(
+        self,
+        cfg: RunConfig,
+        run_dir: Path,
+        state: dict[str, Any] | None,
+        overwrite: bool,
+        resume: bool,
+        on_iteration: Callable[[int, dict[str, float]], None] | None,
+        quiet: bool,
+        guard: RunGuard,
+        bar: bool = True,
+    ) -> None:
+        self.cfg, self.run_dir, self.resume, self.on_iteration, self.quiet = cfg, run_dir, resume, on_iteration, quiet
+        tr = self.tr = Trainer.create(cfg, validated=True)
+        if state is not None:
+            tr.restore(state)
+        if not resume:
+            run_dir.mkdir(parents=True, exist_ok=True)
+            guard.lock = RunLock.acquire(run_dir)
+            if has_run_files(run_dir) and not overwrite:  # another process started it meanwhile
+                raise _exists(run_dir)
+            guard.run_dir = run_dir
+            if overwrite:
+                _remove_run_artifacts(run_dir)
+            atomic_write_json(run_dir / "config.json", to_dict(cfg))
+            tasks = io.BytesIO()
+            np.savez(tasks, train=tr.split.train, test=tr.split.test)
+            atomic_write_bytes(run_dir / "tasks.npz", tasks.getvalue())
+        write_run_meta(run_dir, resumed=resume)
         guard.run_dir = run_dir
-        if overwrite:
-            _remove_run_artifacts(run_dir)
-        atomic_write_json(run_dir / "config.json", to_dict(cfg))
-        tasks = io.BytesIO()
-        np.savez(tasks, train=tr.split.train, test=tr.split.test)
-        atomic_write_bytes(run_dir / "tasks.npz", tasks.getvalue())
-    write_run_meta(run_dir, resumed=resume)
-    guard.run_dir = run_dir
-    (run_dir / "checkpoints").mkdir(exist_ok=True)
-    ckpt_path = run_dir / "checkpoints" / "last.pt"
+        (run_dir / "checkpoints").mkdir(exist_ok=True)
+        self.ckpt_path = run_dir / "checkpoints" / "last.pt"
+        self.n_it = cfg.collect.num_iterations
+        self.n_steps = cfg.collect.num_train_steps_per_itr
+        self.bar = None
+        if bar and cfg.progress_bar and not quiet:
+            from tqdm import tqdm
 
-    n_it = cfg.collect.num_iterations
-    n_steps = cfg.collect.num_train_steps_per_itr
-    bar = None
-    if cfg.progress_bar and not quiet:
-        from tqdm import tqdm
+            self.bar = tqdm(total=self.n_it, initial=tr.iteration, desc=f"{cfg.algo} {cfg.env.family}", unit="it")
+        self.start = time.perf_counter() - tr.iter_times.get("elapsed", 0.0)
+        self.results: dict[str, AdaptationResult] = {}
+        self.before_checkpoint: Callable[[], None] | None = None
+        """Called before every checkpoint (the seed-batched step writes its optimizer state into the agent)."""
 
-        bar = tqdm(total=n_it, initial=tr.iteration, desc=f"{cfg.algo} {cfg.env.family}", unit="it")
-    start = time.perf_counter() - tr.iter_times.get("elapsed", 0.0)
-    results: dict[str, AdaptationResult] = {}
+    def open_logger(self, stack: contextlib.ExitStack) -> None:
+        wandb_config = to_dict(self.cfg) if self.cfg.wandb else None
+        self.logger = stack.enter_context(RunLogger(self.run_dir, self.cfg.tensorboard, self.resume, wandb_config))
+        if self.resume:
+            self.logger.truncate_after(self.tr.log_rows)  # rows written after the checkpoint are redone
 
-    def checkpoint(path: Path = ckpt_path) -> None:
-        tr.iter_times["elapsed"] = time.perf_counter() - start
-        write_checkpoint(tr.state(include_buffers=cfg.checkpoint_buffers), path)
+    def checkpoint(self, path: Path | None = None) -> None:
+        if self.before_checkpoint is not None:
+            self.before_checkpoint()
+        self.tr.iter_times["elapsed"] = time.perf_counter() - self.start
+        write_checkpoint(self.tr.state(include_buffers=self.cfg.checkpoint_buffers), path or self.ckpt_path)
 
-    wandb_config = to_dict(cfg) if cfg.wandb else None
-    with RunLogger(run_dir, cfg.tensorboard, resume, wandb_config) as logger, _StopRequest() as stop:
-        if resume:
-            logger.truncate_after(tr.log_rows)  # rows written after the checkpoint are redone
+    @property
+    def done(self) -> bool:
+        return self.tr.iteration >= self.n_it
+
+    @property
+    def steps_left(self) -> int:
+        """Gradient steps left in the current iteration."""
+        return self.n_steps - self.tr.train_done
+
+    def collect(self) -> None:
+        """collect -> store (if this iteration has not collected yet)."""
+        tr = self.tr
+        if tr.phase == "collect":
+            t0 = time.perf_counter()
+            tr.collect_iteration()
+            tr.iter_times["collect"] = time.perf_counter() - t0
+            tr.iter_times["train"] = 0.0
+            tr.phase, tr.train_done, tr.loss_sums, tr.diag_sums = "train", 0, {}, {}
+
+    def step(self) -> None:
+        """sample -> update: one gradient step."""
+        t0 = time.perf_counter()
+        self.tr.train_step()
+        self.tr.iter_times["train"] += time.perf_counter() - t0
+
+    def end_iteration(self) -> None:
+        """The iteration's non-finite check, evaluation, log row, checkpoint and progress bar."""
+        tr, cfg, n_it, it = self.tr, self.cfg, self.n_it, self.tr.iteration
+        bad = tr.non_finite()
+        if bad is not None:
+            diag = self.run_dir / "checkpoints" / f"diagnostic_it{it}.pt"
+            self.checkpoint(diag)
+            ckpt = self.ckpt_path
+            good = f"last good checkpoint {ckpt}" if ckpt.is_file() else "no checkpoint written before"
+            raise NonFiniteError(f"non-finite {bad} at iteration {it}; {good}, diagnostic {diag}")
+        # -- evaluate
+        t0 = time.perf_counter()
+        if it % cfg.eval.every == 0 or it == n_it - 1:
+            eval_row, self.results = tr.evaluate()
+            tr.last_eval, tr.last_results = eval_row, self.results
+        else:
+            eval_row = _eval_keys_nan(tr.last_eval)
+        eval_s = time.perf_counter() - t0
+        # -- log
+        row: dict[str, float] = {
+            "Iteration": it,
+            "Number of env steps total": tr.env_steps,
+            "Number of train steps total": tr.grad_steps,
+            **tr.loss_means(self.n_steps),
+            **tr.collect_metrics(),
+            **eval_row,
+            "time/collect_s": tr.iter_times["collect"],
+            "time/train_s": tr.iter_times["train"],
+            "time/eval_s": eval_s,
+            "time/total_s": time.perf_counter() - self.start,
+        }
+        self.logger.log(row, step=tr.env_steps)
+        tr.log_rows += 1
+        if self.on_iteration is not None:
+            self.on_iteration(it, row)
+        # -- checkpoint
+        tr.iteration, tr.phase, tr.train_done, tr.loss_sums, tr.diag_sums = it + 1, "collect", 0, {}, {}
+        if tr.iteration % cfg.checkpoint_every == 0 or tr.iteration == n_it:
+            self.checkpoint()
+        if self.bar is not None:
+            self.bar.update(1)
+            self.bar.set_postfix(
+                test_return=f"{tr.last_eval.get('AverageReturn_all_test_tasks', float('nan')):.2f}",
+                success=f"{tr.last_eval.get('eval_test/success_last', float('nan')):.0%}",
+                goals_found=f"{tr.collect_metrics()['collect/train_tasks_found']:.0%}",
+            )
+
+    def finish(self) -> TrainResult:
+        """eval.json, the learning curve and the final table."""
+        tr, cfg, run_dir, results = self.tr, self.cfg, self.run_dir, self.results
+        if self.bar is not None:
+            self.bar.close()
+        if not results:  # resumed a finished run: its stored final evaluation, not a new one
+            results = tr.last_results or tr.evaluate()[1]
+            print(
+                f"{run_dir} was already finished ({self.n_it} iterations): nothing retrained; eval.json rewritten "
+                "whole from the final evaluation stored in the checkpoint (same content)"
+            )
+        atomic_write_json(run_dir / "eval.json", eval_json(results, tr.last_eval, cfg))
+        try:
+            from metarelabel.experiments.plot import plot_runs
+
+            plot_runs([run_dir], run_dir / "learning_curve.png", title=f"{cfg.algo} on {cfg.env.family}")
+        except Exception as e:  # a plot must never cost a finished run
+            print(f"warning: learning curve not written: {e}")
+        if not self.quiet:
+            found = tr.collect_metrics()["collect/train_tasks_found"]
+            print(f"\nTrain tasks whose success region a collected episode entered during meta-training: {found:.0%}")
+            print(f"Final evaluation ({cfg.reward.eval} return, {run_dir}):")
+            print(format_eval_table(results))
+        return TrainResult(run_dir, tr.last_eval, results)
+
+
+def _train(
+    cfg: RunConfig | None,
+    run_dir: Path | str | None,
+    overwrite: bool,
+    resume: bool,
+    on_iteration: Callable[[int, dict[str, float]], None] | None,
+    quiet: bool,
+    guard: RunGuard,
+) -> TrainResult:
+    cfg, run_dir, state = _prepare(cfg, run_dir, overwrite, resume, guard)
+    torch.set_num_threads(cfg.num_threads)
+    loop = _RunLoop(cfg, run_dir, state, overwrite, resume, on_iteration, quiet, guard)
+    with contextlib.ExitStack() as stack, _StopRequest() as stop:
+        loop.open_logger(stack)
 
         def stop_if_requested() -> None:
             if stop.signum is not None:
-                checkpoint()
+                loop.checkpoint()
                 raise TrainingInterrupted(stop.signum, run_dir)
 
-        while tr.iteration < n_it:
-            it = tr.iteration
-            # -- collect -> store
-            if tr.phase == "collect":
-                t0 = time.perf_counter()
-                tr.collect_iteration()
-                tr.iter_times["collect"] = time.perf_counter() - t0
-                tr.iter_times["train"] = 0.0
-                tr.phase, tr.train_done, tr.loss_sums, tr.diag_sums = "train", 0, {}, {}
-            # -- sample -> update (interruptible between gradient steps)
-            while tr.train_done < n_steps:
+        while not loop.done:
+            loop.collect()
+            while loop.steps_left > 0:  # interruptible between gradient steps
+                stop_if_requested()
+                loop.step()
+            loop.end_iteration()
+            stop_if_requested()
+    return loop.finish()
+
+
+# ---------------------------------------------------------------------------- several seeds in one process
+
+
+def seed_batchable(cfg: RunConfig) -> str | None:
+    """Why runs of ``cfg`` cannot share one vectorised gradient step (None: they can; ``agents/seed_batch.py``)."""
+    from metarelabel.agents.pearl import PearlAgent
+
+    agent = get_algorithm(cfg.algo).agent
+    if agent is not PearlAgent:
+        return f"{cfg.algo}'s agent ({agent.__name__}) has no seed-batched step; only PEARL's agent has one"
+    return None
+
+
+def _seedless(cfg: RunConfig) -> dict[str, Any]:
+    d = to_dict(cfg)
+    d.pop("seed")
+    return d
+
+
+def train_seeds(
+    cfgs: Sequence[RunConfig] | None,
+    run_dirs: Sequence[Path | str],
+    overwrite: bool = False,
+    resume: bool = False,
+    quiet: bool = False,
+    batched: bool = True,
+) -> list[TrainResult]:
+    """Train (or ``resume``) S runs of one config that differ only in their seed, in one process.
+
+    Where the algorithm allows (:func:`seed_batchable`), every gradient step of the S runs is one vectorised step
+    over stacked weights (:class:`~metarelabel.agents.seed_batch.SeedBatchedPearl`); collection, strategy,
+    evaluation, logs and checkpoints stay each run's own, so each run directory is complete and resumes alone or
+    with the others. Otherwise (or with ``batched=False``, or resumed runs that stopped at different points) the
+    runs train one after the other, each exactly as :func:`train` would.
+
+    Args:
+        cfgs: one config per run (differing only in ``seed``); None with ``resume``.
+        run_dirs: one directory per run.
+
+    Raises:
+        As :func:`train`; a ConfigError also when the configs differ in anything but the seed.
+    """
+    dirs = [Path(d) for d in run_dirs]
+    if not dirs:
+        raise ConfigError("train_seeds needs at least one run directory")
+    if len(set(dirs)) != len(dirs):
+        raise ConfigError(f"train_seeds got the same run directory twice: {[str(d) for d in dirs]}")
+    if resume:
+        if cfgs is not None:
+            raise ConfigError("resuming runs takes their run directories only, no configs")
+        plain = [None] * len(dirs)
+    else:
+        if cfgs is None or len(cfgs) != len(dirs):
+            raise ConfigError(f"train_seeds needs one config per run directory, got {len(cfgs or [])} for {len(dirs)}")
+        plain = list(cfgs)
+    guards = [RunGuard() for _ in dirs]
+    with _faults(guards):
+        prepared = [_prepare(c, d, overwrite, resume, g) for c, d, g in zip(plain, dirs, guards, strict=True)]
+        cfg0 = prepared[0][0]
+        for (c, d, _), (c0, d0) in zip(prepared, [(cfg0, dirs[0])] * len(dirs), strict=True):
+            if _seedless(c) != _seedless(c0):
+                raise ConfigError(f"{d} and {d0} differ in more than their seed: train them separately")
+        seeds = [c.seed for c, _, _ in prepared]
+        if len(set(seeds)) != len(seeds):
+            raise ConfigError(f"train_seeds got the seed twice: {seeds}")
+        points = {_progress_point(st) for _, _, st in prepared}
+        why = seed_batchable(cfg0) if batched else "seed batching was turned off"
+        if why is None and len(points) > 1:
+            why = f"the runs stopped at different points {sorted(points)}"
+        if why is not None or len(dirs) == 1:
+            for g in guards:  # each run takes its own lock again in train()
+                if g.lock is not None:
+                    g.lock.release()
+                    g.lock = None
+            if why is not None and len(dirs) > 1 and not quiet:
+                print(f"training the {len(dirs)} runs one after the other: {why}")
+            return [
+                train(None if resume else c, d, overwrite=overwrite, resume=resume, quiet=quiet) for c, d, _ in prepared
+            ]
+        return _train_batched(prepared, overwrite, resume, quiet, guards)
+
+
+def _progress_point(state: dict[str, Any] | None) -> tuple[int, str, int]:
+    if state is None:
+        return (0, "collect", 0)
+    return (int(state["iteration"]), str(state["phase"]), int(state["train_done"]))
+
+
+def _train_batched(
+    prepared: list[tuple[RunConfig, Path, dict[str, Any] | None]],
+    overwrite: bool,
+    resume: bool,
+    quiet: bool,
+    guards: list[RunGuard],
+) -> list[TrainResult]:
+    from metarelabel.agents.seed_batch import SeedBatchedPearl
+
+    cfg0 = prepared[0][0]
+    torch.set_num_threads(cfg0.num_threads)
+    loops = [
+        _RunLoop(c, d, st, overwrite, resume, None, quiet, g, bar=False)
+        for (c, d, st), g in zip(prepared, guards, strict=True)
+    ]
+    step = SeedBatchedPearl([lp.tr.agent for lp in loops])  # type: ignore[misc]
+    for lp in loops:
+        lp.before_checkpoint = step.export_optimizers
+    bar = None
+    if cfg0.progress_bar and not quiet:
+        from tqdm import tqdm
+
+        seeds = ",".join(str(c.seed) for c, _, _ in prepared)
+        desc = f"{cfg0.algo} {cfg0.env.family} seeds {seeds}"
+        bar = tqdm(total=loops[0].n_it, initial=loops[0].tr.iteration, desc=desc, unit="it")
+    with contextlib.ExitStack() as stack, _StopRequest() as stop:
+        for lp in loops:
+            lp.open_logger(stack)
+
+        def stop_if_requested() -> None:
+            if stop.signum is not None:
+                for lp in loops:
+                    lp.checkpoint()
+                raise TrainingInterrupted(stop.signum, [lp.run_dir for lp in loops])
+
+        while not loops[0].done:
+            for lp in loops:
+                lp.collect()
+            while loops[0].steps_left > 0:  # interruptible between gradient steps
                 stop_if_requested()
                 t0 = time.perf_counter()
-                tr.train_step()
-                tr.iter_times["train"] += time.perf_counter() - t0
-            bad = tr.non_finite()
-            if bad is not None:
-                diag = run_dir / "checkpoints" / f"diagnostic_it{it}.pt"
-                checkpoint(diag)
-                good = f"last good checkpoint {ckpt_path}" if ckpt_path.is_file() else "no checkpoint written before"
-                raise NonFiniteError(f"non-finite {bad} at iteration {it}; {good}, diagnostic {diag}")
-            # -- evaluate
-            t0 = time.perf_counter()
-            if it % cfg.eval.every == 0 or it == n_it - 1:
-                eval_row, results = tr.evaluate()
-                tr.last_eval, tr.last_results = eval_row, results
-            else:
-                eval_row = _eval_keys_nan(tr.last_eval)
-            eval_s = time.perf_counter() - t0
-            # -- log
-            row: dict[str, float] = {
-                "Iteration": it,
-                "Number of env steps total": tr.env_steps,
-                "Number of train steps total": tr.grad_steps,
-                **tr.loss_means(n_steps),
-                **tr.collect_metrics(),
-                **eval_row,
-                "time/collect_s": tr.iter_times["collect"],
-                "time/train_s": tr.iter_times["train"],
-                "time/eval_s": eval_s,
-                "time/total_s": time.perf_counter() - start,
-            }
-            logger.log(row, step=tr.env_steps)
-            tr.log_rows += 1
-            if on_iteration is not None:
-                on_iteration(it, row)
-            # -- checkpoint
-            tr.iteration, tr.phase, tr.train_done, tr.loss_sums, tr.diag_sums = it + 1, "collect", 0, {}, {}
-            if tr.iteration % cfg.checkpoint_every == 0 or tr.iteration == n_it:
-                checkpoint()
+                samples = [lp.tr.sample_step() for lp in loops]
+                infos = step.update([s[2] for s in samples], [lp.tr.rngs.train for lp in loops])
+                for lp, (batch, diag, _), info in zip(loops, samples, infos, strict=True):
+                    lp.tr.record_step(batch, diag, info)
+                dt = time.perf_counter() - t0  # the shared step's wall time counts for every run
+                for lp in loops:
+                    lp.tr.iter_times["train"] += dt
+            for lp in loops:
+                lp.end_iteration()
             if bar is not None:
                 bar.update(1)
-                bar.set_postfix(
-                    test_return=f"{tr.last_eval.get('AverageReturn_all_test_tasks', float('nan')):.2f}",
-                    success=f"{tr.last_eval.get('eval_test/success_last', float('nan')):.0%}",
-                    goals_found=f"{tr.collect_metrics()['collect/train_tasks_found']:.0%}",
-                )
+                last = [lp.tr.last_eval.get("AverageReturn_all_test_tasks", float("nan")) for lp in loops]
+                bar.set_postfix(test_return=f"{np.nanmean(last) if not np.isnan(last).all() else float('nan'):.2f}")
             stop_if_requested()
     if bar is not None:
         bar.close()
-    if not results:  # resumed a finished run: its stored final evaluation, not a new one
-        results = tr.last_results or tr.evaluate()[1]
-        print(
-            f"{run_dir} was already finished ({n_it} iterations): nothing retrained; eval.json rewritten whole from "
-            "the final evaluation stored in the checkpoint (same content)"
-        )
-    atomic_write_json(run_dir / "eval.json", eval_json(results, tr.last_eval, cfg))
-    try:
-        from metarelabel.experiments.plot import plot_runs
-
-        plot_runs([run_dir], run_dir / "learning_curve.png", title=f"{cfg.algo} on {cfg.env.family}")
-    except Exception as e:  # a plot must never cost a finished run
-        print(f"warning: learning curve not written: {e}")
-    if not quiet:
-        found = tr.collect_metrics()["collect/train_tasks_found"]
-        print(f"\nTrain tasks whose success region a collected episode entered during meta-training: {found:.0%}")
-        print(f"Final evaluation ({cfg.reward.eval} return, {run_dir}):")
-        print(format_eval_table(results))
-    return TrainResult(run_dir, tr.last_eval, results)
+    return [lp.finish() for lp in loops]

@@ -4,7 +4,9 @@
 
 Gradient routing is the reference's (oyster ``sac.py::_take_step``): the encoder is trained by the Q loss and the
 KL term only; the policy and V see ``z.detach()``; the policy's Q term uses detached Q weights, so it produces no
-Q gradient that would be thrown away. Shapes: ``T`` tasks, ``B`` transitions per task, ``N = T*B``.
+Q gradient that would be thrown away. Shapes: ``T`` tasks, ``B`` transitions per task, ``N = T*B``. Every
+reduction runs over the trailing dimensions only, so the same code serves the seed-batched step, whose tensors have
+a leading run dimension ``S`` (``[S, N, ...]``) and whose losses are ``[S]``, one per run.
 """
 
 from __future__ import annotations
@@ -37,25 +39,29 @@ class FlatBatch:
 
 
 def flatten(batch: TorchTransitions, z: torch.Tensor) -> FlatBatch:
-    """``[T, B, ...]`` -> ``[T*B, ...]``; ``z`` ``[T, latent]`` is broadcast to every row of its task."""
-    t, b = batch.reward.shape
-    zz = z.unsqueeze(1).expand(t, b, z.shape[-1]).reshape(t * b, -1)
+    """``[T, B, ...]`` -> ``[T*B, ...]``; ``z`` ``[T, latent]`` is broadcast to every row of its task.
+
+    Leading dimensions before ``T`` (the run dimension of the seed-batched step) are kept.
+    """
+    *lead, t, b = batch.reward.shape
+    n = (*lead, t * b)
+    zz = z.unsqueeze(-2).expand(*lead, t, b, z.shape[-1]).reshape(*n, -1)
     return FlatBatch(
-        obs=batch.obs.reshape(t * b, -1),
-        action=batch.action.reshape(t * b, -1),
-        reward=batch.reward.reshape(t * b),
-        next_obs=batch.next_obs.reshape(t * b, -1),
-        terminated=batch.terminated.reshape(t * b),
+        obs=batch.obs.reshape(*n, -1),
+        action=batch.action.reshape(*n, -1),
+        reward=batch.reward.reshape(n),
+        next_obs=batch.next_obs.reshape(*n, -1),
+        terminated=batch.terminated.reshape(n),
         z=zz,
-        weight=None if batch.weight is None else batch.weight.reshape(t * b),
-        bootstrap=None if batch.bootstrap is None else batch.bootstrap.reshape(t * b),
+        weight=None if batch.weight is None else batch.weight.reshape(n),
+        bootstrap=None if batch.bootstrap is None else batch.bootstrap.reshape(n),
     )
 
 
 def kl_loss(posterior: Posterior, cfg: AgentConfig) -> tuple[torch.Tensor, dict[str, torch.Tensor]]:
     """``kl_lambda * sum_tasks KL(q(z|c) || N(0, I))`` (a sum over tasks, as the reference)."""
     kl = posterior.kl_to_unit()
-    return cfg.kl_lambda * kl.sum(), {"train/kl_div": kl.mean().detach()}
+    return cfg.kl_lambda * kl.sum(-1), {"train/kl_div": kl.mean(-1).detach()}
 
 
 def critic_loss(
@@ -75,15 +81,15 @@ def critic_loss(
         if fb.bootstrap is not None:
             given = torch.isfinite(fb.bootstrap)
             v_next = torch.where(given, fb.bootstrap, v_next)
-            info["train/bootstrap_share"] = given.float().mean()
+            info["train/bootstrap_share"] = given.float().mean(-1)
         y = cfg.reward_scale * fb.reward + (1.0 - fb.terminated) * cfg.discount * v_next
     q = qf(torch.cat([fb.obs, fb.action, fb.z], -1)).squeeze(-1)  # [2, N]
-    err = (q - y).pow(2)
+    err = (q - y.unsqueeze(-2)).pow(2)
     if fb.weight is not None:
-        err = err * fb.weight
-        info["train/weight_mean"] = fb.weight.mean()
-    loss = err.mean(-1).sum()
-    return loss, {"train/qf_loss": loss.detach(), "train/q_mean": q.detach().mean(), **info}
+        err = err * fb.weight.unsqueeze(-2)
+        info["train/weight_mean"] = fb.weight.mean(-1)
+    loss = err.mean(-1).sum(-1)
+    return loss, {"train/qf_loss": loss.detach(), "train/q_mean": q.detach().mean((-2, -1)), **info}
 
 
 def actor_value_loss(
@@ -101,20 +107,20 @@ def actor_value_loss(
     """
     sz = torch.cat([obs, z_detached], -1)
     q_new = qf(torch.cat([obs, policy_out.action, z_detached], -1), detach_params=True).squeeze(-1)
-    min_q = q_new.min(0).values
+    min_q = q_new.min(-2).values
     v_pred = vf(sz).squeeze(-1)
     v_target = (min_q - policy_out.log_prob).detach()
-    vf_loss = (v_pred - v_target).pow(2).mean()
-    pi_loss = (policy_out.log_prob - min_q).mean()
+    vf_loss = (v_pred - v_target).pow(2).mean(-1)
+    pi_loss = (policy_out.log_prob - min_q).mean(-1)
     reg = (
-        cfg.policy_mean_reg * policy_out.mean.pow(2).mean()
-        + cfg.policy_std_reg * policy_out.log_std.pow(2).mean()
-        + cfg.policy_pre_activation_reg * policy_out.pre_tanh.pow(2).sum(-1).mean()
+        cfg.policy_mean_reg * policy_out.mean.pow(2).mean((-2, -1))
+        + cfg.policy_std_reg * policy_out.log_std.pow(2).mean((-2, -1))
+        + cfg.policy_pre_activation_reg * policy_out.pre_tanh.pow(2).sum(-1).mean(-1)
     )
     info = {
         "train/vf_loss": vf_loss.detach(),
         "train/policy_loss": (pi_loss + reg).detach(),
-        "train/log_pi": policy_out.log_prob.detach().mean(),
-        "train/v_mean": v_pred.detach().mean(),
+        "train/log_pi": policy_out.log_prob.detach().mean(-1),
+        "train/v_mean": v_pred.detach().mean(-1),
     }
     return vf_loss + pi_loss + reg, info

@@ -48,6 +48,20 @@ def _uniform_(t: torch.Tensor, bound: float, gen: torch.Generator | None) -> Non
         t.uniform_(-bound, bound, generator=gen)
 
 
+def linear(x: torch.Tensor, weight: torch.Tensor, bias: torch.Tensor) -> torch.Tensor:
+    """``x @ weight.T + bias``, also for weights stacked over runs.
+
+    A plain ``[out, in]`` weight is :func:`torch.nn.functional.linear`. A stacked ``[S, out, in]`` weight (the
+    seed-batched step substitutes these with :func:`torch.func.functional_call`) takes ``x`` ``[S, ..., in]`` and
+    applies run s's layer to ``x[s]``, as one batched matmul.
+    """
+    if weight.dim() == 2:
+        return F.linear(x, weight, bias)
+    s = weight.shape[0]
+    x3 = x.reshape(s, -1, x.shape[-1])
+    return torch.baddbmm(bias.unsqueeze(1), x3, weight.transpose(1, 2)).reshape(*x.shape[:-1], weight.shape[1])
+
+
 class MLP(nn.Module):
     """ReLU MLP ``in -> hidden... -> out``, initialised as rlkit by default (``init``, see the module docstring)."""
 
@@ -76,11 +90,12 @@ class MLP(nn.Module):
 
     def trunk(self, x: torch.Tensor) -> torch.Tensor:
         for lin in self.hidden:
-            x = F.relu(lin(x))
+            x = F.relu(linear(x, lin.weight, lin.bias))
         return x
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
-        return self.out(self.trunk(x)).float()  # fp32 out under bf16 autocast too (a no-op in fp32)
+        out = linear(self.trunk(x), self.out.weight, self.out.bias)
+        return out.float()  # fp32 out under bf16 autocast too (a no-op in fp32)
 
 
 class EnsembleMLP(nn.Module):
@@ -127,14 +142,22 @@ class EnsembleMLP(nn.Module):
 
         Returns:
             ``[E, N, out]``.
+
+        With weights stacked over runs (``[S, E, in, out]``, the seed-batched step), ``x`` is ``[S, N, in]`` and the
+        output ``[S, E, N, out]``.
         """
-        h = x.unsqueeze(0).expand(self.n_members, *x.shape)
+        lead = self.weights[0].shape[:-2]  # (E,) or (S, E)
+        h = x.unsqueeze(-3).expand(*lead, *x.shape[-2:])
         n_layers = len(self.weights)
         for i in range(n_layers):
             w, b = self.weights[i], self.biases[i]
             if detach_params:
                 w, b = w.detach(), b.detach()
-            h = torch.baddbmm(b, h, w)
+            n = h.shape[-2]
+            h = torch.baddbmm(
+                b.reshape(-1, 1, b.shape[-1]), h.reshape(-1, n, h.shape[-1]), w.reshape(-1, *w.shape[-2:])
+            )
+            h = h.reshape(*lead, n, w.shape[-1])
             if i < n_layers - 1:
                 h = F.relu(h)
         return h.float()
@@ -170,14 +193,21 @@ class TanhGaussianPolicy(nn.Module):
         _uniform_(self.log_std_head.bias, 1e-3, gen)
 
     def forward(
-        self, x: torch.Tensor, deterministic: bool = False, generator: torch.Generator | None = None
+        self,
+        x: torch.Tensor,
+        deterministic: bool = False,
+        generator: torch.Generator | None = None,
+        eps: torch.Tensor | None = None,
     ) -> PolicyOutput:
+        """A reparameterised action; ``eps`` (``[..., action_dim]`` standard-normal noise) replaces the draw from
+        ``generator`` when given."""
         mean, log_std = self.distribution(x)
         std = log_std.exp()
         if deterministic:
             pre_tanh = mean
         else:
-            eps = torch.randn(mean.shape, generator=generator, device=mean.device, dtype=mean.dtype)
+            if eps is None:
+                eps = torch.randn(mean.shape, generator=generator, device=mean.device, dtype=mean.dtype)
             pre_tanh = mean + std * eps
         action = torch.tanh(pre_tanh)
         return PolicyOutput(action, _squashed_log_prob(pre_tanh, action, mean, log_std, std), mean, log_std, pre_tanh)
@@ -185,8 +215,8 @@ class TanhGaussianPolicy(nn.Module):
     def distribution(self, x: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
         """``(mean, log_std)`` ``[..., action_dim]`` of the Gaussian before the tanh (log_std clamped)."""
         h = self.net.trunk(x)
-        mean = self.net.out(h).float()  # the distribution's arithmetic stays in fp32 under autocast
-        log_std = self.log_std_head(h).float().clamp(LOG_STD_MIN, LOG_STD_MAX)
+        mean = linear(h, self.net.out.weight, self.net.out.bias).float()  # fp32 arithmetic under autocast too
+        log_std = linear(h, self.log_std_head.weight, self.log_std_head.bias).float().clamp(LOG_STD_MIN, LOG_STD_MAX)
         return mean, log_std
 
     def log_prob(self, x: torch.Tensor, pre_tanh: torch.Tensor) -> torch.Tensor:

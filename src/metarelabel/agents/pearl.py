@@ -14,7 +14,7 @@ from torch import nn
 
 from metarelabel.agents.base import Action, Agent
 from metarelabel.agents.losses import actor_value_loss, critic_loss, flatten, kl_loss
-from metarelabel.agents.networks import MLP, EnsembleMLP, TanhGaussianPolicy
+from metarelabel.agents.networks import MLP, EnsembleMLP, PolicyOutput, TanhGaussianPolicy
 from metarelabel.agents.posterior import OnlinePosterior, Posterior, encode_posterior, prior
 from metarelabel.config.schema import AgentConfig
 from metarelabel.data.types import TorchMetaBatch, TorchTransitions, context_tensor
@@ -139,35 +139,79 @@ class PearlAgent(Agent):
     def _update(
         self, rl_batch: TorchTransitions, ctx_batch: TorchTransitions, generator: torch.Generator | None
     ) -> dict[str, torch.Tensor]:
+        eps_z, eps_a = self.update_noise(rl_batch, generator)
+        q_loss, info, actor_in = self.critic_part(rl_batch, ctx_batch, eps_z, eps_a)
+        self.critic_optim.zero_grad(set_to_none=True)
+        q_loss.backward()
+        self.critic_optim.step()
+
+        # V and policy, against the freshly updated Q (as the reference)
+        av_loss, av_info = self.actor_part(*actor_in)
+        self.actor_optim.zero_grad(set_to_none=True)
+        av_loss.backward()
+        self.actor_optim.step()
+
+        with torch.no_grad():
+            torch._foreach_lerp_(
+                list(self.target_vf.parameters()), list(self.vf.parameters()), self.cfg.soft_target_tau
+            )
+        return _ordered_info(info, av_info)
+
+    # The step in two parts, shared by :meth:`update` and the seed-batched update (``agents/seed_batch.py``), which
+    # runs them once with S runs' weights stacked (``torch.func.functional_call``) on batches with a leading run
+    # dimension: no randomness inside (the noise is drawn first, in the order of the reference's step), and every
+    # reduction over trailing dimensions only.
+
+    def update_noise(
+        self, rl_batch: TorchTransitions, generator: torch.Generator | None
+    ) -> tuple[torch.Tensor | None, torch.Tensor]:
+        """The step's standard-normal noise, drawn from ``generator`` in the step's order: the latent sample
+        ``[T, latent]`` (None without the information bottleneck) then the policy's action sample ``[T*B, act]``."""
+        t, b = rl_batch.reward.shape
+        dev = rl_batch.reward.device
+        eps_z = None
+        if self.cfg.use_information_bottleneck:
+            eps_z = torch.randn((t, self.latent_dim), generator=generator, device=dev)
+        return eps_z, torch.randn((t * b, self.action_dim), generator=generator, device=dev)
+
+    def critic_part(
+        self,
+        rl_batch: TorchTransitions,
+        ctx_batch: TorchTransitions,
+        eps_z: torch.Tensor | None,
+        eps_a: torch.Tensor,
+    ) -> tuple[torch.Tensor, dict[str, torch.Tensor], tuple[torch.Tensor, ...]]:
+        """Encoder + twin-Q loss (KL included) and the inputs of :meth:`actor_part`: the policy's sample on the
+        batch (drawn before the critic step, as the reference), the flat observations and the detached latents."""
         cfg = self.cfg
         posterior = self.infer(ctx_batch)
-        z = posterior.sample(generator)
+        z = posterior.sample(eps=eps_z)
         fb = flatten(rl_batch, z)
         z_det = fb.z.detach()
-        policy_out = self.policy(torch.cat([fb.obs, z_det], -1), generator=generator)
-
+        po = self.policy(torch.cat([fb.obs, z_det], -1), eps=eps_a)
         # encoder + twin Q: one backward through the encoder for KL and Q loss together
         q_loss, info = critic_loss(self.qf, self.target_vf, fb, cfg)
         if cfg.use_information_bottleneck:
             k_loss, k_info = kl_loss(posterior, cfg)
             info.update(k_info)
             q_loss = q_loss + k_loss
-        self.critic_optim.zero_grad(set_to_none=True)
-        q_loss.backward()
-        self.critic_optim.step()
+        info["train/z_mean"] = posterior.mean.detach().abs().mean((-2, -1))
+        info["train/z_var"] = posterior.var.detach().mean((-2, -1))
+        return q_loss, info, (po.action, po.log_prob, po.mean, po.log_std, po.pre_tanh, fb.obs, z_det)
 
-        # V and policy, against the freshly updated Q (as the reference)
-        av_loss, av_info = actor_value_loss(policy_out, self.qf, self.vf, fb.obs, z_det, cfg)
-        info.update(av_info)
-        self.actor_optim.zero_grad(set_to_none=True)
-        av_loss.backward()
-        self.actor_optim.step()
-
-        with torch.no_grad():
-            torch._foreach_lerp_(list(self.target_vf.parameters()), list(self.vf.parameters()), cfg.soft_target_tau)
-        info["train/z_mean"] = posterior.mean.detach().abs().mean()
-        info["train/z_var"] = posterior.var.detach().mean()
-        return info
+    def actor_part(
+        self,
+        action: torch.Tensor,
+        log_prob: torch.Tensor,
+        mean: torch.Tensor,
+        log_std: torch.Tensor,
+        pre_tanh: torch.Tensor,
+        obs: torch.Tensor,
+        z_det: torch.Tensor,
+    ) -> tuple[torch.Tensor, dict[str, torch.Tensor]]:
+        """V + policy loss against the current twin Q (see :func:`~metarelabel.agents.losses.actor_value_loss`)."""
+        po = PolicyOutput(action, log_prob, mean, log_std, pre_tanh)
+        return actor_value_loss(po, self.qf, self.vf, obs, z_det, self.cfg)
 
     # ------------------------------------------------------------------ state
 
@@ -204,6 +248,13 @@ class PearlOnlineBelief:
 
     def current(self) -> Posterior:
         return self.post.posterior()
+
+
+def _ordered_info(critic_info: dict[str, torch.Tensor], actor_info: dict[str, torch.Tensor]) -> dict[str, torch.Tensor]:
+    """The step's diagnostics in the order ``progress.csv`` has always had: critic, actor, then the latent's."""
+    tail = {k: critic_info[k] for k in ("train/z_mean", "train/z_var")}
+    head = {k: v for k, v in critic_info.items() if k not in tail}
+    return {**head, **actor_info, **tail}
 
 
 def _adam(groups: list[tuple[nn.Module, float]], fused: bool) -> torch.optim.Adam:

@@ -28,11 +28,16 @@ class Posterior:
     point_estimate: bool = False
     """True without the information bottleneck: ``var`` is zero and ``sample`` returns ``mean``."""
 
-    def sample(self, generator: torch.Generator | None = None) -> torch.Tensor:
-        """Reparameterised draw ``[T, latent]`` (gradients flow into ``mean`` and ``var``)."""
+    def sample(self, generator: torch.Generator | None = None, eps: torch.Tensor | None = None) -> torch.Tensor:
+        """Reparameterised draw ``[T, latent]`` (gradients flow into ``mean`` and ``var``).
+
+        ``eps``: the standard-normal noise to use instead of drawing it from ``generator`` (same shape as
+        ``mean``; the seed-batched update draws every run's noise outside its vectorised step).
+        """
         if self.point_estimate:
             return self.mean
-        eps = torch.randn(self.mean.shape, generator=generator, device=self.mean.device, dtype=self.mean.dtype)
+        if eps is None:
+            eps = torch.randn(self.mean.shape, generator=generator, device=self.mean.device, dtype=self.mean.dtype)
         return self.mean + self.var.sqrt() * eps
 
     def kl_to_unit(self) -> torch.Tensor:
@@ -52,8 +57,8 @@ def product_of_gaussians(mu: torch.Tensor, var: torch.Tensor, mask: torch.Tensor
     """Combine per-transition Gaussian factors.
 
     Args:
-        mu, var: ``[T, N, latent]`` factor means and variances.
-        mask: optional ``[T, N]`` bool; masked-out factors are ignored. A task with no factor gets the unit prior.
+        mu, var: ``[..., T, N, latent]`` factor means and variances (leading dimensions are kept).
+        mask: optional ``[..., T, N]`` bool; masked-out factors are ignored. A task with no factor gets the unit prior.
 
     Returns:
         The product posterior, ``[T, latent]``.
@@ -63,21 +68,24 @@ def product_of_gaussians(mu: torch.Tensor, var: torch.Tensor, mask: torch.Tensor
     if mask is not None:
         prec = prec * mask.unsqueeze(-1).to(prec.dtype)
         # the prior N(0, I) as one extra factor keeps empty contexts well defined; only used when masking
-        prec_sum = prec.sum(1) + (~mask.any(1)).unsqueeze(-1).to(prec.dtype)
+        prec_sum = prec.sum(-2) + (~mask.any(-1)).unsqueeze(-1).to(prec.dtype)
     else:
-        prec_sum = prec.sum(1)
+        prec_sum = prec.sum(-2)
     post_var = prec_sum.reciprocal()
-    post_mean = post_var * (mu * prec).sum(1)
+    post_mean = post_var * (mu * prec).sum(-2)
     return Posterior(post_mean, post_var)
 
 
 def encode_posterior(encoder_out: torch.Tensor, latent_dim: int, information_bottleneck: bool) -> Posterior:
-    """Turn encoder outputs ``[T, N, 2*latent]`` (or ``[T, N, latent]``) into the posterior ``[T, latent]``."""
+    """Turn encoder outputs ``[T, N, 2*latent]`` (or ``[T, N, latent]``) into the posterior ``[T, latent]``.
+
+    Leading dimensions before ``T`` (the run dimension of the seed-batched step) are kept.
+    """
     if information_bottleneck:
         mu = encoder_out[..., :latent_dim]
         var = F.softplus(encoder_out[..., latent_dim:])
         return product_of_gaussians(mu, var)
-    mean = encoder_out.mean(1)
+    mean = encoder_out.mean(-2)
     return Posterior(mean, torch.zeros_like(mean), point_estimate=True)
 
 
