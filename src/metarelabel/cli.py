@@ -10,6 +10,7 @@ from __future__ import annotations
 import argparse
 import json
 import sys
+import time
 from dataclasses import replace
 from pathlib import Path
 from typing import NoReturn
@@ -67,27 +68,81 @@ def _build_config(args: argparse.Namespace) -> RunConfig:
     return apply_overrides(cfg, overrides)
 
 
+MAX_SEEDS = 256
+
+
+def parse_seeds(spec: str) -> list[int]:
+    """``--seeds``: ``0-4`` (inclusive), ``0,3,7``, or a mix (``0-2,9``); ConfigError for anything else."""
+    seeds: list[int] = []
+    for part in spec.split(","):
+        part = part.strip()
+        lo, dash, hi = part.partition("-")
+        try:
+            rng = range(int(lo), int(hi) + 1) if dash else range(int(part), int(part) + 1)
+        except ValueError:
+            raise ConfigError(f"--seeds {spec!r}: {part!r} is not a seed or a range a-b (e.g. 0-4 or 0,3,7)") from None
+        if not rng:
+            raise ConfigError(f"--seeds {spec!r}: empty range {part!r} (write low-high)")
+        if rng.start < 0 or rng.stop - 1 > 2**63 - 1:
+            raise ConfigError(f"--seeds {spec!r}: seeds must be in [0, 2**63 - 1]")
+        if len(rng) + len(seeds) > MAX_SEEDS:
+            raise ConfigError(f"--seeds {spec!r}: more than {MAX_SEEDS} seeds in one process")
+        seeds.extend(rng)
+    if len(set(seeds)) != len(seeds):
+        raise ConfigError(f"--seeds {spec!r}: a seed is given twice")
+    return seeds
+
+
 def cmd_train(args: argparse.Namespace) -> int:
     if args.help_config:
         for key, tp, doc in help_rows():
             print(f"{key:<42} {tp:<22} {doc}")
         return 0
-    from metarelabel.train import CheckpointError, EnvironmentFault, NonFiniteError, TrainingInterrupted, train
+    from metarelabel.config.validate import validate
+    from metarelabel.train import (
+        CheckpointError,
+        EnvironmentFault,
+        NonFiniteError,
+        TrainingInterrupted,
+        default_run_dir,
+        train,
+        train_seeds,
+    )
 
     try:
         if args.resume:
-            given = (args.overrides, args.config, args.run_dir, args.seed, args.device, args.family, args.algo)
-            if any(v is not None and v != [] for v in given) or args.overwrite:
+            # `--resume RUN key=value`: argparse gives the override to --resume; refuse it as an override
+            stray = [r for r in args.resume if "=" in r and not Path(r).exists()]
+            args.overrides = [*args.overrides, *stray]
+            args.resume = [r for r in args.resume if r not in stray]
+            given = (args.overrides, args.config, args.run_dir, args.seed, args.seeds, args.device, args.family)
+            if any(v is not None and v != [] for v in (*given, args.algo)) or args.overwrite:
                 raise ConfigError(
-                    "--resume RUN takes no config, overrides, --seed, --device, --family, --algo, --run-dir or "
-                    "--overwrite"
+                    "--resume RUN takes no config, overrides, --seed, --seeds, --device, --family, --algo, --run-dir "
+                    "or --overwrite"
                 )
-            train(None, run_dir=args.resume, resume=True, quiet=args.quiet)
+            if len(args.resume) == 1:
+                train(None, run_dir=args.resume[0], resume=True, quiet=args.quiet)
+            else:  # several runs of one config: resumed together, their gradient steps batched where possible
+                train_seeds(None, args.resume, resume=True, quiet=args.quiet, batched=not args.sequential)
             return 0
+        if args.seeds is not None and args.seed is not None:
+            raise ConfigError("give --seed or --seeds, not both")
         cfg = _build_config(args)
         if args.progress is False:
             cfg = apply_overrides(cfg, {"progress_bar": "false"})
-        train(cfg, run_dir=args.run_dir, overwrite=args.overwrite, quiet=args.quiet)
+        if args.seeds is None:
+            train(cfg, run_dir=args.run_dir, overwrite=args.overwrite, quiet=args.quiet)
+            return 0
+        seeds = parse_seeds(args.seeds)
+        cfgs = [validate(apply_overrides(cfg, {"seed": str(seed)})) for seed in seeds]
+        if args.run_dir is not None:
+            dirs = [Path(args.run_dir) / f"s{seed}" for seed in seeds]
+        else:
+            root = default_run_dir(cfgs[0]).parent
+            stamp = time.strftime("%Y%m%d-%H%M%S")
+            dirs = [root / f"{stamp}_s{seed}" for seed in seeds]
+        train_seeds(cfgs, dirs, overwrite=args.overwrite, quiet=args.quiet, batched=not args.sequential)
     except (ConfigError, FileExistsError, CheckpointError) as e:
         return _fail(str(e))
     except TrainingInterrupted as e:
@@ -276,11 +331,24 @@ def build_parser() -> argparse.ArgumentParser:
     t.add_argument("--preset", default="fast", help="preset: paper or fast")
     t.add_argument("--algo", default=None, help="algorithm (default: htr-ec, K=0.3, without --family; else pearl)")
     t.add_argument("--seed", type=int, default=None)
+    t.add_argument(
+        "--seeds",
+        default=None,
+        help="several runs of the config, one per seed (0-4, 0,3,7): one process, one run directory each "
+        "(RUN_DIR/s<seed> with --run-dir); PEARL-based algorithms take their gradient steps batched over the runs",
+    )
+    t.add_argument("--sequential", action="store_true", help="with --seeds: train the runs one after the other")
     t.add_argument("--device", default=None, help="auto, cpu, cuda or cuda:N (the config key device)")
     t.add_argument("--config", help="a config.json to start from (e.g. a previous run's)")
     t.add_argument("--run-dir", help="output directory (default runs/<family>/<algo>/<time>_s<seed>)")
     t.add_argument("--overwrite", action="store_true", help="replace an existing run directory")
-    t.add_argument("--resume", metavar="RUN", help="continue the run in RUN from its last checkpoint, exactly")
+    t.add_argument(
+        "--resume",
+        metavar="RUN",
+        nargs="+",
+        help="continue the run in RUN from its last checkpoint, exactly; several RUNs of one config (--seeds) "
+        "are resumed together",
+    )
     t.add_argument("--quiet", action="store_true", help="no progress bar and no final table")
     t.add_argument("--no-progress", dest="progress", action="store_false", default=None)
     t.add_argument("--help-config", action="store_true", help="list every config key with its type and meaning")
