@@ -259,3 +259,31 @@ def test_cli_seeds_writes_one_run_directory_per_seed(tmp_path, capsys):
         assert f'"seed": {s}' in (tmp_path / f"s{s}" / "config.json").read_text()
     assert main(["train", "--family", "point-robot", "--seeds", "0", "--seed", "1", *over]) == 2
     assert "not both" in capsys.readouterr().err
+
+
+def test_sweep_trains_the_seeds_of_a_point_together(tmp_path):
+    """seed_batch: each point's two seeds train in one worker (batched) and write the rows the plain sweep
+    writes; a rerun skips them; a group that fails reports every one of its points."""
+    from metarelabel.experiments.sweep import load_spec, parse_spec, run_sweep, seed_groups
+    from tests.test_sweep_report import write_spec
+
+    axes = {"agent.kl_lambda": [0.5]}
+    plain = load_spec(write_spec(tmp_path / "plain.toml", tmp_path / "plain", axes=axes))
+    assert run_sweep(plain, workers=1, log=lambda s: None).counts()["done"] == 2
+    spec = load_spec(write_spec(tmp_path / "b.toml", tmp_path / "b", axes=axes))
+    lines: list[str] = []
+    summary = run_sweep(spec, workers=1, log=lines.append, seed_batch=True)
+    assert summary.counts()["done"] == 2, summary.format()
+    for s in (0, 1):
+        a = _numeric_rows(tmp_path / "plain" / "pearl" / "kl_lambda=0.5" / f"s{s}")
+        b = _numeric_rows(tmp_path / "b" / "pearl" / "kl_lambda=0.5" / f"s{s}")
+        for k in a:
+            np.testing.assert_allclose(b[k], a[k], rtol=1e-4, atol=1e-6, err_msg=k)
+    assert run_sweep(spec, workers=1, log=lambda s: None, seed_batch=True).counts()["skipped"] == 2
+    with pytest.raises(ConfigError, match="seed_batch must be true or false"):
+        parse_spec({"root": str(tmp_path / "x"), "seed_batch": "yes"})
+    from metarelabel.experiments.sweep import expand
+
+    mixed = parse_spec({"root": str(tmp_path / "m"), "algos": ["pearl", "mier"], "seeds": [0, 1]})
+    units = seed_groups([(p, "run") for p in expand(mixed)], batch=True)
+    assert [len(u) for u in units] == [2, 1, 1]  # PEARL's seeds together, MIER's alone

@@ -250,6 +250,13 @@ def cmd_list(args: argparse.Namespace) -> int:
     return 0
 
 
+def _int_list(flag: str, spec: str) -> list[int]:
+    try:
+        return [int(x) for x in spec.split(",")]
+    except ValueError:
+        raise ConfigError(f"{flag} {spec!r}: expected comma-separated integers, e.g. 1,2,5,10") from None
+
+
 def cmd_bench(args: argparse.Namespace) -> int:
     from metarelabel.experiments.bench import run_bench
     from metarelabel.utils import resolve_device
@@ -259,6 +266,21 @@ def cmd_bench(args: argparse.Namespace) -> int:
             if getattr(args, name) < 1:
                 raise ConfigError(f"--{name} must be >= 1, got {getattr(args, name)}")
         resolve_device(args.device)
+        if args.seed_batch is not None:  # only the seed-batch section (experiments/bench_seeds.py)
+            from metarelabel.experiments.bench import machine_info
+            from metarelabel.experiments.bench_seeds import run_seed_bench
+
+            sizes = _int_list("--seed-batch", args.seed_batch)
+            family = args.family
+            preset = args.presets[0] if len(args.presets) == 1 else "fast"
+            out = {
+                "machine": machine_info(),
+                "seed_batch": run_seed_bench(
+                    sizes, family, preset, threads=args.threads, overrides=parse_override_args(args.overrides)
+                ),
+            }
+            print(json.dumps(out, indent=2))
+            return 0
         out = run_bench(
             presets=args.presets,
             family=args.family,
@@ -282,7 +304,13 @@ def cmd_sweep(args: argparse.Namespace) -> int:
         if args.dry_run:
             print(plan_sweep(spec, workers=args.workers, backend=args.backend).format())
             return 0
-        summary = run_sweep(spec, workers=args.workers, backend=args.backend, address=args.address)
+        summary = run_sweep(
+            spec,
+            workers=args.workers,
+            backend=args.backend,
+            address=args.address,
+            seed_batch=True if args.seed_batch else None,
+        )
     except ConfigError as e:
         return _fail(str(e))
     print(summary.format())
@@ -383,6 +411,13 @@ def build_parser() -> argparse.ArgumentParser:
     b.add_argument("--threads", type=int, default=1)
     b.add_argument("--device", default="cpu")
     b.add_argument("--no-envs", action="store_true", help="skip the MuJoCo env throughput section")
+    b.add_argument(
+        "--seed-batch",
+        metavar="S,...",
+        default=None,
+        help="instead: S runs with batched gradient steps against S runs one by one (e.g. 1,2,5,10; the preset "
+        "is fast unless one --presets is given)",
+    )
     b.add_argument("overrides", nargs="*", help="config overrides key=value applied to every preset (scaling studies)")
     b.set_defaults(func=cmd_bench)
 
@@ -392,6 +427,11 @@ def build_parser() -> argparse.ArgumentParser:
     sw.add_argument("--backend", choices=["local", "ray"], default="local")
     sw.add_argument("--address", default=None, help="Ray cluster address, or 'local' to start Ray here")
     sw.add_argument("--dry-run", action="store_true", help="print the points and their run dirs; run nothing")
+    sw.add_argument(
+        "--seed-batch",
+        action="store_true",
+        help="train the seeds of each point together in one worker, gradient steps batched (spec key seed_batch)",
+    )
     sw.set_defaults(func=cmd_sweep)
 
     r = sub.add_parser(

@@ -142,6 +142,16 @@ def bench_preset(
     }
 
 
+def machine_info() -> dict[str, Any]:
+    """What the numbers were measured on."""
+    return {
+        "python": platform.python_version(),
+        "torch": torch.__version__,
+        "cpu": platform.processor() or platform.machine(),
+        "cuda": torch.cuda.get_device_name(0) if torch.cuda.is_available() else None,
+    }
+
+
 def run_bench(
     presets: list[str],
     family: str = "point-robot",
@@ -176,12 +186,7 @@ def run_bench(
         env_rates = json.loads(proc.stdout)
     return {
         "env_steps_per_s": env_rates,
-        "machine": {
-            "python": platform.python_version(),
-            "torch": torch.__version__,
-            "cpu": platform.processor() or platform.machine(),
-            "cuda": torch.cuda.get_device_name(0) if torch.cuda.is_available() else None,
-        },
+        "machine": machine_info(),
         "reference": {
             "oyster_paper_sparse_point_robot_grad_step_s_1_thread": 0.515,
             "oyster_gflop_per_step": 41.97,

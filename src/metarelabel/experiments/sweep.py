@@ -58,7 +58,7 @@ __all__ = [
 ERROR_FILE = "error.txt"
 """Written into a point's run directory when the point fails: the full traceback."""
 
-SPEC_KEYS = ("family", "preset", "algo", "algos", "seeds", "axes", "overrides", "root", "resources")
+SPEC_KEYS = ("family", "preset", "algo", "algos", "seeds", "axes", "overrides", "root", "resources", "seed_batch")
 RESERVED_AXES = {
     "seed": "use seeds = [...]",
     "algo": "use algos = [...]",
@@ -102,6 +102,9 @@ class SweepSpec:
     root: Path
     """Output root; a relative path is relative to the current directory."""
     resources: Resources = field(default_factory=Resources)
+    seed_batch: bool = False
+    """Local backend: train the seeds of each (algo, axes) point together in one worker, their gradient steps
+    batched where the algorithm allows (:func:`metarelabel.train.train_seeds`)."""
     source: str = "<spec>"
     """Where the spec came from (for error messages)."""
 
@@ -194,6 +197,9 @@ def parse_spec(data: Mapping[str, Any], source: str = "<spec>") -> SweepSpec:
         if key in dict(axes):
             raise err(f"{key} is both an axis and an override")
 
+    seed_batch = data.get("seed_batch", False)
+    if not isinstance(seed_batch, bool):
+        raise err(f"seed_batch must be true or false, got {seed_batch!r}")
     res_raw = data.get("resources", {})
     if not isinstance(res_raw, Mapping):
         raise err(f"resources must be a table (cpus, gpus), got {res_raw!r}")
@@ -213,6 +219,7 @@ def parse_spec(data: Mapping[str, Any], source: str = "<spec>") -> SweepSpec:
         overrides=overrides,
         root=root,
         resources=Resources(float(cpus), float(gpus)),
+        seed_batch=seed_batch,
         source=source,
     )
 
@@ -513,6 +520,65 @@ def execute_point(task: Mapping[str, Any]) -> dict[str, Any]:
     return out
 
 
+def execute_points(tasks: Sequence[Mapping[str, Any]]) -> list[dict[str, Any]]:
+    """Train the seeds of one point together (:func:`metarelabel.train.train_seeds`), or one point
+    (:func:`execute_point`); one result per task, as :func:`execute_point` gives. Never raises for a failure of
+    the runs themselves."""
+    if len(tasks) == 1:
+        return [execute_point(tasks[0])]
+    from metarelabel.train import TrainingInterrupted, train_seeds
+
+    dirs = [Path(t["run_dir"]) for t in tasks]
+    t0 = time.perf_counter()
+    resume = tasks[0]["action"] == "resume"
+    outs: list[dict[str, Any]] = [{"status": "failed", "error": None, "seconds": 0.0, "final": {}} for _ in tasks]
+    try:
+        cfgs = None if resume else [from_dict(t["config"]) for t in tasks]
+        results = train_seeds(cfgs, dirs, overwrite=True, resume=resume, quiet=True)
+        for out, result, d in zip(outs, results, dirs, strict=True):
+            out["status"] = "resumed" if resume else "done"
+            out["final"] = {k: float(result.final_eval[k]) for k in FINAL_KEYS if k in result.final_eval}
+            (d / ERROR_FILE).unlink(missing_ok=True)
+    except TrainingInterrupted as e:
+        for out in outs:
+            out.update(status="interrupted", error=str(e))
+    except Exception as e:
+        tb = traceback.format_exc()
+        for out, t, d in zip(outs, tasks, dirs, strict=True):
+            out.update(status="failed", error=f"{type(e).__name__}: {e}")
+            try:
+                from metarelabel.io import atomic_write_text
+
+                d.mkdir(parents=True, exist_ok=True)
+                atomic_write_text(d / ERROR_FILE, f"{t.get('label', d)} (trained with its other seeds)\n\n{tb}")
+            except OSError:
+                pass
+    for out in outs:
+        out["seconds"] = time.perf_counter() - t0
+    return outs
+
+
+def seed_groups(todo: Sequence[tuple[SweepPoint, Action]], batch: bool) -> list[list[tuple[SweepPoint, Action]]]:
+    """The units a local worker trains: with ``batch``, the seeds of each (algo, axes) point that share an
+    action and whose algorithm has a seed-batched step, together; every other point alone."""
+    if not batch:
+        return [[item] for item in todo]
+    from metarelabel.train import seed_batchable
+
+    groups: dict[tuple[Any, ...], list[tuple[SweepPoint, Action]]] = {}
+    units: list[list[tuple[SweepPoint, Action]]] = []
+    for p, a in todo:
+        if seed_batchable(p.config) is not None:
+            units.append([(p, a)])
+            continue
+        key = (p.algo, p.assignment, a)
+        if key not in groups:
+            groups[key] = []
+            units.append(groups[key])
+        groups[key].append((p, a))
+    return units
+
+
 def _init_worker() -> None:
     """Idle workers ignore SIGINT; a training worker handles it itself (checkpoint, then stop)."""
     signal.signal(signal.SIGINT, signal.SIG_IGN)
@@ -534,14 +600,18 @@ def _describe(o: PointOutcome) -> str:
 
 
 def _run_local(
-    todo: Sequence[tuple[SweepPoint, Action]], workers: int, log: Callable[[str], None]
+    todo: Sequence[tuple[SweepPoint, Action]],
+    workers: int,
+    log: Callable[[str], None],
+    seed_batch: bool = False,
 ) -> list[PointOutcome]:
-    """Run ``todo`` in a pool of ``workers`` processes. SIGINT (and SIGTERM, as a batch scheduler sends it) stops
-    the sweep: running points write a checkpoint and stop, points not started stay untouched."""
+    """Run ``todo`` in a pool of ``workers`` processes (the seeds of a point together with ``seed_batch``,
+    :func:`seed_groups`). SIGINT (and SIGTERM, as a batch scheduler sends it) stops the sweep: running points
+    write a checkpoint and stop, points not started stay untouched."""
     outcomes: list[PointOutcome] = []
     ctx = multiprocessing.get_context("spawn")
     ex = ProcessPoolExecutor(max_workers=workers, mp_context=ctx, initializer=_init_worker)
-    futures: dict[Future[dict[str, Any]], SweepPoint] = {}
+    futures: dict[Future[list[dict[str, Any]]], list[SweepPoint]] = {}
     old_term = None
     if threading.current_thread() is threading.main_thread():
 
@@ -550,17 +620,19 @@ def _run_local(
 
         old_term = signal.signal(signal.SIGTERM, on_term)
     try:
-        for point, action in todo:
-            futures[ex.submit(execute_point, _task(point, action))] = point
+        for unit in seed_groups(todo, seed_batch):
+            fut = ex.submit(execute_points, [_task(p, a) for p, a in unit])
+            futures[fut] = [p for p, _ in unit]
         try:
             for fut in as_completed(futures):
-                point = futures[fut]
+                points = futures[fut]
                 try:
-                    o = _outcome(point, fut.result())
+                    done = [_outcome(p, r) for p, r in zip(points, fut.result(), strict=True)]
                 except BrokenProcessPool as e:
-                    o = PointOutcome(point, "failed", f"worker process died ({e})")
-                outcomes.append(o)
-                log(f"[{len(outcomes)}/{len(futures)}] {_describe(o)}")
+                    done = [PointOutcome(p, "failed", f"worker process died ({e})") for p in points]
+                for o in done:
+                    outcomes.append(o)
+                    log(f"[{len(outcomes)}/{len(todo)}] {_describe(o)}")
         except KeyboardInterrupt:
             log("interrupted: running points write a checkpoint and stop")
             for fut in futures:
@@ -569,16 +641,16 @@ def _run_local(
                 if child.pid is not None:
                     os.kill(child.pid, signal.SIGINT)
             done_points = {o.point.run_dir for o in outcomes}
-            for fut, point in futures.items():
-                if point.run_dir in done_points:
+            for fut, points in futures.items():
+                if all(p.run_dir in done_points for p in points):
                     continue
                 if fut.cancelled():
-                    outcomes.append(PointOutcome(point, "not started"))
+                    outcomes.extend(PointOutcome(p, "not started") for p in points)
                     continue
                 try:
-                    outcomes.append(_outcome(point, fut.result()))
+                    outcomes.extend(_outcome(p, r) for p, r in zip(points, fut.result(), strict=True))
                 except (BrokenProcessPool, KeyboardInterrupt) as e:
-                    outcomes.append(PointOutcome(point, "interrupted", repr(e)))
+                    outcomes.extend(PointOutcome(p, "interrupted", repr(e)) for p in points)
     finally:
         ex.shutdown(wait=True, cancel_futures=True)
         if old_term is not None:
@@ -662,6 +734,7 @@ def run_sweep(
     backend: Literal["local", "ray"] = "local",
     address: str | None = None,
     log: Callable[[str], None] | None = None,
+    seed_batch: bool | None = None,
 ) -> SweepSummary:
     """Run every unfinished point of a sweep; see the module docstring.
 
@@ -672,6 +745,7 @@ def run_sweep(
         backend: ``local`` (process pool) or ``ray`` (Ray Tune, one trial per point).
         address: the Ray cluster's address, or ``local`` to start a local Ray instance (``ray`` backend only).
         log: where progress lines go (default: stdout).
+        seed_batch: train each point's seeds together (default: the spec's ``seed_batch``; local backend only).
 
     Returns:
         The summary; its :attr:`SweepSummary.exit_code` is nonzero if a point failed or the sweep was interrupted.
@@ -692,9 +766,12 @@ def run_sweep(
     todo = plan.todo()
     say(plan.format().splitlines()[0])
     if todo:
+        batch = spec.seed_batch if seed_batch is None else seed_batch
         if backend == "local":
-            outcomes += _run_local(todo, plan.workers, say)
+            outcomes += _run_local(todo, plan.workers, say, seed_batch=batch)
         else:
+            if batch:
+                say("seed batching is for the local backend; Ray trains one point per trial")
             assert address is not None
             outcomes += _run_ray(plan, todo, address, workers or _available_cores(), say)
     order = {p.run_dir: i for i, p in enumerate(plan.points)}
