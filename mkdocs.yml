@@ -32,6 +32,7 @@ nav:
       - Configuration: api/config.md
       - Experiments and statistics: api/experiments.md
   - Sweeps and reports: sweeps.md
+  - Several seeds in one process: seeds.md
   - Performance: performance.md
   - Reliability: reliability.md
   - Testing (oracle tests, the mutant guard, mutation testing): testing.md
@@ -42,6 +43,7 @@ nav:
       - DRaT at a reduced budget: results/drat.md
       - MIER at a reduced budget: results/mier.md
       - Baselines at a reduced budget: results/baselines.md
+      - Seeds batched and separate: results/seed-batch.md
   - Changelog: changelog.md
 markdown_extensions:
   - admonition
