@@ -89,6 +89,8 @@ class Agent(nn.Module, ABC):
     adapt_before_posterior_phase: ClassVar[bool] = False
     """Collection schedule: a posterior phase's first trajectory already acts with the belief inferred from the
     task's context buffer (MIER: phi_T from the phi0 data just collected); False starts it from the prior (PEARL)."""
+    optimizer_names: ClassVar[tuple[str, ...]] = ()
+    """Attributes holding the agent's optimizers; :meth:`full_state` checkpoints them."""
     adapts_at_test_time: ClassVar[bool] = False
     """The agent adapts its weights by gradient steps on a test task (MQL): the evaluation runs one task run at a
     time, calls :meth:`adapt` after the exploration trajectories and restores the weights after the run."""
@@ -131,13 +133,18 @@ class Agent(nn.Module, ABC):
     def update(self, batch: TorchMetaBatch, generator: torch.Generator | None = None) -> dict[str, torch.Tensor]:
         """One gradient step on a meta-batch; returns detached scalar diagnostics (``train/...``)."""
 
-    @abstractmethod
     def full_state(self) -> dict[str, Any]:
-        """Networks and optimizer states, for checkpoints."""
+        """Networks and optimizer states, for checkpoints: ``modules`` (the state dict) and one entry per name in
+        :attr:`optimizer_names`. An agent with more state extends both methods."""
+        return {"modules": self.state_dict(), **{n: getattr(self, n).state_dict() for n in self.optimizer_names}}
 
-    @abstractmethod
     def load_full_state(self, state: dict[str, Any]) -> None:
-        """Restore :meth:`full_state`."""
+        """Restore :meth:`full_state` (an optimizer's old state is dropped first)."""
+        self.load_state_dict(state["modules"])
+        for n in self.optimizer_names:
+            opt = getattr(self, n)
+            opt.state.clear()
+            opt.load_state_dict(state[n])
 
     def advance(self, z: torch.Tensor, obs: torch.Tensor, action: torch.Tensor, reward: torch.Tensor) -> torch.Tensor:
         """The latent to act with at the next step, after ``obs`` ``[n, obs_dim]``, ``action`` and ``reward``

@@ -16,7 +16,7 @@ from __future__ import annotations
 
 import copy
 from dataclasses import dataclass
-from typing import Any, Literal
+from typing import Literal
 
 import torch
 from torch import nn
@@ -132,6 +132,7 @@ class MierAgent(Agent):
     """
 
     config_class = MierConfig
+    optimizer_names = ("model_optim", "sac_optim")
     requires = frozenset({"termination_fn"})  # test-time model rollouts take `done` from the family's function
     keep_context_history = True  # the context buffer is MIER's pre-adaptation buffer: all phi0 data
     adapt_before_posterior_phase = True  # posterior-phase data is collected with phi_T from its first trajectory
@@ -257,18 +258,6 @@ class MierAgent(Agent):
         return {**info, **pi_info, **a_info}
 
     # ------------------------------------------------------------------ state
-
-    def full_state(self) -> dict[str, Any]:
-        return {
-            "modules": self.state_dict(),
-            "model_optim": self.model_optim.state_dict(),
-            "sac_optim": self.sac_optim.state_dict(),
-        }
-
-    def load_full_state(self, state: dict[str, Any]) -> None:
-        self.load_state_dict(state["modules"])
-        self.model_optim.load_state_dict(state["model_optim"])
-        self.sac_optim.load_state_dict(state["sac_optim"])
 
 
 class MierOnlineBelief:

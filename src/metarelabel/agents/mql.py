@@ -209,6 +209,7 @@ class MQLAgent(Agent):
     """TD3 actor and twin critic with GRU history contexts, their targets and two Adam optimizers."""
 
     config_class = MQLConfig
+    optimizer_names = ("actor_optim", "critic_optim")
     adapts_at_test_time = True
 
     def __init__(
@@ -438,19 +439,10 @@ class MQLAgent(Agent):
     # ------------------------------------------------------------------ state
 
     def full_state(self) -> dict[str, Any]:
-        return {
-            "modules": self.state_dict(),
-            "actor_optim": self.actor_optim.state_dict(),
-            "critic_optim": self.critic_optim.state_dict(),
-            "total_it": self.total_it,
-        }
+        return {**super().full_state(), "total_it": self.total_it}
 
     def load_full_state(self, state: dict[str, Any]) -> None:
-        self.load_state_dict(state["modules"])
-        for name in ("actor_optim", "critic_optim"):
-            opt = getattr(self, name)
-            opt.state.clear()
-            opt.load_state_dict(state[name])
+        super().load_full_state(state)
         self.total_it = int(state["total_it"])
 
 

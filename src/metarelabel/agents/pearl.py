@@ -7,7 +7,6 @@
 from __future__ import annotations
 
 import warnings
-from typing import Any
 
 import torch
 from torch import nn
@@ -33,6 +32,7 @@ class PearlAgent(Agent):
     """
 
     config_class = AgentConfig
+    optimizer_names = ("critic_optim", "actor_optim")
 
     def __init__(
         self,
@@ -212,21 +212,6 @@ class PearlAgent(Agent):
         """V + policy loss against the current twin Q (see :func:`~metarelabel.agents.losses.actor_value_loss`)."""
         po = PolicyOutput(action, log_prob, mean, log_std, pre_tanh)
         return actor_value_loss(po, self.qf, self.vf, obs, z_det, self.cfg)
-
-    # ------------------------------------------------------------------ state
-
-    def full_state(self) -> dict[str, Any]:
-        """Networks and optimizers, for checkpoints."""
-        return {
-            "modules": self.state_dict(),
-            "critic_optim": self.critic_optim.state_dict(),
-            "actor_optim": self.actor_optim.state_dict(),
-        }
-
-    def load_full_state(self, state: dict[str, Any]) -> None:
-        self.load_state_dict(state["modules"])
-        for name in ("critic_optim", "actor_optim"):
-            getattr(self, name).load_state_dict(state[name])
 
 
 class PearlOnlineBelief:
