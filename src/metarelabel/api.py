@@ -21,6 +21,7 @@ from __future__ import annotations
 import json
 from dataclasses import dataclass, replace
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 import torch
@@ -133,6 +134,13 @@ def load_run(run_dir: Path | str, device: str | torch.device = "cpu", checkpoint
             unavailable device, or no such checkpoint.
         CheckpointError: a damaged, foreign, older-format or unsafe checkpoint.
     """
+    return load_run_state(run_dir, device, checkpoint)[0]
+
+
+def load_run_state(
+    run_dir: Path | str, device: str | torch.device = "cpu", checkpoint: str = "last"
+) -> tuple[Run, dict[str, Any]]:
+    """:func:`load_run`, and the whole checkpoint it read (buffers and optimizer states too), from one read."""
     run_dir = Path(run_dir)
     cfg = read_run_config(run_dir)
     ckpt_path = run_dir / "checkpoints" / f"{checkpoint}.pt"
@@ -148,7 +156,7 @@ def load_run(run_dir: Path | str, device: str | torch.device = "cpu", checkpoint
     except (KeyError, TypeError, ValueError, RuntimeError) as e:
         raise CheckpointError(f"checkpoint {ckpt_path} does not fit the run's config ({type(e).__name__}: {e})") from e
     agent.eval()
-    return Run(run_dir, cfg, family, agent, split)
+    return Run(run_dir, cfg, family, agent, split), state
 
 
 class Adapter:

@@ -344,11 +344,11 @@ def main(argv: list[str] | None = None) -> int:
     except ConfigError as e:
         print(f"metarelabel: error: {e}", file=sys.stderr)
         return 2
-    from metarelabel.api import load_run
-    from metarelabel.checkpoint import CheckpointError, read_checkpoint
+    from metarelabel.api import load_run_state
+    from metarelabel.checkpoint import CheckpointError
 
     try:
-        run = load_run(args.run_dir)
+        run, state = load_run_state(args.run_dir)
     except (ConfigError, CheckpointError) as e:
         print(f"metarelabel: error: {e}", file=sys.stderr)
         return 2
@@ -357,7 +357,6 @@ def main(argv: list[str] | None = None) -> int:
     test = split.test if args.n_test_tasks is None else split.test[: args.n_test_tasks]
     rewards = (run.config.reward.rl, run.config.reward.context, run.config.reward.eval)
     if isinstance(run.agent, MierAgent):
-        state = read_checkpoint(args.run_dir / "checkpoints" / "last.pt")  # verified, loads no code
         c = run.config.collect
         buf = TaskReplay(split.train.shape[0], c.replay_buffer_size, run.family.obs_dim, run.family.action_dim,
                          run.family.reward_kinds)  # fmt: skip
