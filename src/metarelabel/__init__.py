@@ -20,7 +20,7 @@ from metarelabel.config import ConfigError, RunConfig
 from metarelabel.config.presets import apply_overrides, from_dict, make_config
 from metarelabel.config.validate import validate
 from metarelabel.extend import register_family, register_strategy
-from metarelabel.train import TrainResult, train
+from metarelabel.train import TrainResult, train, train_seeds
 
 __all__ = [
     "ALGORITHMS",
@@ -39,6 +39,7 @@ __all__ = [
     "register_family",
     "register_strategy",
     "train",
+    "train_seeds",
     "validate",
     "__version__",
 ]
