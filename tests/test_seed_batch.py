@@ -287,3 +287,12 @@ def test_sweep_trains_the_seeds_of_a_point_together(tmp_path):
     mixed = parse_spec({"root": str(tmp_path / "m"), "algos": ["pearl", "mier"], "seeds": [0, 1]})
     units = seed_groups([(p, "run") for p in expand(mixed)], batch=True)
     assert [len(u) for u in units] == [2, 1, 1]  # PEARL's seeds together, MIER's alone
+
+
+def test_sweep_plan_gives_a_seed_group_the_cores_of_its_worker(tmp_path):
+    from metarelabel.experiments.sweep import parse_spec, plan_sweep
+
+    spec = parse_spec({"root": str(tmp_path / "r"), "seeds": [0, 1]})
+    assert plan_sweep(spec, cores=2).num_threads == 1  # two points, two workers
+    plan = plan_sweep(spec, cores=2, seed_batch=True)
+    assert (plan.workers, plan.num_threads) == (1, 2)  # one group, one worker with both cores

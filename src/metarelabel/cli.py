@@ -302,7 +302,8 @@ def cmd_sweep(args: argparse.Namespace) -> int:
     try:
         spec = load_spec(Path(args.spec))
         if args.dry_run:
-            print(plan_sweep(spec, workers=args.workers, backend=args.backend).format())
+            batch = True if args.seed_batch else None
+            print(plan_sweep(spec, workers=args.workers, backend=args.backend, seed_batch=batch).format())
             return 0
         summary = run_sweep(
             spec,

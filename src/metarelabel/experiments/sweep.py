@@ -390,11 +390,16 @@ class SweepPlan:
 
 
 def plan_sweep(
-    spec: SweepSpec, workers: int | None = None, backend: Literal["local", "ray"] = "local", cores: int | None = None
+    spec: SweepSpec,
+    workers: int | None = None,
+    backend: Literal["local", "ray"] = "local",
+    cores: int | None = None,
+    seed_batch: bool | None = None,
 ) -> SweepPlan:
     """Expand and validate the whole sweep and decide, for each point, whether it runs, resumes or is skipped.
 
-    Threads: on the local backend, ``max(1, cores // W)`` per point where ``W = min(workers, points to do)``; on
+    Threads: on the local backend, ``max(1, cores // W)`` per point where ``W = min(workers, points to do)`` (seed
+    groups to do with ``seed_batch``, default the spec's); on
     Ray, ``max(1, int(resources.cpus))``. A ``num_threads`` in the spec's overrides wins over both.
 
     Raises:
@@ -407,6 +412,8 @@ def plan_sweep(
     points = expand(spec)  # validate everything (with 1 thread) before looking at the disk
     actions = [point_action(p) for p in points]
     n_todo = sum(a != "skip" for a in actions)
+    if backend == "local" and (spec.seed_batch if seed_batch is None else seed_batch):  # a worker per seed group
+        n_todo = len(seed_groups([(p, a) for p, a in zip(points, actions, strict=True) if a != "skip"], True))
     active = max(1, min(want, n_todo))
     threads = max(1, int(spec.resources.cpus)) if backend == "ray" else max(1, cores // active)
     if "num_threads" in spec.overrides:
@@ -761,7 +768,7 @@ def run_sweep(
         raise ConfigError("--address is only for --backend ray")
     say = log or (lambda s: print(s, flush=True))
     t0 = time.perf_counter()
-    plan = plan_sweep(spec, workers=workers, backend=backend)
+    plan = plan_sweep(spec, workers=workers, backend=backend, seed_batch=seed_batch)
     outcomes = [PointOutcome(p, "skipped") for p, a in zip(plan.points, plan.actions, strict=True) if a == "skip"]
     todo = plan.todo()
     say(plan.format().splitlines()[0])
