@@ -296,3 +296,24 @@ def test_sweep_plan_gives_a_seed_group_the_cores_of_its_worker(tmp_path):
     assert plan_sweep(spec, cores=2).num_threads == 1  # two points, two workers
     plan = plan_sweep(spec, cores=2, seed_batch=True)
     assert (plan.workers, plan.num_threads) == (1, 2)  # one group, one worker with both cores
+
+
+def test_bench_seed_batch_prints_both_sides_for_each_size(capsys):
+    import json
+
+    from tests.test_config_cli import TINY
+
+    over = [f"{k}={v}" for k, v in TINY.items() if k != "progress_bar"]
+    assert main(["bench", "--seed-batch", "2", "--steps", "2", *over]) == 0
+    out = json.loads(capsys.readouterr().out)
+    assert out["machine"]["torch"] == torch.__version__
+    res = out["seed_batch"]["results"]
+    assert [r["runs"] for r in res] == [2]
+    for r in res:
+        for side in ("sequential", "batched"):
+            assert r[side]["step_of_all_runs_s"] > 0
+            assert r[side]["step_per_run_s"] == pytest.approx(r[side]["step_of_all_runs_s"] / r["runs"])
+        ratio = r["sequential"]["step_of_all_runs_s"] / r["batched"]["step_of_all_runs_s"]
+        assert r["speedup_gradient_steps"] == pytest.approx(ratio)
+    assert main(["bench", "--seed-batch", "1,x"]) == 2
+    assert main(["bench", "--seed-batch", "0"]) == 2

@@ -276,7 +276,13 @@ def cmd_bench(args: argparse.Namespace) -> int:
             out = {
                 "machine": machine_info(),
                 "seed_batch": run_seed_bench(
-                    sizes, family, preset, threads=args.threads, overrides=parse_override_args(args.overrides)
+                    sizes,
+                    family,
+                    preset,
+                    steps=args.steps,
+                    threads=args.threads,
+                    overrides=parse_override_args(args.overrides),
+                    device=args.device,
                 ),
             }
             print(json.dumps(out, indent=2))

@@ -65,16 +65,20 @@ def bench_seed_batch_size(
     for f in (sequential, batched):  # warm-up
         for _ in range(2):
             f()
+    dev = seq[0].device
+    sync = torch.cuda.synchronize if dev.type == "cuda" else (lambda: None)
     times: dict[str, list[float]] = {"sequential": [], "batched": []}
     for _ in range(blocks):
         for name, f in (("sequential", sequential), ("batched", batched)):
+            sync()
             t = time.perf_counter()
             for _ in range(steps):
                 f()
+            sync()
             times[name].append((time.perf_counter() - t) / steps)
     n_steps = cfgs[0].collect.num_train_steps_per_itr
     collect_s = statistics.median(collect)
-    out: dict[str, Any] = {"runs": n_runs, "collect_s_per_run_iteration": collect_s}
+    out: dict[str, Any] = {"runs": n_runs, "device": str(dev), "collect_s_per_run_iteration": collect_s}
     for name, ts in times.items():
         step_s = statistics.median(ts)
         iteration_s = n_runs * collect_s + n_steps * step_s
@@ -98,10 +102,12 @@ def run_seed_bench(
     blocks: int = 5,
     threads: int = 1,
     overrides: dict[str, str] | None = None,
+    device: str = "cpu",
 ) -> dict[str, Any]:
     """:func:`bench_seed_batch_size` for each S, each in a fresh subprocess."""
     if not sizes or any(s < 1 for s in sizes):
         raise ConfigError(f"--seed-batch needs run counts >= 1, got {sizes}")
+    overrides = {**(overrides or {}), "device": device}
     cfg = validate(apply_overrides(make_config(family, preset=preset), overrides or {}))
     from metarelabel.train import seed_batchable
 
@@ -123,7 +129,7 @@ def run_seed_bench(
         "family": family,
         "preset": preset,
         "threads": threads,
-        "overrides": overrides or {},
+        "overrides": overrides,
         "steps_per_block": steps,
         "blocks": blocks,
         "results": results,
