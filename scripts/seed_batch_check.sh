@@ -9,18 +9,19 @@ SEEDS=${2:-0-2}
 ROOT=${SEED_BATCH_ROOT:-runs/seed-batch-check-it$ITERS}
 MR=${MR:-.venv/bin/metarelabel}
 COMMON=(--family point-robot --quiet "collect.num_iterations=$ITERS" num_threads=1)
-start=$(date +%s)
+# each group's wall time is written into its done marker (a rerun reuses finished groups and their times)
 if [ ! -f "$ROOT/batched/done" ]; then
+  start=$(date +%s)
   "$MR" train "${COMMON[@]}" --seeds "$SEEDS" --run-dir "$ROOT/batched" --overwrite
-  touch "$ROOT/batched/done"
+  echo $(( $(date +%s) - start )) > "$ROOT/batched/done"
 fi
-batched_s=$(( $(date +%s) - start ))
-start=$(date +%s)
 if [ ! -f "$ROOT/separate/done" ]; then
+  start=$(date +%s)
   "$MR" train "${COMMON[@]}" --seeds "$SEEDS" --sequential --run-dir "$ROOT/separate" --overwrite
-  touch "$ROOT/separate/done"
+  echo $(( $(date +%s) - start )) > "$ROOT/separate/done"
 fi
-separate_s=$(( $(date +%s) - start ))
+batched_s=$(cat "$ROOT/batched/done")
+separate_s=$(cat "$ROOT/separate/done")
 .venv/bin/python scripts/seed_batch_results.py "$ROOT" "$ITERS" "$batched_s" "$separate_s" > docs/results/seed-batch.md
 .venv/bin/metarelabel plot "$ROOT"/batched/s* -o docs/results/seed-batch/batched.png --title "batched seeds $SEEDS" >/dev/null
 .venv/bin/metarelabel plot "$ROOT"/separate/s* -o docs/results/seed-batch/separate.png --title "separate seeds $SEEDS" >/dev/null

@@ -54,15 +54,20 @@ def main() -> None:
     inside = int(((rb >= lo) & (rb <= hi)).sum())
     cb = np.stack([curve(p) for p in groups["batched"]])
     cs = np.stack([curve(p) for p in groups["separate"]])
-    gap = np.nanmean(np.abs(np.nanmean(cb, 0) - np.nanmean(cs, 0)))
-    spread = np.nanmean(np.nanstd(cs, 0))
+    evaluated = np.isfinite(cb).all(0) & np.isfinite(cs).all(0)  # the iterations with an evaluation
+    cb, cs = cb[:, evaluated], cs[:, evaluated]
+    gap = np.mean(np.abs(cb.mean(0) - cs.mean(0)))
+    spread = np.mean(cs.std(0, ddof=1))
     out += [
         "",
         f"- {inside} of {len(seeds)} batched runs end inside the separate runs' range [{lo:.2f}, {hi:.2f}]; the "
         f"mean final returns differ by {abs(rb.mean() - rs.mean()):.2f}.",
-        f"- Over the learning curves (test return at every evaluation), the mean of the batched runs is on "
+        f"- Over the learning curves (test return at each of the {evaluated.sum()} evaluations), the mean of the "
+        "batched runs is on "
         f"average {gap:.2f} from the mean of the separate runs, against a seed-to-seed standard deviation of "
         f"{spread:.2f} among the separate runs.",
+        f"- {len(seeds)} seeds per side can only reveal a gross difference between the two; the precise check is the "
+        "per-step equality in the test suite.",
         f"- Wall time on the machine that ran the script: batched {batched_s} s, separate {separate_s} s "
         "(one process each, one after the other; other jobs may have shared the machine).",
         "",
