@@ -495,69 +495,47 @@ def execute_point(task: Mapping[str, Any]) -> dict[str, Any]:
         ``{"status", "error", "seconds", "final"}``; status is ``done``, ``resumed``, ``failed`` (the traceback is
         written to ``<run_dir>/error.txt``) or ``interrupted`` (SIGINT/SIGTERM; a checkpoint was written).
     """
-    from metarelabel.runlock import RunDirBusy
-    from metarelabel.train import TrainingInterrupted, train
-
-    run_dir = Path(task["run_dir"])
-    t0 = time.perf_counter()
-    out: dict[str, Any] = {"status": "failed", "error": None, "seconds": 0.0, "final": {}}
-    try:
-        if task["action"] == "resume":
-            result = train(None, run_dir=run_dir, resume=True, quiet=True)
-            out["status"] = "resumed"
-        else:
-            result = train(from_dict(task["config"]), run_dir=run_dir, overwrite=True, quiet=True)
-            out["status"] = "done"
-        out["final"] = {k: float(result.final_eval[k]) for k in FINAL_KEYS if k in result.final_eval}
-        (run_dir / ERROR_FILE).unlink(missing_ok=True)  # a failure of an earlier try
-    except TrainingInterrupted as e:
-        out.update(status="interrupted", error=str(e))
-    except RunDirBusy as e:  # another process owns the directory: write nothing into it
-        out.update(status="failed", error=f"{type(e).__name__}: {e}")
-    except Exception as e:
-        out.update(status="failed", error=f"{type(e).__name__}: {e}")
-        try:
-            from metarelabel.io import atomic_write_text
-
-            run_dir.mkdir(parents=True, exist_ok=True)
-            atomic_write_text(run_dir / ERROR_FILE, f"{task.get('label', run_dir)}\n\n{traceback.format_exc()}")
-        except OSError:
-            pass
-    out["seconds"] = time.perf_counter() - t0
-    return out
+    return execute_points([task])[0]
 
 
 def execute_points(tasks: Sequence[Mapping[str, Any]]) -> list[dict[str, Any]]:
-    """Train the seeds of one point together (:func:`metarelabel.train.train_seeds`), or one point
-    (:func:`execute_point`); one result per task, as :func:`execute_point` gives. Never raises for a failure of
-    the runs themselves."""
-    if len(tasks) == 1:
-        return [execute_point(tasks[0])]
-    from metarelabel.train import TrainingInterrupted, train_seeds
+    """:func:`execute_point` for the seeds of one point trained together (:func:`metarelabel.train.train_seeds`,
+    all with the same action): one result per task. A failure fails every point of the group."""
+    from metarelabel.runlock import RunDirBusy
+    from metarelabel.train import TrainingInterrupted, train, train_seeds
 
     dirs = [Path(t["run_dir"]) for t in tasks]
     t0 = time.perf_counter()
     resume = tasks[0]["action"] == "resume"
     outs: list[dict[str, Any]] = [{"status": "failed", "error": None, "seconds": 0.0, "final": {}} for _ in tasks]
     try:
-        cfgs = None if resume else [from_dict(t["config"]) for t in tasks]
-        results = train_seeds(cfgs, dirs, overwrite=True, resume=resume, quiet=True)
+        if len(tasks) > 1:
+            cfgs = None if resume else [from_dict(t["config"]) for t in tasks]
+            results = train_seeds(cfgs, dirs, overwrite=True, resume=resume, quiet=True)
+        elif resume:
+            results = [train(None, run_dir=dirs[0], resume=True, quiet=True)]
+        else:
+            results = [train(from_dict(tasks[0]["config"]), run_dir=dirs[0], overwrite=True, quiet=True)]
         for out, result, d in zip(outs, results, dirs, strict=True):
             out["status"] = "resumed" if resume else "done"
             out["final"] = {k: float(result.final_eval[k]) for k in FINAL_KEYS if k in result.final_eval}
-            (d / ERROR_FILE).unlink(missing_ok=True)
+            (d / ERROR_FILE).unlink(missing_ok=True)  # a failure of an earlier try
     except TrainingInterrupted as e:
         for out in outs:
             out.update(status="interrupted", error=str(e))
+    except RunDirBusy as e:  # another process owns a directory: write nothing into it
+        for out in outs:
+            out.update(status="failed", error=f"{type(e).__name__}: {e}")
     except Exception as e:
         tb = traceback.format_exc()
+        group = " (trained with its other seeds)" if len(tasks) > 1 else ""
         for out, t, d in zip(outs, tasks, dirs, strict=True):
             out.update(status="failed", error=f"{type(e).__name__}: {e}")
             try:
                 from metarelabel.io import atomic_write_text
 
                 d.mkdir(parents=True, exist_ok=True)
-                atomic_write_text(d / ERROR_FILE, f"{t.get('label', d)} (trained with its other seeds)\n\n{tb}")
+                atomic_write_text(d / ERROR_FILE, f"{t.get('label', d)}{group}\n\n{tb}")
             except OSError:
                 pass
     for out in outs:
