@@ -64,10 +64,13 @@ def run_metadata() -> dict[str, Any]:
     }
 
 
-def write_run_meta(run_dir: Path, resumed: bool = False) -> None:
-    """Write ``run_dir/meta.json`` (a fresh start), or append this process's record to its ``resumes``."""
+def write_run_meta(run_dir: Path, resumed: bool = False, extra: dict[str, Any] | None = None) -> None:
+    """Write ``run_dir/meta.json`` (a fresh start), or append this process's record to its ``resumes``.
+
+    ``extra`` is merged into this process's record (e.g. ``agent_precision``: what ``agent.precision`` resolved to).
+    """
     path = run_dir / META_FILE
-    record = run_metadata()
+    record = {**run_metadata(), **(extra or {})}
     if resumed:
         try:
             meta = json.loads(path.read_text(encoding="utf-8"))

@@ -575,7 +575,10 @@ def _train(
         tasks = io.BytesIO()
         np.savez(tasks, train=tr.split.train, test=tr.split.test)
         atomic_write_bytes(run_dir / "tasks.npz", tasks.getvalue())
-    write_run_meta(run_dir, resumed=resume)
+    choice = getattr(tr.agent, "precision_choice", None)  # agent.precision resolved (auto: agents/precision.py)
+    if choice is not None and choice.requested == "auto" and not quiet:
+        print(f"agent.precision=auto: {choice.chosen} ({choice.reason})")
+    write_run_meta(run_dir, resumed=resume, extra=None if choice is None else {"agent_precision": choice.to_dict()})
     guard.run_dir = run_dir
     (run_dir / "checkpoints").mkdir(exist_ok=True)
     ckpt_path = run_dir / "checkpoints" / "last.pt"

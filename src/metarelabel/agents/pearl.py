@@ -16,6 +16,7 @@ from metarelabel.agents.base import Action, Agent
 from metarelabel.agents.losses import actor_value_loss, critic_loss, flatten, kl_loss
 from metarelabel.agents.networks import MLP, EnsembleMLP, TanhGaussianPolicy
 from metarelabel.agents.posterior import OnlinePosterior, Posterior, encode_posterior, prior
+from metarelabel.agents.precision import PrecisionChoice, native_bf16, resolve_precision
 from metarelabel.config.schema import AgentConfig
 from metarelabel.data.types import TorchMetaBatch, TorchTransitions, context_tensor
 
@@ -59,7 +60,11 @@ class PearlAgent(Agent):
         self.target_vf.requires_grad_(False)
         self.to(device)
         self.device = device
-        if cfg.precision == "bf16" and not native_bf16(device):
+        self.precision_choice: PrecisionChoice = resolve_precision(
+            cfg.precision, device, obs_dim + z, hidden, native=native_bf16(device)
+        )
+        """What ``agent.precision`` resolved to (``auto``: agents/precision.py); restored from checkpoints."""
+        if self.precision_choice.requested == "bf16" and not native_bf16(device):
             warnings.warn(
                 f"agent.precision=bf16: {device.type} has no native bf16 matmul here (no AMX or AVX-512-BF16), "
                 "so bf16 is emulated and slower than fp32",
@@ -132,8 +137,7 @@ class PearlAgent(Agent):
         Returns:
             Detached scalar diagnostics.
         """
-        cfg = self.cfg
-        with torch.autocast(self.device.type, dtype=torch.bfloat16, enabled=cfg.precision == "bf16"):
+        with torch.autocast(self.device.type, dtype=torch.bfloat16, enabled=self.precision == "bf16"):
             return self._update(batch.rl, batch.context, generator)
 
     def _update(
@@ -169,20 +173,30 @@ class PearlAgent(Agent):
         info["train/z_var"] = posterior.var.detach().mean()
         return info
 
+    @property
+    def precision(self) -> str:
+        """``fp32`` or ``bf16``: the resolved ``agent.precision`` the gradient step runs in."""
+        return self.precision_choice.chosen
+
     # ------------------------------------------------------------------ state
 
     def full_state(self) -> dict[str, Any]:
-        """Networks and optimizers, for checkpoints."""
+        """Networks, optimizers and the resolved precision, for checkpoints."""
         return {
             "modules": self.state_dict(),
             "critic_optim": self.critic_optim.state_dict(),
             "actor_optim": self.actor_optim.state_dict(),
+            "precision": self.precision_choice.to_dict(),
         }
 
     def load_full_state(self, state: dict[str, Any]) -> None:
         self.load_state_dict(state["modules"])
         for name in ("critic_optim", "actor_optim"):
             getattr(self, name).load_state_dict(state[name])
+        saved = state.get("precision")  # absent in checkpoints of older versions: keep this process's choice
+        if saved is not None and saved["requested"] == self.precision_choice.requested:
+            # a resumed ``auto`` run keeps the precision it started with (the probe could decide otherwise now)
+            self.precision_choice = PrecisionChoice(**saved)
 
 
 class PearlOnlineBelief:
@@ -208,12 +222,3 @@ class PearlOnlineBelief:
 
 def _adam(groups: list[tuple[nn.Module, float]], fused: bool) -> torch.optim.Adam:
     return torch.optim.Adam([{"params": list(m.parameters()), "lr": lr} for m, lr in groups], fused=fused)
-
-
-def native_bf16(device: torch.device) -> bool:
-    """Whether bf16 matmuls run natively on ``device`` (CUDA compute capability 8+, or a CPU with AMX/AVX-512-BF16)."""
-    if device.type == "cuda":
-        return torch.cuda.is_bf16_supported(including_emulation=False)
-    if device.type == "cpu":
-        return bool(torch.cpu._is_avx512_bf16_supported() or torch.cpu._is_amx_tile_supported())
-    return False

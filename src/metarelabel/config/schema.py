@@ -82,8 +82,11 @@ class AgentConfig:
     """Weight of mean(log sigma^2) in the policy loss."""
     policy_pre_activation_reg: float = 0.0
     """Weight of mean(pre-tanh action^2) summed over action dims in the policy loss."""
-    precision: Literal["fp32", "bf16"] = "fp32"
-    """Gradient-step matmuls in fp32, or bf16 under autocast (weights, losses, optimizer stay fp32; performance.md)."""
+    precision: Literal["fp32", "bf16", "auto"] = "fp32"
+    """Gradient-step matmuls in fp32, or bf16 under autocast (weights, losses, optimizer stay fp32; performance.md).
+    ``auto``: bf16 only where it is native on the device (AMX/AVX-512-BF16, or CUDA sm_80+) and a one-off probe of
+    the agent's network shape finds it at least 1.2x faster, else fp32; the choice is printed, recorded in
+    ``meta.json`` and kept by a resumed run (agents/precision.py)."""
     init: Literal["rlkit", "fan_in"] = "rlkit"
     """Bound b of the hidden layers' U(-b, b) weights (bias 0.1 in both). ``rlkit`` (the reference's
     ``ptu.fanin_init``): it takes ``size[0]`` of an ``nn.Linear`` weight, which is ``[out, in]``, so despite its name

@@ -2,7 +2,7 @@
 
 Each preset is measured in a fresh subprocess (so its peak RSS is its own): buffers are filled by the real
 collection code, then it times gradient steps, one iteration's collection, and one full evaluation, and counts the
-FLOPs of a gradient step with ``torch.utils.flop_counter``. A matmul of the shape that dominates the step
+FLOPs of a gradient step with ``torch.utils.flop_counter``. A matmul of the shape that dominates the ``paper`` step
 (``4096x300 @ 300x300``) is timed in the same process as the rate to compare against.
 """
 
@@ -24,12 +24,19 @@ from metarelabel.config.schema import ConfigError
 from metarelabel.config.validate import validate
 
 
-def matmul_gflops(threads: int, device: torch.device, repeats: int = 50, dtype: torch.dtype = torch.float32) -> float:
-    """Best-of-5 rate of ``4096x300 @ 300x300`` (in ``dtype``) in GFLOP/s."""
+def matmul_gflops(
+    threads: int,
+    device: torch.device,
+    repeats: int = 50,
+    dtype: torch.dtype = torch.float32,
+    shape: tuple[int, int, int] = (4096, 300, 300),
+) -> float:
+    """Best-of-5 rate of ``m x k @ k x n`` (``shape = (m, k, n)``, default ``4096x300 @ 300x300``) in GFLOP/s."""
     torch.set_num_threads(threads)
-    a = torch.randn(4096, 300, device=device, dtype=dtype)
-    b = torch.randn(300, 300, device=device, dtype=dtype)
-    flops = 2 * 4096 * 300 * 300 * repeats
+    m, k, n = shape
+    a = torch.randn(m, k, device=device, dtype=dtype)
+    b = torch.randn(k, n, device=device, dtype=dtype)
+    flops = 2 * m * k * n * repeats
     best = float("inf")
     for _ in range(5):
         _sync(device)
@@ -105,8 +112,16 @@ def bench_preset(
         * -(-cfg.eval.num_steps_per_eval // tr.family.horizon)
         * tr.family.horizon
     )
-    bf16 = cfg.agent.precision == "bf16"
-    mm = matmul_gflops(threads, dev, dtype=torch.bfloat16 if bf16 else torch.float32)
+    choice = getattr(tr.agent, "precision_choice", None)  # agent.precision resolved (auto: agents/precision.py)
+    precision = choice.chosen if choice is not None else cfg.agent.precision
+    bf16 = precision == "bf16"
+    dtype = torch.bfloat16 if bf16 else torch.float32
+    mm = matmul_gflops(threads, dev, dtype=dtype)
+    # the step's own dominant shape: one hidden layer of the RL networks on the flattened RL batch
+    rows, width = c.meta_batch * c.batch_size, cfg.agent.net_size
+    mm_step = matmul_gflops(
+        threads, dev, repeats=max(5, int(2e9 / (2 * rows * width * width))), dtype=dtype, shape=(rows, width, width)
+    )
     iteration_s = collect_s + c.num_train_steps_per_itr * step_s + eval_s / cfg.eval.every
     return {
         "preset": preset,
@@ -118,7 +133,9 @@ def bench_preset(
         "batch_size": c.batch_size,
         "embedding_batch_size": c.embedding_batch_size,
         "net": f"{cfg.agent.net_size}x{cfg.agent.n_layers}",
-        "precision": cfg.agent.precision,
+        "precision": precision,
+        "precision_requested": cfg.agent.precision,
+        "precision_reason": None if choice is None else choice.reason,
         "native_bf16": native_bf16(dev),
         "grad_step_s_median": step_s,
         "grad_step_s_min": min(per_step),
@@ -129,6 +146,9 @@ def bench_preset(
         "matmul_gflops": mm,
         "matmul_dtype": "bf16" if bf16 else "fp32",
         "fraction_of_matmul_rate": flops / 1e9 / step_s / mm,
+        "matmul_step_shape": f"{rows}x{width} @ {width}x{width}",
+        "matmul_gflops_step_shape": mm_step,
+        "fraction_of_step_shape_matmul_rate": flops / 1e9 / step_s / mm_step,
         "collect_env_steps": collect_steps,
         "collect_s": collect_s,
         "collect_env_steps_per_s": collect_steps / collect_s,
@@ -139,6 +159,21 @@ def bench_preset(
         "iteration_s_estimate": iteration_s,
         "collect_and_eval_share_of_iteration": (collect_s + eval_s / cfg.eval.every) / iteration_s,
         "peak_rss_mb": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024,
+    }
+
+
+def machine() -> dict[str, Any]:
+    """Where the numbers come from: Python, torch build, the CPU's model and bf16 features, the GPU if any."""
+    from metarelabel.agents.precision import cpu_capabilities, torch_build
+
+    return {
+        "python": platform.python_version(),
+        "torch": torch.__version__,
+        "cpu": platform.processor() or platform.machine(),
+        "cuda": torch.cuda.get_device_name(0) if torch.cuda.is_available() else None,
+        "platform": platform.platform(),
+        "cpu_capabilities": cpu_capabilities(),
+        "torch_build": torch_build(),
     }
 
 
@@ -176,12 +211,7 @@ def run_bench(
         env_rates = json.loads(proc.stdout)
     return {
         "env_steps_per_s": env_rates,
-        "machine": {
-            "python": platform.python_version(),
-            "torch": torch.__version__,
-            "cpu": platform.processor() or platform.machine(),
-            "cuda": torch.cuda.get_device_name(0) if torch.cuda.is_available() else None,
-        },
+        "machine": machine(),
         "reference": {
             "oyster_paper_sparse_point_robot_grad_step_s_1_thread": 0.515,
             "oyster_gflop_per_step": 41.97,
