@@ -62,6 +62,20 @@ def test_profile_step_shares_sum_to_one(capsys):
     assert res["ms_per_step_in_aten_ops"] > 0
 
 
+def test_profile_step_matmul_floor_replays_every_matmul_of_the_step(capsys):
+    """A ``fast`` PEARL step (encoder 3 layers, policy 2 hidden + mean + log-std heads, twin Q, V, target V; 3 layers
+    each) makes 45 matmul calls: forward 3 + 4 + 3 (target V) + 3 (Q) + 3 (Q at the new action) + 3 (V) = 19;
+    critic backward: Q 3 weight + 3 input grads, encoder 3 weight + 2 input grads (its input needs none) = 11;
+    actor backward: policy 4 weight + 3 input grads, Q at the new action 3 input grads only (detached weights),
+    V 3 + 2 = 15."""
+    tiny = ["collect.num_initial_steps=40", "collect.meta_batch=2", "collect.batch_size=8"]
+    assert _script("profile_step").main(["--preset", "fast", "--steps", "2", "--matmul-floor", *tiny]) == 0
+    res = json.loads(capsys.readouterr().out)
+    assert res["matmul_calls_per_step"] == 19 + 11 + 15
+    assert res["step_s_median"] > res["matmuls_alone_s_per_step_median"] > 0
+    assert res["max_speedup_if_all_else_were_free"] == pytest.approx(1 / res["matmul_share_of_step"])
+
+
 def test_compare_progress_sees_identical_runs_and_one_changed_cell(tiny_runs, tmp_path, capsys):
     compare = _script("compare_progress")
     src = tiny_runs / "s0" / "progress.csv"
