@@ -239,8 +239,12 @@ def test_bench_prints_json_with_the_documented_fields(capsys):
         "eval_s",
         "peak_rss_mb",
         "fraction_of_matmul_rate",
+        "matmul_gflops_step_shape",
     ):
         assert res[key] > 0, key
+    assert res["matmul_step_shape"] == "1024x64 @ 64x64"  # fast: 8 tasks x 128 rows, 64-wide layers
+    assert (res["precision"], res["precision_requested"]) == ("fp32", "fp32")
+    assert {"cpu_capabilities", "torch_build"} <= set(out["machine"])
     assert main(["bench", "--presets", "nope"]) == 2
 
 
