@@ -15,7 +15,7 @@ def test_gpu_check_on_cpu_writes_one_json_with_bench_and_learning_run(tmp_path, 
     calls = []
 
     def fake_bench(presets, steps, device, envs, overrides):  # the bench itself is tested in test_config_cli
-        calls.append((tuple(presets), steps, device, envs, overrides["agent.precision"]))
+        calls.append((tuple(presets), steps, device, envs, overrides["agent.precision"], overrides.get("agent.fused")))
         return {
             "results": [
                 {"preset": p, "device": device, "precision_requested": overrides["agent.precision"]} for p in presets
@@ -47,8 +47,11 @@ def test_gpu_check_on_cpu_writes_one_json_with_bench_and_learning_run(tmp_path, 
     got = json.loads(out.read_text())
     assert got["device"] == "cpu"
     # fp32, native bf16 and auto, side by side in one command, on the one device
-    assert calls == [(("fast",), 1, "cpu", False, p) for p in ("fp32", "bf16", "auto")]
-    assert set(got["bench"]) == {"fp32", "bf16", "auto"}
+    assert calls == [
+        (("fast",), 1, "cpu", False, p, f)
+        for p, f in (("fp32", None), ("fp32", "true"), ("bf16", None), ("auto", None))
+    ]
+    assert list(got["bench"]) == ["fp32", "fp32_fused", "bf16", "auto"]
     run = got["learning_run"]
     assert run["iterations"] == 2 and run["wall_s"] > 0
     assert run["config_overrides"]["device"] == "cpu" and run["config_overrides"]["agent.net_size"] == "16"
@@ -66,7 +69,8 @@ def test_gpu_check_without_native_bf16_benches_fp32_and_auto_only(tmp_path, monk
     monkeypatch.setattr("metarelabel.agents.precision.native_bf16", lambda device: False)
     monkeypatch.setattr(gc, "learning_run", lambda *a: {"stub": True})
     result = gc.run_check("cpu", ("fast",), 1, 1)
-    assert seen == ["fp32", "auto"] and result["learning_run"] == {"stub": True}
+    assert seen == ["fp32", "fp32", "auto"] and list(result["bench"]) == ["fp32", "fp32_fused", "auto"]
+    assert result["learning_run"] == {"stub": True}
 
 
 @pytest.mark.skipif(torch.cuda.is_available(), reason="checks the message where there is no GPU")

@@ -137,6 +137,10 @@ class PearlAgent(Agent):
         Returns:
             Detached scalar diagnostics.
         """
+        if self.cfg.fused and batch.rl.weight is None and batch.rl.bootstrap is None:
+            from metarelabel.agents.fused import fused_update  # agent.fused: no autograd (agents/fused.py)
+
+            return fused_update(self, batch.rl, batch.context, generator)
         with torch.autocast(self.device.type, dtype=torch.bfloat16, enabled=self.precision == "bf16"):
             return self._update(batch.rl, batch.context, generator)
 

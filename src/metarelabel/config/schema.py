@@ -87,6 +87,10 @@ class AgentConfig:
     ``auto``: bf16 only where it is native on the device (AMX/AVX-512-BF16, or CUDA sm_80+) and a one-off probe of
     the agent's network shape finds it at least 1.2x faster, else fp32; the choice is printed, recorded in
     ``meta.json`` and kept by a resumed run (agents/precision.py)."""
+    fused: bool = False
+    """The gradient step with hand-written backward passes instead of autograd (agents/fused.py; the same losses and
+    updates to float tolerance). Needs ``use_information_bottleneck`` and ``precision=fp32``; batches with per-row
+    weights or bootstrap targets take the plain path. Off by default (docs/performance.md has the timings)."""
     init: Literal["rlkit", "fan_in"] = "rlkit"
     """Bound b of the hidden layers' U(-b, b) weights (bias 0.1 in both). ``rlkit`` (the reference's
     ``ptu.fanin_init``): it takes ``size[0]`` of an ``nn.Linear`` weight, which is ``[out, in]``, so despite its name
@@ -107,6 +111,10 @@ class AgentConfig:
             positive(f"encoder_hidden[{i}]", h)
         if self.init not in ("rlkit", "fan_in"):
             raise ConfigError(f"init: must be 'rlkit' or 'fan_in', got {self.init!r}")
+        if self.fused and not self.use_information_bottleneck:
+            raise ConfigError("fused: needs use_information_bottleneck=true (no point-estimate path in the fused step)")
+        if self.fused and self.precision != "fp32":
+            raise ConfigError(f"fused: needs precision=fp32 (the fused step has no autocast), got {self.precision!r}")
 
 
 @dataclass(frozen=True)

@@ -7,15 +7,17 @@ What it runs, on the device chosen once at the start (``--device``, resolved by 
 ``cuda`` without a GPU is a one-line error):
 
 1. ``metarelabel bench`` of ``--presets`` (default ``fast,paper``) on the point robot, ``--bench-steps`` gradient
-   steps each, in fp32 and, in the same command, with ``agent.precision=bf16`` where bf16 is native on the device
-   (so the two are side by side), plus ``agent.precision=auto`` to record what it resolves to there.
+   steps each, in fp32, in fp32 with ``agent.fused=true``, with ``agent.precision=bf16`` where bf16 is native on
+   the device, and with ``agent.precision=auto`` (to record what it resolves to there), one after the other in the
+   same command (so they are side by side).
 2. One short learning run: PEARL on the dense point robot, ``fast`` preset, seed 0, ``--iterations`` iterations
    (default 10), into a temporary run directory; it records the wall time, the final test evaluation, the last
    progress row and the precision the agent ran in.
 
 The JSON (``--out``, default ``gpu_check.json``) has ``command``, ``device``, ``machine`` (bench's record: CPU
-features, torch build, GPU name), ``bench`` (one entry per precision), ``learning_run`` and ``elapsed_s``. Extra
-``key=value`` arguments override the learning run's config (e.g. to make it smaller).
+features, torch build, GPU name), ``bench`` (one entry per variant: ``fp32``, ``fp32_fused``, ``bf16``,
+``auto``), ``learning_run`` and ``elapsed_s``. Extra ``key=value`` arguments override the learning run's config
+(e.g. to make it smaller).
 """
 
 from __future__ import annotations
@@ -86,11 +88,16 @@ def run_check(
     dev = resolve_device(device)  # the one device decision; bench and the run get its name
     name = str(dev) if dev.type == "cuda" else "cpu"
     start = time.perf_counter()
-    precisions = ["fp32", "bf16", "auto"] if native_bf16(dev) else ["fp32", "auto"]
+    variants: dict[str, dict[str, str]] = {
+        "fp32": {"agent.precision": "fp32"},
+        "fp32_fused": {"agent.precision": "fp32", "agent.fused": "true"},
+    }
+    if native_bf16(dev):
+        variants["bf16"] = {"agent.precision": "bf16"}
+    variants["auto"] = {"agent.precision": "auto"}
     bench: dict[str, Any] = {}
-    for p in precisions:
-        out = run_bench(list(presets), steps=bench_steps, device=name, envs=False, overrides={"agent.precision": p})
-        bench[p] = out["results"]
+    for key, over in variants.items():
+        bench[key] = run_bench(list(presets), steps=bench_steps, device=name, envs=False, overrides=over)["results"]
     with tempfile.TemporaryDirectory(prefix="gpu_check_") as tmp:
         run = learning_run(name, iterations, overrides or {}, Path(tmp))
     return {
