@@ -288,6 +288,7 @@ class Gen:
             ["--device", g.pick("cuda", "gpu", "")],
             ["--family", g.pick("nope", "")],
             [g.pick("nope=1", "agent.net_size=-1", "x")],
+            ["--compare", g.pick("agent.fused", "nope=1", "agent.net_size=-1", "agent.fused=maybe")],
         )
         return argv
 

@@ -167,3 +167,30 @@ def test_a_run_says_what_auto_chose_and_records_it_in_meta_json(tmp_path, monkey
         "reason": "bf16 is native but only 0.80x as fast in the probe (needs >= 1.2x)",
         "probe_speedup": 0.8,
     }
+
+
+def test_bench_compare_interleaves_variants_of_one_preset_in_one_process():
+    from metarelabel.experiments.bench import compare_steps
+    from tests.test_config_cli import TINY
+
+    small = {k: v for k, v in TINY.items() if k.startswith(("collect.", "env.", "agent."))}
+    out = compare_steps("point-robot", "fast", [{}, {"agent.fused": "true"}], 3, 1, "cpu", small)
+    base, fused = out["variants"]
+    assert (out["rounds"], base["overrides"], fused["overrides"]) == (3, {}, {"agent.fused": "true"})
+    assert base["speedup_vs_first_median"] == base["paired_speedup_vs_first_median"] == 1.0
+    assert fused["grad_step_s_median"] > 0 and fused["speedup_vs_first_median"] > 0
+    assert fused["speedup_vs_first_median"] == pytest.approx(base["grad_step_s_median"] / fused["grad_step_s_median"])
+
+
+def test_bench_cli_passes_each_compare_variant(monkeypatch, capsys):
+    import metarelabel.experiments.bench as bench_mod
+    from metarelabel.cli import main
+
+    seen = {}
+    monkeypatch.setattr(bench_mod, "run_bench", lambda **kw: seen.update(kw) or {"results": []})
+    argv = ["bench", "--presets", "fast", "--no-envs", "--compare", "agent.fused=true"]
+    assert main([*argv, "--compare", "agent.precision=bf16,agent.net_size=32", "agent.kl_lambda=0.5"]) == 0
+    assert seen["compare"] == [{"agent.fused": "true"}, {"agent.precision": "bf16", "agent.net_size": "32"}]
+    assert seen["overrides"] == {"agent.kl_lambda": "0.5"}
+    assert main(["bench", "--presets", "fast", "--compare", "agent.fused"]) == 2
+    assert "not of the form key=value" in capsys.readouterr().err

@@ -212,6 +212,7 @@ def cmd_bench(args: argparse.Namespace) -> int:
             device=args.device,
             envs=not args.no_envs,
             overrides=parse_override_args(args.overrides),
+            compare=[parse_override_args(v.split(",")) for v in args.compare],
         )
     except ConfigError as e:
         return _fail(str(e))
@@ -315,6 +316,13 @@ def build_parser() -> argparse.ArgumentParser:
     b.add_argument("--threads", type=int, default=1)
     b.add_argument("--device", default="cpu")
     b.add_argument("--no-envs", action="store_true", help="skip the MuJoCo env throughput section")
+    b.add_argument(
+        "--compare",
+        action="append",
+        default=[],
+        metavar="K=V[,K=V]",
+        help="a variant to time against the plain config, steps interleaved in one process (repeatable)",
+    )
     b.add_argument("overrides", nargs="*", help="config overrides key=value applied to every preset (scaling studies)")
     b.set_defaults(func=cmd_bench)
 

@@ -162,6 +162,70 @@ def bench_preset(
     }
 
 
+def compare_steps(
+    family: str,
+    preset: str,
+    variants: list[dict[str, str]],
+    steps: int,
+    threads: int,
+    device_name: str,
+    overrides: dict[str, str] | None = None,
+) -> dict[str, Any]:
+    """Gradient steps of several variants of one preset, interleaved in this process (``bench --compare``).
+
+    One trainer per variant (``overrides`` plus the variant's own; the first variant is the baseline), all with the
+    same seed, so their buffers hold the same collected data. After a warm-up, each round times one step of every
+    variant in turn, so that a change of the machine's load hits all variants alike. Reports each variant's median
+    and minimum step time, the ratio of medians to the baseline, and the median over rounds of the per-round ratio
+    (baseline time / variant time of the same round), the figure least moved by load that drifts between rounds.
+    """
+    from metarelabel.train import Trainer
+
+    torch.set_num_threads(threads)
+    trainers = []
+    for v in variants:
+        cfg = make_config(family, preset=preset)
+        over = {**(overrides or {}), **v, "num_threads": str(threads), "device": device_name}
+        cfg = validate(apply_overrides(cfg, over))
+        tr = Trainer.create(cfg, validated=True)
+        tr.collect_iteration()
+        tr.iteration = 1
+        tr.collect_iteration()
+        tr.train_steps(3)
+        trainers.append(tr)
+    dev = trainers[0].device
+    times: list[list[float]] = [[] for _ in trainers]
+    for _ in range(steps):
+        for i, tr in enumerate(trainers):
+            _sync(dev)
+            t = time.perf_counter()
+            tr.train_steps(1)
+            _sync(dev)
+            times[i].append(time.perf_counter() - t)
+    base = statistics.median(times[0])
+    out = []
+    for v, tr, ts in zip(variants, trainers, times, strict=True):
+        choice = getattr(tr.agent, "precision_choice", None)
+        out.append(
+            {
+                "overrides": v,
+                "precision": choice.chosen if choice is not None else tr.cfg.agent.precision,
+                "grad_step_s_median": statistics.median(ts),
+                "grad_step_s_min": min(ts),
+                "speedup_vs_first_median": base / statistics.median(ts),
+                "paired_speedup_vs_first_median": statistics.median(b / x for b, x in zip(times[0], ts, strict=True)),
+            }
+        )
+    return {
+        "preset": preset,
+        "family": family,
+        "device": str(dev),
+        "threads": threads,
+        "rounds": steps,
+        "variants": out,
+    }
+
+
 def machine() -> dict[str, Any]:
     """Where the numbers come from: Python, torch build, the CPU's model and bf16 features, the GPU if any."""
     from metarelabel.agents.precision import cpu_capabilities, torch_build
@@ -185,10 +249,17 @@ def run_bench(
     device: str = "cpu",
     envs: bool = True,
     overrides: dict[str, str] | None = None,
+    compare: list[dict[str, str]] | None = None,
 ) -> dict[str, Any]:
-    """Run :func:`bench_preset` for each preset in its own subprocess and collect the results."""
+    """Run :func:`bench_preset` for each preset in its own subprocess and collect the results.
+
+    With ``compare`` (variants of the config, each a dict of overrides), also run :func:`compare_steps` per preset
+    in its own subprocess: the baseline (``overrides`` alone) and each variant, interleaved, under ``"compare"``.
+    """
     for p in presets:  # validate names and overrides before spawning anything
         validate(apply_overrides(make_config(family, preset=p), overrides or {}))
+        for v in compare or []:
+            validate(apply_overrides(make_config(family, preset=p), {**(overrides or {}), **v}))
     if steps < 1:
         raise ConfigError(f"--steps must be >= 1, got {steps}")
     results = []
@@ -201,6 +272,18 @@ def run_bench(
         if proc.returncode != 0:
             raise RuntimeError(f"benchmark of preset {p!r} failed:\n{proc.stderr[-2000:]}")
         results.append(json.loads(proc.stdout.strip().splitlines()[-1]))
+    compared = []
+    for p in presets if compare else []:
+        variants = [{}, *(compare or [])]
+        code = (
+            "import json; from metarelabel.experiments.bench import compare_steps; "
+            f"print(json.dumps(compare_steps({family!r}, {p!r}, {variants!r}, {steps}, {threads}, {device!r}, "
+            f"{overrides!r})))"
+        )
+        proc = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=False)
+        if proc.returncode != 0:
+            raise RuntimeError(f"comparison on preset {p!r} failed:\n{proc.stderr[-2000:]}")
+        compared.append(json.loads(proc.stdout.strip().splitlines()[-1]))
     env_rates = None
     if envs:  # env steps/s, random actions, B = 1 and B = 16, every MuJoCo family (metarelabel.experiments.bench_envs)
         proc = subprocess.run(
@@ -217,4 +300,5 @@ def run_bench(
             "oyster_gflop_per_step": 41.97,
         },
         "results": results,
+        **({"compare": compared} if compare else {}),
     }
