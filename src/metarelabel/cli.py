@@ -267,14 +267,14 @@ def cmd_bench(args: argparse.Namespace) -> int:
                 raise ConfigError(f"--{name} must be >= 1, got {getattr(args, name)}")
         resolve_device(args.device)
         if args.seed_batch is not None:  # only the seed-batch section (experiments/bench_seeds.py)
-            from metarelabel.experiments.bench import machine_info
+            from metarelabel.experiments.bench import machine
             from metarelabel.experiments.bench_seeds import run_seed_bench
 
             sizes = _int_list("--seed-batch", args.seed_batch)
             family = args.family
             preset = args.presets[0] if len(args.presets) == 1 else "fast"
             out = {
-                "machine": machine_info(),
+                "machine": machine(),
                 "seed_batch": run_seed_bench(
                     sizes,
                     family,
@@ -295,6 +295,7 @@ def cmd_bench(args: argparse.Namespace) -> int:
             device=args.device,
             envs=not args.no_envs,
             overrides=parse_override_args(args.overrides),
+            compare=[parse_override_args(v.split(",")) for v in args.compare],
         )
     except ConfigError as e:
         return _fail(str(e))
@@ -424,6 +425,13 @@ def build_parser() -> argparse.ArgumentParser:
         default=None,
         help="instead: S runs with batched gradient steps against S runs one by one (e.g. 1,2,5,10; the preset "
         "is fast unless one --presets is given)",
+    )
+    b.add_argument(
+        "--compare",
+        action="append",
+        default=[],
+        metavar="K=V[,K=V]",
+        help="a variant to time against the plain config, steps interleaved in one process (repeatable)",
     )
     b.add_argument("overrides", nargs="*", help="config overrides key=value applied to every preset (scaling studies)")
     b.set_defaults(func=cmd_bench)

@@ -95,6 +95,8 @@ class SeedBatchedPearl:
         self.agents = list(agents)
         self.n_runs = len(agents)
         self.cfg = cfg
+        for a in agents[1:]:  # agent.precision=auto probes per agent: the runs of one step take run 0's choice
+            a.precision_choice = agents[0].precision_choice
         self.device = agents[0].device
         self._parts = _Parts(agents[0])
         names = [n for n, _ in agents[0].named_parameters()]
@@ -183,7 +185,7 @@ class SeedBatchedPearl:
         :meth:`PearlAgent.update` would take them). Returns each run's diagnostics."""
         if len(batches) != self.n_runs or len(generators) != self.n_runs:
             raise ValueError(f"expected {self.n_runs} batches and generators, got {len(batches)} and {len(generators)}")
-        with torch.autocast(self.device.type, dtype=torch.bfloat16, enabled=self.cfg.precision == "bf16"):
+        with torch.autocast(self.device.type, dtype=torch.bfloat16, enabled=self.agents[0].precision == "bf16"):
             return self._update(batches, generators)
 
     def _update(
