@@ -23,6 +23,11 @@ def test_gpu_check_on_cpu_writes_one_json_with_bench_and_learning_run(tmp_path, 
         }
 
     monkeypatch.setattr("metarelabel.experiments.bench.run_bench", fake_bench)
+    seeds = []
+    monkeypatch.setattr(
+        "metarelabel.experiments.bench_seeds.run_seed_bench",
+        lambda sizes, steps, device: seeds.append((sizes, steps, device)) or {"results": sizes},
+    )
     monkeypatch.setattr("metarelabel.agents.precision.native_bf16", lambda device: True)
     out = tmp_path / "sub" / "check.json"
     tiny = [f"{k}={v}" for k, v in TINY.items() if k != "collect.num_iterations"]
@@ -52,6 +57,7 @@ def test_gpu_check_on_cpu_writes_one_json_with_bench_and_learning_run(tmp_path, 
         for p, f in (("fp32", None), ("fp32", "true"), ("bf16", None), ("auto", None))
     ]
     assert list(got["bench"]) == ["fp32", "fp32_fused", "bf16", "auto"]
+    assert seeds == [([1, 2, 5, 10], 1, "cpu")] and got["seed_batch"] == {"results": [1, 2, 5, 10]}
     run = got["learning_run"]
     assert run["iterations"] == 2 and run["wall_s"] > 0
     assert run["config_overrides"]["device"] == "cpu" and run["config_overrides"]["agent.net_size"] == "16"
@@ -68,9 +74,9 @@ def test_gpu_check_without_native_bf16_benches_fp32_and_auto_only(tmp_path, monk
     )
     monkeypatch.setattr("metarelabel.agents.precision.native_bf16", lambda device: False)
     monkeypatch.setattr(gc, "learning_run", lambda *a: {"stub": True})
-    result = gc.run_check("cpu", ("fast",), 1, 1)
+    result = gc.run_check("cpu", ("fast",), 1, 1, seed_sizes=())
     assert seen == ["fp32", "fp32", "auto"] and list(result["bench"]) == ["fp32", "fp32_fused", "auto"]
-    assert result["learning_run"] == {"stub": True}
+    assert result["learning_run"] == {"stub": True} and result["seed_batch"] is None
 
 
 @pytest.mark.skipif(torch.cuda.is_available(), reason="checks the message where there is no GPU")

@@ -10,14 +10,17 @@ What it runs, on the device chosen once at the start (``--device``, resolved by 
    steps each, in fp32, in fp32 with ``agent.fused=true``, with ``agent.precision=bf16`` where bf16 is native on
    the device, and with ``agent.precision=auto`` (to record what it resolves to there), one after the other in the
    same command (so they are side by side).
-2. One short learning run: PEARL on the dense point robot, ``fast`` preset, seed 0, ``--iterations`` iterations
+2. ``metarelabel bench --seed-batch`` on the device (``--seed-batch``, default ``1,2,5,10``): S runs' gradient
+   steps as one batched step against the S runs one by one, the lever that should gain most on a GPU, where a
+   ``fast`` step is bound by kernel launches.
+3. One short learning run: PEARL on the dense point robot, ``fast`` preset, seed 0, ``--iterations`` iterations
    (default 10), into a temporary run directory; it records the wall time, the final test evaluation, the last
    progress row and the precision the agent ran in.
 
 The JSON (``--out``, default ``gpu_check.json``) has ``command``, ``device``, ``machine`` (bench's record: CPU
 features, torch build, GPU name), ``bench`` (one entry per variant: ``fp32``, ``fp32_fused``, ``bf16``,
-``auto``), ``learning_run`` and ``elapsed_s``. Extra ``key=value`` arguments override the learning run's config
-(e.g. to make it smaller).
+``auto``), ``seed_batch``, ``learning_run`` and ``elapsed_s``. Extra ``key=value`` arguments override the
+learning run's config (e.g. to make it smaller).
 """
 
 from __future__ import annotations
@@ -75,8 +78,10 @@ def run_check(
     bench_steps: int = 10,
     iterations: int = 10,
     overrides: dict[str, str] | None = None,
+    seed_sizes: tuple[int, ...] = (1, 2, 5, 10),
 ) -> dict[str, Any]:
-    """Everything the module docstring lists, as one dict (see there)."""
+    """Everything the module docstring lists, as one dict (see there); ``seed_sizes``: the S of the seed-batch
+    bench (``metarelabel bench --seed-batch``; empty: skipped)."""
     import torch
 
     from metarelabel.agents.precision import native_bf16
@@ -98,6 +103,11 @@ def run_check(
     bench: dict[str, Any] = {}
     for key, over in variants.items():
         bench[key] = run_bench(list(presets), steps=bench_steps, device=name, envs=False, overrides=over)["results"]
+    from metarelabel.experiments import bench_seeds
+
+    seed_batch = None
+    if seed_sizes:  # S runs' gradient steps batched against one by one: where a GPU should gain most
+        seed_batch = bench_seeds.run_seed_bench(list(seed_sizes), steps=bench_steps, device=name)
     with tempfile.TemporaryDirectory(prefix="gpu_check_") as tmp:
         run = learning_run(name, iterations, overrides or {}, Path(tmp))
     return {
@@ -106,6 +116,7 @@ def run_check(
         "cuda_available": torch.cuda.is_available(),
         "machine": machine(),
         "bench": bench,
+        "seed_batch": seed_batch,
         "learning_run": run,
         "elapsed_s": time.perf_counter() - start,
     }
@@ -120,6 +131,7 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--presets", default="fast,paper", help="comma-separated bench presets")
     ap.add_argument("--bench-steps", type=int, default=10)
     ap.add_argument("--iterations", type=int, default=10, help="iterations of the learning run")
+    ap.add_argument("--seed-batch", default="1,2,5,10", help="S of the seed-batch bench, comma-separated ('' skips)")
     ap.add_argument("overrides", nargs="*", help="key=value overrides of the learning run")
     args = ap.parse_args(argv)
     try:
@@ -129,6 +141,7 @@ def main(argv: list[str] | None = None) -> int:
             args.bench_steps,
             args.iterations,
             parse_override_args(args.overrides),
+            tuple(int(x) for x in args.seed_batch.split(",") if x),
         )
     except (ConfigError, ValueError) as e:
         print(f"error: {e}", file=sys.stderr)
