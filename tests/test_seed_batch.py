@@ -304,8 +304,11 @@ def test_bench_seed_batch_prints_both_sides_for_each_size(capsys):
     from tests.test_config_cli import TINY
 
     over = [f"{k}={v}" for k, v in TINY.items() if k != "progress_bar"]
-    assert main(["bench", "--seed-batch", "2", "--steps", "2", *over]) == 0
+    argv = ["bench", "--seed-batch", "2", "--steps", "2", "--seed-batch-overrides", "agent.kl_lambda=0.5"]
+    assert main([*argv, "--", *over]) == 0
     out = json.loads(capsys.readouterr().out)
+    assert out["seed_batch"]["batched_overrides"] == {"agent.kl_lambda": "0.5"}
+    assert out["seed_batch"]["overrides"]["agent.net_size"] == "16"
     assert out["machine"]["torch"] == torch.__version__
     res = out["seed_batch"]["results"]
     assert [r["runs"] for r in res] == [2]

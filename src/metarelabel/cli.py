@@ -283,6 +283,7 @@ def cmd_bench(args: argparse.Namespace) -> int:
                     threads=args.threads,
                     overrides=parse_override_args(args.overrides),
                     device=args.device,
+                    batched_overrides=parse_override_args(args.seed_batch_overrides),
                 ),
             }
             print(json.dumps(out, indent=2))
@@ -425,6 +426,13 @@ def build_parser() -> argparse.ArgumentParser:
         default=None,
         help="instead: S runs with batched gradient steps against S runs one by one (e.g. 1,2,5,10; the preset "
         "is fast unless one --presets is given)",
+    )
+    b.add_argument(
+        "--seed-batch-overrides",
+        nargs="*",
+        default=[],
+        metavar="K=V",
+        help="with --seed-batch: overrides of the batched runs only (e.g. agent.precision=bf16)",
     )
     b.add_argument(
         "--compare",

@@ -11,7 +11,8 @@ the time per step of the S runs.
 A seed-iteration is one run's iteration: its collection (measured: one iteration of collection of one run; the
 same code in both groups) plus ``num_train_steps_per_itr`` gradient steps. ``seed_iterations_per_s`` is S
 divided by the time of one iteration of all S runs. The evaluation, every ``eval.every`` iterations and the same
-code in both groups, is left out.
+code in both groups, is left out. ``--seed-batch-overrides`` change the batched group only (``agent.precision=bf16``
+measures batched bf16 runs against the plain fp32 runs one by one, side by side).
 """
 
 from __future__ import annotations
@@ -31,17 +32,26 @@ from metarelabel.config.validate import validate
 
 
 def bench_seed_batch_size(
-    n_runs: int, family: str, preset: str, steps: int, blocks: int, threads: int, overrides: dict[str, str]
+    n_runs: int,
+    family: str,
+    preset: str,
+    steps: int,
+    blocks: int,
+    threads: int,
+    overrides: dict[str, str],
+    batched_overrides: dict[str, str] | None = None,
 ) -> dict[str, Any]:
-    """Measure one S in this process (see the module docstring)."""
+    """Measure one S in this process (see the module docstring); ``batched_overrides`` apply to the batched
+    group only (e.g. ``agent.precision=bf16`` against the plain fp32 runs one by one)."""
     from metarelabel.agents.seed_batch import SeedBatchedPearl
     from metarelabel.train import Trainer
 
     torch.set_num_threads(threads)
     base = apply_overrides(make_config(family, preset=preset), {**overrides, "num_threads": str(threads)})
     cfgs = [validate(apply_overrides(base, {"seed": str(s)})) for s in range(n_runs)]
+    bat_cfgs = [validate(apply_overrides(c, batched_overrides or {})) for c in cfgs]
     seq = [Trainer.create(c, validated=True) for c in cfgs]
-    bat = [Trainer.create(c, validated=True) for c in cfgs]
+    bat = [Trainer.create(c, validated=True) for c in bat_cfgs]
     collect = []
     for tr in (*seq, *bat):
         tr.collect_iteration()  # the initial pool and iteration 0's collection
@@ -103,12 +113,13 @@ def run_seed_bench(
     threads: int = 1,
     overrides: dict[str, str] | None = None,
     device: str = "cpu",
+    batched_overrides: dict[str, str] | None = None,
 ) -> dict[str, Any]:
     """:func:`bench_seed_batch_size` for each S, each in a fresh subprocess."""
     if not sizes or any(s < 1 for s in sizes):
         raise ConfigError(f"--seed-batch needs run counts >= 1, got {sizes}")
     overrides = {**(overrides or {}), "device": device}
-    cfg = validate(apply_overrides(make_config(family, preset=preset), overrides or {}))
+    cfg = validate(apply_overrides(make_config(family, preset=preset), {**overrides, **(batched_overrides or {})}))
     from metarelabel.train import seed_batchable
 
     why = seed_batchable(cfg)
@@ -119,7 +130,7 @@ def run_seed_bench(
         code = (
             "import json; from metarelabel.experiments.bench_seeds import bench_seed_batch_size; "
             f"print(json.dumps(bench_seed_batch_size({s}, {family!r}, {preset!r}, {steps}, {blocks}, {threads}, "
-            f"{overrides or {}!r})))"
+            f"{overrides!r}, {batched_overrides or {}!r})))"
         )
         proc = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=False)
         if proc.returncode != 0:
@@ -130,6 +141,7 @@ def run_seed_bench(
         "preset": preset,
         "threads": threads,
         "overrides": overrides,
+        "batched_overrides": batched_overrides or {},
         "steps_per_block": steps,
         "blocks": blocks,
         "results": results,
