@@ -14,12 +14,14 @@ ROOT=$PWD
 PY=${PY:-$ROOT/.venv/bin/python}
 MUTMUT=${MUTMUT:-$ROOT/.venv/bin/mutmut}
 
-# name | file under src/metarelabel | test files (fast ones only: -m "not slow")
+# name | file under src/metarelabel | test files (fast ones only: -m "not slow"); a test file's slow-but-unmarked
+# tests are left out by naming the fast ones as file::test (seed_batch's trainer and sweep tests take 1-17 s each)
 MODULES=(
   "losses|agents/losses.py|tests/test_oracle_losses.py tests/test_agent.py"
   "posterior|agents/posterior.py|tests/test_oracle_posterior.py tests/test_agent.py"
   "pearl|agents/pearl.py|tests/test_oracle_pearl.py tests/test_oracle_losses.py tests/test_agent.py"
-  "networks|agents/networks.py|tests/test_agent.py"
+  "networks|agents/networks.py|tests/test_agent.py tests/test_seed_batch.py::test_each_run_of_the_batched_step_is_its_plain_step tests/test_seed_batch.py::test_runs_do_not_leak_into_each_other tests/test_seed_batch.py::test_stacked_layers_apply_each_runs_weights_to_its_rows tests/test_seed_batch.py::test_the_agents_read_their_runs_current_weights tests/test_seed_batch.py::test_refuses_runs_that_cannot_share_a_step"
+  "seed_batch|agents/seed_batch.py|tests/test_seed_batch.py::test_each_run_of_the_batched_step_is_its_plain_step tests/test_seed_batch.py::test_runs_do_not_leak_into_each_other tests/test_seed_batch.py::test_stacked_layers_apply_each_runs_weights_to_its_rows tests/test_seed_batch.py::test_the_agents_read_their_runs_current_weights tests/test_seed_batch.py::test_refuses_runs_that_cannot_share_a_step"
   "relabel_base|relabel/base.py|tests/test_oracle_relabel.py tests/test_relabel.py"
   "htr_ser|relabel/htr_ser.py|tests/test_oracle_relabel.py tests/test_relabel.py"
   "htr_ec|relabel/htr_ec.py|tests/test_oracle_relabel.py tests/test_relabel.py"
@@ -28,6 +30,10 @@ MODULES=(
   "types|data/types.py|tests/test_oracle_replay.py tests/test_replay.py tests/test_agent.py"
   "collect|collect.py|tests/test_oracle_collection.py tests/test_collection.py"
   "validate|config/validate.py|tests/test_config_cli.py tests/test_presets.py"
+  "sac_losses|agents/sac_losses.py|tests/test_mier.py"
+  "drat|relabel/drat.py|tests/test_drat.py"
+  "dynamics|models/dynamics.py|tests/test_drat.py"
+  "hipi|relabel/hipi.py|tests/test_hfr.py"
 )
 
 # mutmut's settings for one module: what to mutate, which test files to run
@@ -40,9 +46,11 @@ write_setup_cfg() {
     printf 'pytest_add_cli_args =\n    -q\n    -p\n    no:cacheprovider\n    -m\n    not slow\n'
     echo "pytest_add_cli_args_test_selection ="
     for t in $tests; do echo "    $t"; done
-    # a mutant's run is stopped after 30x the clean run's time + 10 s of CPU (the machine is shared)
-    echo "timeout_multiplier = 30"
-    echo "timeout_constant = 10"
+    # a mutant's run is stopped after (its tests' clean time + 10 s) x 30 of wall time (the machine is shared);
+    # MUTATION_TIMEOUT="MULTIPLIER CONSTANT" lowers it for modules whose mutants can loop forever
+    read -r mult const <<<"${MUTATION_TIMEOUT:-30 10}"
+    echo "timeout_multiplier = $mult"
+    echo "timeout_constant = $const"
   } >"$dir/setup.cfg"
   cp "$dir/setup.cfg" "$dir/mutants/setup.cfg" 2>/dev/null || true
 }
@@ -65,7 +73,7 @@ if [[ "${1:-}" == "--survivors" ]]; then
     done
     start=$(date +%s)
     # shellcheck disable=SC2086
-    (cd "$dir" && OMP_NUM_THREADS=1 nice -n 10 "$MUTMUT" run --max-children 1 $names >"$dir/rerun.log" 2>&1) || true
+    (cd "$dir" && OMP_NUM_THREADS=1 nice -n 19 "$MUTMUT" run --max-children 1 $names >"$dir/rerun.log" 2>&1) || true
     cp "$dir/results.txt" "$dir/results.before.txt"
     (cd "$dir" && "$MUTMUT" results --all true >"$dir/results.rerun.txt" 2>&1) || true
     # mutmut forgets the other results when tests change: keep them from the earlier run (adding tests cannot
@@ -106,7 +114,7 @@ for row in "${MODULES[@]}"; do
   rm -f "$dir/tests/test_mutants.py"
   write_setup_cfg "$dir" "$file" "$tests"
   start=$(date +%s)
-  (cd "$dir" && OMP_NUM_THREADS=1 nice -n 10 "$MUTMUT" run --max-children 1 \
+  (cd "$dir" && OMP_NUM_THREADS=1 nice -n 19 "$MUTMUT" run --max-children 1 \
       >"$dir/run.log" 2>&1) || true
   (cd "$dir" && "$MUTMUT" results --all true >"$dir/results.txt" 2>&1) || true
   # the diff of every surviving mutant, for docs/testing.md (each must get a test or be argued equivalent)

@@ -10,7 +10,7 @@ import pytest
 import torch
 from torch.distributions import Normal, kl_divergence
 
-from metarelabel.agents.networks import MLP, EnsembleMLP, TanhGaussianPolicy
+from metarelabel.agents.networks import LOG_STD_MAX, LOG_STD_MIN, MLP, EnsembleMLP, TanhGaussianPolicy, hidden_bound
 from metarelabel.agents.pearl import PearlAgent
 from metarelabel.agents.posterior import OnlinePosterior, Posterior, encode_posterior, product_of_gaussians
 from metarelabel.config import AgentConfig
@@ -396,3 +396,67 @@ def test_init_default_is_rlkit_and_schemes_draw_the_same_numbers():
     b = MLP(5, 3, [200], torch.Generator().manual_seed(0), init="fan_in")
     torch.testing.assert_close(a.hidden[0].weight * math.sqrt(200), b.hidden[0].weight * math.sqrt(5))
     torch.testing.assert_close(a.out.weight, b.out.weight)
+
+
+def test_hidden_bound_refuses_an_unknown_scheme_by_name():
+    with pytest.raises(ValueError, match=r"init must be 'rlkit' or 'fan_in', got 'xavier'"):
+        hidden_bound(5, 200, "xavier")  # type: ignore[arg-type]
+
+
+def test_ensemble_parameter_shapes_and_members_without_hidden_layers():
+    """Weights [E, in, out] and biases [E, 1, out], one bias per member and unit (checkpoints hold these shapes);
+    with no hidden layer each member is one affine map, here with 3 outputs so a shared bias would show."""
+    g = torch.Generator().manual_seed(5)
+    ens = EnsembleMLP(2, 6, 3, [8], g)
+    assert ens.n_members == 2
+    assert [tuple(w.shape) for w in ens.weights] == [(2, 6, 8), (2, 8, 3)]
+    assert [tuple(b.shape) for b in ens.biases] == [(2, 1, 8), (2, 1, 3)]
+    flat = EnsembleMLP(2, 4, 3, [], g)
+    with torch.no_grad():
+        flat.biases[0].copy_(torch.arange(6.0).reshape(2, 1, 3))
+    x = torch.randn(5, 4, generator=g)
+    y = flat(x)
+    assert y.shape == (2, 5, 3)
+    w = flat.weights[0].detach()
+    for m in range(2):
+        ref = [[sum(float(x[n, i]) * float(w[m, i, o]) for i in range(4)) + 3 * m + o for o in range(3)] for n in range(5)]
+        torch.testing.assert_close(y[m], torch.tensor(ref))
+
+
+@pytest.mark.parametrize("hidden", [[], [4, 6, 8]])
+def test_policy_heads_read_the_last_hidden_layer(hidden):
+    """The mean and log-std heads take the last hidden layer's width (the input's with no hidden layer)."""
+    g = torch.Generator().manual_seed(6)
+    pol = TanhGaussianPolicy(3, 2, hidden, g)
+    assert pol.log_std_head.in_features == (hidden[-1] if hidden else 3)
+    out = pol(torch.randn(7, 3, generator=g), generator=g)
+    assert out.action.shape == (7, 2) and out.log_prob.shape == (7,)
+
+
+def test_policy_samples_by_default_as_mean_plus_std_times_its_generators_noise():
+    """Reparameterisation by hand: pre_tanh = mean + exp(log_std) * eps, eps the generator's standard normals
+    (the global RNG plays no part), or the given eps."""
+    g = torch.Generator().manual_seed(7)
+    pol = TanhGaussianPolicy(4, 2, [16], g)
+    x = torch.randn(6, 4, generator=g)
+    mean, log_std = pol.distribution(x)
+    eps = torch.randn(6, 2, generator=torch.Generator().manual_seed(11))
+    torch.manual_seed(123)
+    out = pol(x, generator=torch.Generator().manual_seed(11))  # deterministic left at its default
+    expect = mean + log_std.exp() * eps
+    torch.testing.assert_close(out.pre_tanh, expect)
+    torch.testing.assert_close(out.action, torch.tanh(expect))
+    given = torch.full((6, 2), 0.5)
+    torch.testing.assert_close(pol(x, eps=given).pre_tanh, mean + log_std.exp() * 0.5)
+    assert not torch.allclose(pol(x, eps=given).pre_tanh, mean - log_std.exp() * 0.5)
+
+
+def test_log_std_is_clamped_to_its_bounds():
+    g = torch.Generator().manual_seed(8)
+    pol = TanhGaussianPolicy(3, 2, [5], g)
+    with torch.no_grad():
+        pol.log_std_head.weight.zero_()
+        pol.log_std_head.bias.copy_(torch.tensor([50.0, -50.0]))
+    _, log_std = pol.distribution(torch.randn(4, 3, generator=g))
+    assert torch.all(log_std[:, 0] == LOG_STD_MAX) and torch.all(log_std[:, 1] == LOG_STD_MIN)
+    assert (LOG_STD_MIN, LOG_STD_MAX) == (-20.0, 2.0)
