@@ -3,6 +3,8 @@ sizes, and episode bounds after the ring wraps. Steps are tagged as in ``tests/t
 
 from __future__ import annotations
 
+from dataclasses import replace
+
 import numpy as np
 import pytest
 
@@ -226,3 +228,73 @@ def test_storage_dtypes_are_compact():
     )
     assert state["ep_first"].dtype == np.int64
     assert buf.episode_index(np.array([0]), np.random.default_rng(0))[1].dtype == np.int64
+
+
+def test_episode_log_grows_by_doubling_to_what_the_whole_episodes_need():
+    """The log holds the whole episodes' starts: it doubles from 64 to the smallest size that holds them (128 for
+    exactly 128), and does not grow while the ring keeps fewer whole episodes than it holds."""
+    buf = TaskReplay(1, 10_000, OBS_DIM, ACT_DIM, initial_capacity=4)
+    counters: dict[int, int] = {}
+    buf.add(np.zeros(128, np.int64), make_episodes([0] * 128, [1] * 128, counters))
+    assert buf.n_episodes(0) == 128 and buf.state_dict()["log"].shape == (1, 128)
+    start, _ = buf.episode_index(np.zeros(3000, np.int64), np.random.default_rng(0))
+    assert set(start.tolist()) == set(range(128))
+    # capacity 100, 10-step episodes: at most 10 whole episodes at a time, however many were written
+    ring = TaskReplay(1, 100, OBS_DIM, ACT_DIM, initial_capacity=4)
+    counters = {}
+    for _ in range(50):
+        ring.add(np.array([0]), make_episodes([0], [10], counters))
+    assert ring.n_episodes(0) == 10 and ring.state_dict()["log"].shape == (1, 64)
+    start, _ = ring.episode_index(np.zeros(2000, np.int64), np.random.default_rng(1))
+    assert set(start.tolist()) == set(range(400, 500, 10))
+
+
+def test_sampling_errors_and_empty_requests():
+    buf = unequal_buffer()
+    rng = np.random.default_rng(0)
+    assert len(buf) == 30 + 7 + 40
+    none = TaskReplay(2, 10, OBS_DIM, ACT_DIM)
+    assert none.episode_counts.dtype == np.int64 and none.episode_counts.tolist() == [0, 0]
+    with pytest.raises(ValueError, match=r"^cannot sample from task\(s\) \[1\]: no whole episodes stored$"):
+        none.episode_index(np.array([1]), rng)
+    with pytest.raises(ValueError, match=r"^max_len must be a positive integer, got 0$"):
+        buf.sample_episodes(np.array([0]), rng, max_len=0)
+    with pytest.raises(ValueError, match=r"^task_ids must be 1-D, got shape \(1, 2\)$"):
+        buf.sample(np.array([[0, 1]]), 3, rng)
+    with pytest.raises(ValueError, match=r"^task_ids must be integers, got dtype float64$"):
+        buf.sample(np.array([0.0, 1.0]), 3, rng)
+    # no task requested: empty batches of the right trailing shapes
+    assert buf.sample([], 4, rng).obs.shape == (0, 4, OBS_DIM)
+    batch, mask = buf.sample_episodes(np.array([], np.int64), rng)
+    assert mask.shape == (0, 0) and batch.obs.shape == (0, 0, OBS_DIM)
+
+
+def test_add_errors_name_the_bad_field_and_its_shapes():
+    buf = TaskReplay(2, 10, OBS_DIM, ACT_DIM)
+    ep = make_episodes([0], [3], {}, horizon=4)
+    ids = np.array([0])
+    cases = [
+        ({"obs": ep.obs[:, :, 0]}, rf"^episodes.obs must be \[n=1, L, {OBS_DIM}\], got \(1, 4\)$"),
+        ({"obs": np.concatenate([ep.obs, ep.obs])}, rf"^episodes.obs must be \[n=1, L, {OBS_DIM}\], got \(2, 4, 3\)$"),
+        ({"obs": ep.obs[:, :, :2]}, r"^episodes.obs must be \[n=1, L, 3\], got \(1, 4, 2\)$"),
+        ({"action": ep.obs}, r"^episodes.action must have shape \(1, 4, 2\), got \(1, 4, 3\)$"),
+        ({"rewards": {**ep.rewards, "dense": ep.rewards["dense"][:, :3]}},
+         r"^episodes.rewards\['dense'\] must have shape \(1, 4\), got \(1, 3\)$"),
+        ({"valid": np.array([[True, False, True, False]])},
+         r"^episodes.valid must be a prefix mask \(valid steps first, then padding\)$"),
+    ]  # fmt: skip
+    for change, message in cases:
+        with pytest.raises(ValueError, match=message):
+            buf.add(ids, replace(ep, **change))
+    assert len(buf) == 0
+
+
+def test_load_state_dict_keeps_copies_of_arrays_already_in_the_storage_dtype():
+    buf = unequal_buffer()
+    state = buf.state_dict()
+    other = TaskReplay(3, 40, OBS_DIM, ACT_DIM)
+    other.load_state_dict(state)
+    for k in ("obs", "count", "ep_head", "ep_first", "log"):
+        state[k] += 1  # same dtype as the storage: no conversion copies them
+    for k, v in other.state_dict().items():
+        np.testing.assert_array_equal(v, buf.state_dict()[k], err_msg=k)
