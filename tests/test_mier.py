@@ -241,6 +241,51 @@ def test_sac_losses_match_numpy_on_real_networks():
     assert float(log_alpha.grad) == pytest.approx(-np.mean(lp - 1.0), rel=1e-5)
 
 
+def test_sac_losses_weigh_rows_scale_rewards_and_report_their_parts():
+    """Weighted rows and a reward scale in the critic loss, the default scale 1 of the target, and every
+    diagnostic against numpy."""
+    rng = np.random.default_rng(2)
+    r, d = rng.normal(size=5), (rng.random(5) < 0.4).astype(float)
+    q2, lp2 = rng.normal(size=(2, 5)), rng.normal(size=5)
+    got = twin_q_target(*(torch.tensor(x) for x in (r, d, q2, lp2)), 0.1, 0.8)  # reward_scale left at 1
+    np.testing.assert_allclose(got.numpy(), r + (1 - d) * 0.8 * (q2.min(0) - 0.1 * lp2), rtol=1e-12)
+
+    g = torch.Generator().manual_seed(3)
+    obs_dim, act_dim, c, n = 2, 2, 1, 6
+    policy = TanhGaussianPolicy(obs_dim + c, act_dim, [8], g)
+    qf, tq = EnsembleMLP(2, obs_dim + c + act_dim, 1, [8], g), EnsembleMLP(2, obs_dim + c + act_dim, 1, [8], g)
+
+    def rn(*s):
+        return torch.randn(*s, generator=g)
+
+    w = torch.tensor([0.0, 0.5, 1.0, 2.0, 3.0, 0.25])
+    fb = FlatBatch(rn(n, obs_dim), rn(n, act_dim).tanh(), rn(n), rn(n, obs_dim), torch.zeros(n), rn(n, c), weight=w)
+    alpha = torch.tensor(0.3)
+    loss, info = twin_q_loss(qf, tq, policy, fb, alpha, 0.9, 5.0, torch.Generator().manual_seed(8))
+    with torch.no_grad():
+        nxt = policy(torch.cat([fb.next_obs, fb.z], -1), generator=torch.Generator().manual_seed(8))
+        qn = tq(torch.cat([fb.next_obs, fb.z, nxt.action], -1)).squeeze(-1).numpy()
+        q = qf(torch.cat([fb.obs, fb.z, fb.action], -1)).squeeze(-1).numpy()
+    y = 5.0 * fb.reward.numpy() + 0.9 * (qn.min(0) - 0.3 * nxt.log_prob.numpy())
+    expect = sum(np.mean(w.numpy() * 0.5 * (q[i] - y) ** 2) for i in range(2))
+    assert float(loss.detach()) == pytest.approx(expect, rel=1e-5)
+    assert float(info["train/qf_loss"]) == pytest.approx(expect, rel=1e-5)
+    assert float(info["train/q_mean"]) == pytest.approx(q.mean(), rel=1e-5)
+    assert float(info["train/q_target"]) == pytest.approx(y.mean(), rel=1e-5)
+
+    out = policy(torch.cat([fb.obs, fb.z], -1), generator=g)
+    pl, pinfo = policy_loss(out, qf, fb.obs, fb.z, alpha)
+    lp = out.log_prob.detach().numpy()
+    with torch.no_grad():
+        qa = qf(torch.cat([fb.obs, fb.z, out.action], -1)).squeeze(-1).numpy()
+    assert float(pinfo["train/policy_loss"]) == pytest.approx(np.mean(0.3 * lp - qa.min(0)), rel=1e-5)
+    assert float(pinfo["train/log_pi"]) == pytest.approx(lp.mean(), rel=1e-5)
+    log_alpha = torch.tensor(0.2, requires_grad=True)
+    al, ainfo = temperature_loss(log_alpha, out.log_prob, -2.0)
+    assert float(ainfo["train/alpha_loss"]) == pytest.approx(-np.mean(0.2 * (lp - 2.0)), rel=1e-5)
+    assert float(ainfo["train/alpha"]) == pytest.approx(np.exp(0.2), rel=1e-6)
+
+
 # --------------------------------------------------------------------------------------------- relabeling
 
 
