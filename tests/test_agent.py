@@ -419,7 +419,9 @@ def test_ensemble_parameter_shapes_and_members_without_hidden_layers():
     assert y.shape == (2, 5, 3)
     w = flat.weights[0].detach()
     for m in range(2):
-        ref = [[sum(float(x[n, i]) * float(w[m, i, o]) for i in range(4)) + 3 * m + o for o in range(3)] for n in range(5)]
+        ref = [
+            [sum(float(x[n, i]) * float(w[m, i, o]) for i in range(4)) + 3 * m + o for o in range(3)] for n in range(5)
+        ]
         torch.testing.assert_close(y[m], torch.tensor(ref))
 
 

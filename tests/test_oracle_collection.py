@@ -11,6 +11,8 @@ import torch
 
 import metarelabel.collect as collect_mod
 from metarelabel import apply_overrides, make_config
+from metarelabel.agents.base import Action
+from metarelabel.envs.base import StepResult
 from metarelabel.train import Trainer
 from tests.test_config_cli import TINY
 
@@ -122,8 +124,6 @@ class StraightAgent:
     device = torch.device("cpu")
 
     def act(self, obs, z, deterministic=False, generator=None):
-        from metarelabel.agents.base import Action
-
         a = torch.zeros(obs.shape[0], 2)
         a[:, 0] = 1.0
         return Action(a, torch.full((obs.shape[0],), -0.5), a * 2)
@@ -148,3 +148,78 @@ def test_rollout_marks_a_horizon_cut_as_truncation_and_stores_what_was_played():
         np.testing.assert_allclose(eps.rewards["dense"][i], -np.linalg.norm(pos - tasks[i], axis=-1), rtol=1e-6)
     np.testing.assert_array_equal(eps.log_prob, -0.5)
     np.testing.assert_array_equal(eps.pre_tanh[..., 0], 2.0)
+
+
+class ScriptedEnv:
+    """Two slots, observation ``[t, slot]``. Slot 0 terminates (and the env also reports a truncation) at step 1
+    and keeps reporting terminated, as envs do; slot 1 runs to the horizon. Rewards are float64 on purpose."""
+
+    n = 2
+
+    def reset(self, tasks, rng):
+        self.t = 0
+        return np.array([[0.0, 0.0], [0.0, 1.0]], np.float32)
+
+    def step(self, action):
+        self.t += 1
+        t = self.t
+        return StepResult(
+            next_obs=np.array([[t, 0.0], [t, 1.0]], np.float32),
+            rewards={"dense": np.array([10.0 * t, 10.0 * t + 1]), "sparse": np.array([-1.0 * t, -2.0 * t])},
+            terminated=np.array([t >= 2, False]),
+            truncated=np.array([t == 2, False]),
+            success=np.array([t == 3, t == 3]),
+        )
+
+
+class RecordingAgent:
+    """Acts with a = 0.1 * t per slot and records what ``rollout`` passes to ``act`` and ``advance``."""
+
+    action_dim = 1
+    device = torch.device("cpu")
+
+    def __init__(self) -> None:
+        self.acts: list[tuple] = []
+        self.advances: list[tuple] = []
+
+    def act(self, obs, z, deterministic=False, generator=None):
+        self.acts.append((obs.clone(), z.clone(), deterministic, generator))
+        a = 0.1 * obs[:, :1] + z[:, :1]
+        return Action(action=a, log_prob=-obs[:, 0], pre_tanh=2 * a)
+
+    def advance(self, z, obs, action, reward):
+        self.advances.append((obs.clone(), action.clone(), reward.clone()))
+        return z + 1.0
+
+
+def test_rollout_records_flags_masks_and_what_it_hands_the_agent():
+    env, agent = ScriptedEnv(), RecordingAgent()
+    rng = collect_mod.RolloutRng(np.random.default_rng(0), torch.Generator().manual_seed(0))
+    z0 = torch.zeros(2, 1)
+    ep = collect_mod.rollout(env, agent, np.zeros((2, 1)), z0, 4, rng, context_reward="sparse")
+    # acting: sampled by default, with the rollout's own generator, z advanced after each step
+    assert [a[2] for a in agent.acts] == [False] * 4 and all(a[3] is rng.torch for a in agent.acts)
+    for t, (obs, z, _, _) in enumerate(agent.acts):
+        np.testing.assert_array_equal(obs.numpy(), [[t, 0], [t, 1]])
+        np.testing.assert_array_equal(z.numpy(), np.full((2, 1), float(t)))
+    for t, (obs, action, reward) in enumerate(agent.advances):
+        np.testing.assert_array_equal(obs.numpy(), [[t, 0], [t, 1]])
+        np.testing.assert_allclose(action.numpy(), 0.1 * t + t * np.ones((2, 1)), rtol=1e-6)
+        assert reward.dtype == torch.float32
+        np.testing.assert_array_equal(reward.numpy(), [-(t + 1.0), -2.0 * (t + 1)])
+    # slot 0 ends at step 1 (terminated; the env's truncation flag is kept), slot 1 is cut by the horizon
+    np.testing.assert_array_equal(ep.valid, [[1, 1, 0, 0], [1, 1, 1, 1]])
+    np.testing.assert_array_equal(ep.terminated, [[0, 1, 0, 0], [0, 0, 0, 0]])
+    np.testing.assert_array_equal(ep.truncated, [[0, 1, 0, 0], [0, 0, 0, 1]])
+    np.testing.assert_array_equal(ep.success, [[0, 0, 0, 0], [0, 0, 1, 0]])
+    np.testing.assert_array_equal(ep.rewards["dense"], [[10, 20, 0, 0], [11, 21, 31, 41]])
+    np.testing.assert_array_equal(ep.rewards["sparse"], [[-1, -2, 0, 0], [-2, -4, -6, -8]])
+    np.testing.assert_array_equal(ep.log_prob, [[0, -1, -2, -3], [0, -1, -2, -3]])
+    for name in ("obs", "next_obs", "action", "pre_tanh", "log_prob"):
+        assert getattr(ep, name).dtype == np.float32, name
+    assert all(r.dtype == np.float32 for r in ep.rewards.values())
+    assert all(getattr(ep, f).dtype == np.bool_ for f in ("terminated", "truncated", "success", "valid"))
+    # deterministic acting is passed through
+    det = RecordingAgent()
+    collect_mod.rollout(ScriptedEnv(), det, np.zeros((2, 1)), z0, 2, rng, deterministic=True)
+    assert [a[2] for a in det.acts] == [True, True] and det.advances == []
