@@ -260,6 +260,26 @@ def test_top_return_assignment_by_hand():
     assert sorted(zip(tgt.tolist(), cand.tolist(), strict=True)) == [(0, 1), (0, 2), (1, 0), (1, 2), (2, 0), (2, 1)]
 
 
+def test_top_return_ties_go_to_the_earlier_candidate():
+    """Equal returns rank by candidate index (sparse tasks give many ties): with returns 1, 0, 1, 0, ... the best
+    four are candidates 0, 2, 4, 6, so task 1 gets 0, 2, 4 and task 0 (its own 0 dropped) 2, 4, 6."""
+    returns = np.array([1.0, 0.0] * 30)
+    cand, tgt = top_return_assign(returns, np.arange(60), 60, 3)
+    got = {int(t): sorted(cand[tgt == t].tolist()) for t in (0, 1, 2, 59)}
+    assert got == {0: [2, 4, 6], 1: [0, 2, 4], 2: [0, 4, 6], 59: [0, 2, 4]}
+
+
+def test_clamp_masks_and_floor_statistics_exclude_their_bounds():
+    """A log-ratio exactly at a bound is not clamped (neither mask), and a |V~(s')| exactly at eps is left out of the
+    floor statistics (Eq. 10 divides by it)."""
+    lr, lo, hi = policy_log_ratio(torch.tensor([-1.0, 3.0, -4.0]), torch.tensor([1.0, 1.0, 1.0]), -2.0, 2.0)
+    assert lr.tolist() == [-2.0, 2.0, -2.0] and lo.tolist() == [False, False, True] and hi.tolist() == [False] * 3
+    rv = torch.tensor([0.5, 0.7, 2.0, -1.0])
+    vt = torch.tensor([1e-6, 1.0, 1.0, -1.0])
+    total, count = floor_statistics(rv, vt, torch.ones(4, dtype=torch.bool), torch.zeros(4))
+    assert count == 3 and total == pytest.approx(0.7 + 1.0 + 0.0)
+
+
 # ----------------------------------------------------------------------------------------- the model
 
 
