@@ -4,6 +4,7 @@ unbiasedness, and pipeline properties (own-task rows keep PEARL's target, nothin
 
 from __future__ import annotations
 
+import copy
 import csv
 import math
 
@@ -318,6 +319,51 @@ def _trainer(algo: str, family: str = "point-robot-far", **extra: str) -> Traine
     tr = Trainer.create(cfg)
     tr.collect_iteration()
     return tr
+
+
+def _same(a, b) -> bool:
+    """Deep equality of strategy states (dicts, numpy arrays and tensors with NaNs equal, scalars)."""
+    if isinstance(a, dict):
+        return isinstance(b, dict) and a.keys() == b.keys() and all(_same(a[k], b[k]) for k in a)
+    if isinstance(a, np.ndarray):
+        return isinstance(b, np.ndarray) and a.dtype == b.dtype and np.array_equal(a, b, equal_nan=a.dtype.kind == "f")
+    if isinstance(a, torch.Tensor):
+        return isinstance(b, torch.Tensor) and torch.equal(a, b)
+    if isinstance(a, float) and math.isnan(a):
+        return isinstance(b, float) and math.isnan(b)
+    return type(a) is type(b) and a == b
+
+
+def test_selection_schedule_and_state_round_trip():
+    """select_every = 3: a new selection at steps 0 and 3 only; the epoch follows the iteration. A fresh strategy
+    given the state (and the same RNG state) holds the same state and draws the same next batch."""
+    over = {"relabel.mix_ratio": "0.5", "reward.rl": "dense", "relabel.select_every": "3"}
+    s = _trainer("drat", **over).relabeler
+    ids = np.array([0, 1, 2, 3])
+    s.sample(ids, np.random.default_rng(1), 0)
+    first = s.selection
+    assert first is not None and s.epoch == 0
+    for _ in range(2):
+        s.sample(ids, np.random.default_rng(2), 0)
+        assert s.selection is first
+    s.sample(ids, np.random.default_rng(2), 1)
+    assert s.selection is not first and s.steps == 4 and s.epoch == 1
+    state = s.state_dict()
+    assert state["steps"] == 4 and state["epoch"] == 1 and set(state["selection"]) == {
+        "batch", "valid", "source", "target", "mc"}  # fmt: skip
+    other = _trainer("drat", **over).relabeler
+    other.load_state_dict(copy.deepcopy(state))
+    assert _same(other.state_dict(), state)
+    assert other.selection.batch.obs.dtype == s.selection.batch.obs.dtype
+    other.rng.bit_generator.state = copy.deepcopy(s.rng.bit_generator.state)
+    other.ctx.torch_rng.set_state(s.ctx.torch_rng.get_state())  # the latents' draws
+    for it in (1, 2):  # a step within the selection, then a new epoch and a new selection
+        a, ia = s.sample(ids, np.random.default_rng(3), it)
+        b, ib = other.sample(ids, np.random.default_rng(3), it)
+        for f in ("obs", "action", "reward", "next_obs", "terminated", "bootstrap"):
+            np.testing.assert_array_equal(getattr(a.rl, f), getattr(b.rl, f), err_msg=f)
+        assert _same(ia, ib)
+    assert _same(other.state_dict(), s.state_dict())
 
 
 @pytest.mark.parametrize("algo", ["drat", "ist", "air"])
