@@ -437,6 +437,53 @@ def test_bad_settings_are_config_errors(key, value):
         validate(apply_overrides(make_config("point-robot-far", algo="drat"), {key: value}))
 
 
+@pytest.mark.parametrize(
+    ("over", "message"),
+    [
+        ({"relabel.select_every": "0"}, "select_every: must be an integer >= 1, got 0"),
+        ({"relabel.air_cache_size": "0"}, "air_cache_size: must be an integer >= 1, got 0"),
+        ({"relabel.top_k": "0"}, "top_k: must be an integer >= 1, got 0"),
+        ({"relabel.mix_ratio": "1.5"}, "mix_ratio: must be in [0, 1], got 1.5"),
+        ({"relabel.sigma": "0"}, "sigma: must be > 0, got 0.0"),
+        ({"relabel.log_ratio_min": "0"}, "log_ratio_min, log_ratio_max: need log_ratio_min < 0 <= log_ratio_max, "
+                                         f"got 0.0, {math.log(10.0)!r}"),
+        ({"relabel.log_ratio_max": "-0.5"}, "log_ratio_min, log_ratio_max: need log_ratio_min < 0 <= "
+                                            "log_ratio_max, got -20.0, -0.5"),
+        ({"relabel.rho_pi_max": "0"}, "rho_pi_max: must be > 0, got 0.0"),
+        ({"relabel.rho_d_floor_init": "2"}, "rho_d_floor_init: must be in [0, 1], got 2.0"),
+        ({"relabel.model_hidden": "(5, 0)"}, "model_hidden[1]: must be > 0, got 0"),
+        ({"relabel.model_lr": "0"}, "model_lr: must be > 0, got 0.0"),
+        ({"relabel.model_batch_size": "0"}, "model_batch_size: must be >= 1, got 0"),
+        ({"relabel.model_holdout_every": "0"}, "model_holdout_every: must be >= 1, got 0"),
+    ],
+)  # fmt: skip
+def test_bad_settings_name_the_setting_and_value(over, message):
+    with pytest.raises(ConfigError) as err:
+        validate(apply_overrides(make_config("point-robot-far", algo="drat"), over))
+    assert str(err.value) == "relabel." + message
+
+
+def test_the_configs_own_checks_of_choices():
+    """The config layer refuses unknown choices first; the strategy config's own check says the same."""
+    with pytest.raises(ConfigError, match=r"^selection: must be auto, air or top_return, got 'best'$"):
+        drat_mod.DRaTConfig(selection="best").check()  # type: ignore[arg-type]
+    with pytest.raises(ConfigError, match=r"^behaviour: must be stored or current, got 'x'$"):
+        drat_mod.DRaTConfig(behaviour="x").check()  # type: ignore[arg-type]
+    with pytest.raises(ConfigError, match=r"^top_k: must be an integer >= 1, got True$"):
+        drat_mod.DRaTConfig(top_k=True).check()
+
+
+def test_settings_at_their_bounds_are_valid():
+    """log_ratio_max may be 0 and any value in (0, 1); mix_ratio and the floor may be 0 or 1."""
+    for over in (
+        {"relabel.log_ratio_max": "0"},
+        {"relabel.log_ratio_max": "0.5"},
+        {"relabel.mix_ratio": "1", "relabel.rho_d_floor_init": "1"},
+        {"relabel.mix_ratio": "0", "relabel.rho_d_floor_init": "0", "relabel.log_ratio_min": "-0.1"},
+    ):
+        validate(apply_overrides(make_config("point-robot-far", algo="drat"), over))
+
+
 def test_floor_statistics_keep_clip_and_drop_by_hand():
     """Eq. 10's values enter rho_d^l clipped to [0, 1]; padded, terminal, non-finite and V~(s') ~ 0 steps are
     dropped. Kept here: 0.5, -2 -> 0, 4 -> 1 (mean 0.5)."""
