@@ -334,6 +334,26 @@ def _same(a, b) -> bool:
     return type(a) is type(b) and a == b
 
 
+def test_a_fresh_strategy_reads_the_agents_discount_and_scale_and_starts_empty():
+    tr = _trainer("drat", **{"agent.discount": "0.9", "agent.reward_scale": "3", "relabel.rho_d_floor_init": "0.25"})
+    s = tr.relabeler
+    assert (s.gamma, s.reward_scale) == (0.9, 3.0)
+    n = len(tr.split.train)
+    want = {
+        "cache": np.zeros((0, n)),
+        "shared_reward": None,
+        "steps": 0,
+        "epoch": -1,
+        "selection": None,
+        "floor": 0.25,
+        "var_sum": 0.0,
+        "var_count": 0,
+        "heldout_nll": np.full(n, np.nan),
+    }
+    state = s.state_dict()
+    assert _same({k: v for k, v in state.items() if k != "model"}, want)
+
+
 def test_selection_schedule_and_state_round_trip():
     """select_every = 3: a new selection at steps 0 and 3 only; the epoch follows the iteration. A fresh strategy
     given the state (and the same RNG state) holds the same state and draws the same next batch."""
