@@ -354,6 +354,35 @@ def test_a_fresh_strategy_reads_the_agents_discount_and_scale_and_starts_empty()
     assert _same({k: v for k, v in state.items() if k != "model"}, want)
 
 
+def test_transfer_diagnostics_and_no_transfer_below_two_tasks():
+    """n_transferred is the selection's size and transfer_share the receiving slots' share of the RL rows; with
+    episodes of one task only there is nothing to transfer: zeros, NaN percentile, PEARL's batch."""
+    tr = _trainer("drat", **{"relabel.mix_ratio": "0.5", "reward.rl": "dense"})
+    s = tr.relabeler
+    ids = np.array([0, 1, 2, 3, 0])
+    batch, info = s.sample(ids, np.random.default_rng(4), 0)
+    b = tr.cfg.collect.batch_size
+    receiving = np.isin(ids, s.selection.target).sum()
+    assert info["relabel/n_transferred"] == float(s.selection.target.size)
+    assert info["relabel/transfer_share"] == pytest.approx(receiving * round(0.5 * b) / (ids.size * b))
+    assert info["relabel/selection_top_return"] == 0.0 and 0.0 <= info["relabel/air_percentile"] <= 1.0
+    assert batch.relabeled.dtype == np.bool_ and not batch.relabeled.any()
+    np.testing.assert_array_equal(batch.tasks, tr.split.train[ids])
+
+    lone = _trainer("drat", **{"relabel.mix_ratio": "0.5"})
+    lone.rl_buffer.clear(np.arange(1, len(lone.split.train)))
+    pearl = _trainer("pearl")
+    pearl.rl_buffer.clear(np.arange(1, len(pearl.split.train)))
+    got, info = lone.relabeler.sample(np.array([0, 0]), np.random.default_rng(5), 0)
+    ref, _ = pearl.relabeler.sample(np.array([0, 0]), np.random.default_rng(5), 0)
+    assert lone.relabeler.selection is None
+    assert info["relabel/n_transferred"] == 0.0 and info["relabel/transfer_share"] == 0.0
+    assert math.isnan(info["relabel/air_percentile"]) and math.isnan(info["relabel/selection_top_return"])
+    assert got.relabeled.dtype == np.bool_ and got.relabeled.tolist() == [False, False]
+    np.testing.assert_array_equal(got.tasks, lone.split.train[[0, 0]])
+    np.testing.assert_array_equal(got.rl.obs, ref.rl.obs)
+
+
 def test_selection_schedule_and_state_round_trip():
     """select_every = 3: a new selection at steps 0 and 3 only; the epoch follows the iteration. A fresh strategy
     given the state (and the same RNG state) holds the same state and draws the same next batch."""
