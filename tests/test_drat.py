@@ -383,6 +383,19 @@ def test_transfer_diagnostics_and_no_transfer_below_two_tasks():
     np.testing.assert_array_equal(got.rl.obs, ref.rl.obs)
 
 
+def test_forced_top_return_on_tasks_with_different_rewards_relabels_the_rows():
+    """selection = top_return where every task's reward differs: the transferred rows still carry the slot task's
+    reward (recomputed by the family), and the selection is reported as top-return."""
+    tr = _trainer("drat", **{"relabel.mix_ratio": "0.5", "reward.rl": "dense", "relabel.selection": "top_return"})
+    ids = np.array([0, 1, 2, 3])
+    batch, info = tr.relabeler.sample(ids, np.random.default_rng(6), 0)
+    assert tr.relabeler.shared_reward is False and info["relabel/selection_top_return"] == 1.0
+    assert math.isnan(info["relabel/air_percentile"])
+    got = batch.rl
+    want = tr.family.reward(tr.split.train[ids][:, None], got.obs, got.action, got.next_obs, "dense")
+    np.testing.assert_allclose(got.reward, want, atol=1e-6)
+
+
 def test_selection_schedule_and_state_round_trip():
     """select_every = 3: a new selection at steps 0 and 3 only; the epoch follows the iteration. A fresh strategy
     given the state (and the same RNG state) holds the same state and draws the same next batch."""
