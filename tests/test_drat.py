@@ -396,6 +396,42 @@ def test_forced_top_return_on_tasks_with_different_rewards_relabels_the_rows():
     np.testing.assert_allclose(got.reward, want, atol=1e-6)
 
 
+def test_transferred_rows_cover_the_valid_steps_of_the_slots_trajectories():
+    """Each transferred row is a valid step of a trajectory targeted at the slot's task, read at its own step (the
+    reward is that step's relabelled reward), and over many draws every valid step of those trajectories shows up
+    (with trajectories of unequal lengths)."""
+    over = {"relabel.mix_ratio": "1", "reward.rl": "dense", "collect.batch_size": "64", "relabel.select_every": "1000"}
+    tr = _trainer("air", **over)
+    s = tr.relabeler
+    ids = np.arange(4)
+    s.sample(ids, np.random.default_rng(99), 0)
+    # trajectories that ended early (a prefix of valid steps), so that a wrong step index reads padding
+    for m, n_valid in enumerate([13, 7, 11, 9][: s.selection.target.size]):
+        s.selection.valid[m, n_valid:] = False
+    seen: set[tuple[int, int]] = set()
+    for k in range(12):
+        batch, _ = s.sample(ids, np.random.default_rng(k), 0)
+        sel = s.selection
+        lookup = {
+            (sel.batch.obs[m, t].tobytes(), sel.batch.action[m, t].tobytes()): (m, t)
+            for m in range(sel.target.size)
+            for t in range(sel.valid.shape[1])
+            if sel.valid[m, t]
+        }
+        for i, task in enumerate(ids):
+            if not (sel.target == task).any():
+                continue
+            for j in range(64):
+                m, t = lookup[(batch.rl.obs[i, j].tobytes(), batch.rl.action[i, j].tobytes())]
+                assert sel.target[m] == task
+                assert batch.rl.reward[i, j] == sel.batch.reward[m, t]
+                np.testing.assert_array_equal(batch.rl.next_obs[i, j], sel.batch.next_obs[m, t])
+                seen.add((m, t))
+    targeted = np.isin(sel.target, ids)
+    want = {(m, t) for m in np.flatnonzero(targeted) for t in np.flatnonzero(sel.valid[m])}
+    assert seen == want
+
+
 def test_selection_schedule_and_state_round_trip():
     """select_every = 3: a new selection at steps 0 and 3 only; the epoch follows the iteration. A fresh strategy
     given the state (and the same RNG state) holds the same state and draws the same next batch."""
