@@ -694,3 +694,101 @@ def test_dynamics_losses_ignore_masked_rows():
         ids, *[torch.cat([x[:, :4], y[:, 4:]], 1) for x, y in zip((obs, act, nxt), bad, strict=True)], mask
     )
     np.testing.assert_allclose(per_task.numpy(), -lp[:, :4].mean(1), rtol=1e-5)
+
+
+def test_dynamics_net_forward_prediction_and_loss_match_numpy():
+    """The whole model by hand in NumPy, with non-trivial normalisers (one input dimension of variance 0, so the
+    normaliser's eps 1e-6 matters), bounds away from their initial values, and a mask with a single kept row."""
+    from metarelabel.models.dynamics import TaskDynamicsNet
+
+    d_obs, d_act, hid = 2, 1, 5
+    net = TaskDynamicsNet(3, d_obs, d_act, (hid,), torch.Generator().manual_seed(4))
+    rng = np.random.default_rng(7)
+    with torch.no_grad():
+        net.in_norm.mean.copy_(torch.tensor([0.5, -1.0, 2.0]))
+        net.in_norm.var.copy_(torch.tensor([4.0, 0.0, 0.25]))
+        net.out_norm.mean.copy_(torch.tensor([0.3, -0.2]))
+        net.out_norm.var.copy_(torch.tensor([0.5, 2.0]))
+        net.max_logvar.copy_(torch.tensor([0.2, 0.7]))
+        net.min_logvar.copy_(torch.tensor([-3.0, -1.5]))
+        net.head_w.copy_(torch.as_tensor(rng.normal(size=(3, hid, 2 * d_obs)), dtype=torch.float32))
+        net.head_b.copy_(torch.as_tensor(rng.normal(size=(3, 1, 2 * d_obs)), dtype=torch.float32))
+    ids = torch.tensor([2, 0])
+    obs, act, nxt = (torch.as_tensor(rng.normal(size=(2, 4, k)), dtype=torch.float32) for k in (d_obs, d_act, d_obs))
+    with torch.no_grad():  # the variance-0 input dimension stays within 1e-3 of its mean (x of order 1)
+        obs[..., 1] = -1.0 + 1e-3 * torch.as_tensor(rng.normal(size=(2, 4)), dtype=torch.float32)
+    w, b = net.trunk[0].weight.detach().double().numpy(), net.trunk[0].bias.detach().double().numpy()
+    hw, hb = net.head_w.detach().double().numpy(), net.head_b.detach().double().numpy()
+    o, a, s1 = (x.double().numpy() for x in (obs, act, nxt))
+    mx, mn = np.array([0.2, 0.7]), np.array([-3.0, -1.5])
+
+    def softplus(x):
+        return np.logaddexp(0.0, x)
+
+    x = (np.concatenate([o, a], -1) - [0.5, -1.0, 2.0]) / np.sqrt(np.array([4.0, 0.0, 0.25]) + 1e-6)
+    h = x @ w.T + b
+    h = h / (1 + np.exp(-h))  # SiLU
+    out = np.stack([h[i] @ hw[t] + hb[t] for i, t in enumerate([2, 0])])
+    mean, lv = out[..., :d_obs], out[..., d_obs:]
+    lv = mx - softplus(mx - lv)
+    lv = mn + softplus(lv - mn)
+    sd = np.sqrt(np.array([0.5, 2.0]) + 1e-6)
+    pred = net.predict(ids, obs, act)
+    np.testing.assert_allclose(pred.mean.detach().numpy(), o + [0.3, -0.2] + mean * sd, rtol=1e-4, atol=1e-5)
+    np.testing.assert_allclose(pred.log_std.detach().numpy(), 0.5 * lv + np.log(sd), rtol=1e-4, atol=1e-5)
+    target = (s1 - o - [0.3, -0.2]) / sd
+    per_row = (0.5 * (target - mean) ** 2 * np.exp(-lv) + 0.5 * lv).sum(-1)
+    penalty = 0.01 * (mx.sum() - mn.sum())
+    assert float(net.nll(ids, obs, act, nxt).detach()) == pytest.approx(per_row.mean() + penalty, rel=1e-4)
+    one = torch.zeros(2, 4)
+    one[1, 2] = 1.0
+    assert float(net.nll(ids, obs, act, nxt, one).detach()) == pytest.approx(per_row[1, 2] + penalty, rel=1e-4)
+
+
+def test_dynamics_model_init_and_train_step_fold_in_only_the_kept_rows():
+    from metarelabel.models.dynamics import TaskDynamicsNet
+
+    torch.manual_seed(0)
+    m = TaskDynamicsModel(2, 3, 2, (40, 30), 1e-3, torch.device("cpu"), torch.Generator().manual_seed(5))
+    torch.manual_seed(1)  # the global RNG plays no part: the same generator seed gives the same weights
+    same = TaskDynamicsNet(2, 3, 2, (40, 30), torch.Generator().manual_seed(5))
+    for p, q in zip(m.net.parameters(), same.parameters(), strict=True):
+        torch.testing.assert_close(p, q)
+    assert m.device == torch.device("cpu") and m.steps == 0
+    for lin, fan_in in zip(m.net.trunk, (5, 40), strict=True):  # U(-1/sqrt(fan_in), 1/sqrt(fan_in)), bias 0
+        wt = lin.weight.detach()
+        assert 0.95 / math.sqrt(fan_in) < wt.max() <= 1 / math.sqrt(fan_in)
+        assert -1 / math.sqrt(fan_in) <= wt.min() < -0.95 / math.sqrt(fan_in)
+        assert torch.all(lin.bias == 0)
+    hw = m.net.head_w.detach()
+    assert 0.95 / math.sqrt(30) < hw.max() <= 1 / math.sqrt(30) and -1 / math.sqrt(30) <= hw.min() < -0.95 / math.sqrt(
+        30
+    )
+    assert torch.all(m.net.max_logvar == 0.5) and torch.all(m.net.min_logvar == -10.0)
+
+    g = torch.Generator().manual_seed(2)
+    obs, act, nxt = (
+        torch.randn(2, 6, 3, generator=g),
+        torch.randn(2, 6, 2, generator=g),
+        torch.randn(2, 6, 3, generator=g),
+    )
+    mask = torch.ones(2, 6)
+    mask[0, 4:] = 0.0
+    mask[1, :2] = 0.0
+    keep = mask.bool().numpy()
+    x = torch.cat([obs, act], -1).numpy()[keep]
+    dd = (nxt - obs).numpy()[keep]
+    before = copy.deepcopy(m.net)
+    loss = m.train_step(torch.arange(2), obs, act, nxt, mask)
+    assert m.steps == 1
+    np.testing.assert_allclose(m.net.in_norm.mean.numpy(), x.mean(0), rtol=1e-5, atol=1e-6)
+    np.testing.assert_allclose(m.net.in_norm.var.numpy(), x.var(0), rtol=1e-5, atol=1e-6)
+    np.testing.assert_allclose(m.net.out_norm.mean.numpy(), dd.mean(0), rtol=1e-5, atol=1e-6)
+    np.testing.assert_allclose(m.net.out_norm.var.numpy(), dd.var(0), rtol=1e-5, atol=1e-6)
+    before.in_norm.load_state_dict(m.net.in_norm.state_dict())
+    before.out_norm.load_state_dict(m.net.out_norm.state_dict())
+    with torch.no_grad():
+        want = before.nll(torch.arange(2), obs, act, nxt, mask)
+    assert loss == pytest.approx(float(want), rel=1e-6)
+    m.train_step(torch.arange(2), obs, act, nxt)
+    assert m.steps == 2
