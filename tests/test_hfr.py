@@ -6,6 +6,7 @@ import dataclasses
 from types import SimpleNamespace
 
 import numpy as np
+import pytest
 import torch
 
 from metarelabel import apply_overrides, make_config
@@ -280,3 +281,93 @@ def test_random_relabel_routes_every_path_at_prob_one_none_at_zero_and_clears_ea
     assert not np.array_equal(moved.rewards["dense"], relabel_episodes(ctx, eps, tasks[ids]).rewards["dense"])
     never = RandomRelabeling(CollectionRelabelConfig(relabel_prob=0.0), ctx)
     assert never.route(ids, eps, iteration=1, phase="posterior") is None
+
+
+def test_hipi_distribution_is_stable_far_from_zero_and_computed_in_float64():
+    """Scores of very different scales across tasks (task 0 near -1000) and across steps (step 0 near -800 for
+    every task): log-sum-exp over time per task and the softmax over tasks per step, each by hand with its own
+    maximum; float32 scores are computed in float64."""
+
+    def by_hand(q, valid):
+        out = np.full(q.shape, 1.0 / q.shape[-1])
+        for p in range(q.shape[0]):
+            ts = np.flatnonzero(valid[p])
+            for t in ts:
+                logits = np.array([q[p, t, k] - np.logaddexp.reduce(q[p, ts, k]) for k in range(q.shape[-1])])
+                e = np.exp(logits - logits.max())
+                out[p, t] = e / e.sum()
+        return out
+
+    valid = np.array([[True, True, True, False]])
+    per_task = np.array([[[-1000.0, 0.0], [-999.0, 1.0], [-1001.0, -0.5], [0.0, 0.0]]])
+    per_step = np.array([[[-800.0, -800.5], [0.0, 0.3], [0.2, 0.0], [0.0, 0.0]]])
+    for q in (per_task, per_step):
+        got = transition_distribution(q, valid)
+        assert np.isfinite(got).all()
+        np.testing.assert_allclose(got, by_hand(q, valid), rtol=1e-9, atol=1e-12)
+    q32 = np.random.default_rng(4).normal(size=(2, 3, 3)).astype(np.float32)
+    ok = np.ones((2, 3), bool)
+    got = transition_distribution(q32, ok)
+    assert got.dtype == np.float64
+    np.testing.assert_allclose(got, by_hand(q32.astype(np.float64), ok), rtol=1e-12)
+
+
+def test_split_by_task_keeps_time_order_flags_and_reward_kinds():
+    """A 40-step path whose steps go to tasks in a scrambled pattern: each piece holds its steps in time order;
+    only a piece's last step is marked truncated (unless it terminated), a step that was both terminated and
+    truncated keeps both, and every reward kind comes back as float32 zeros."""
+    length = 40
+    eps = _episodes(np.arange(2 * length * 2, dtype=float).reshape(2, length, 2), n_valid=length)
+    eps.terminated[1, length - 1] = True
+    eps.truncated[1, length - 1] = True
+    dest = np.random.default_rng(0).integers(0, 3, size=(2, length))
+    dest[1, length - 1] = 2
+    src, k, pieces = split_by_task(eps, dest, 3)
+    for i, (p, task) in enumerate(zip(src.tolist(), k.tolist(), strict=True)):
+        steps = np.flatnonzero(dest[p] == task)
+        n = steps.size
+        np.testing.assert_array_equal(pieces.next_obs[i, :n], eps.next_obs[p, steps])
+        assert pieces.valid[i].tolist() == [True] * n + [False] * (length - n)
+        last_is_terminal = bool(eps.terminated[p, steps[-1]])
+        want_trunc = np.zeros(length, bool)
+        want_trunc[n - 1] = (not last_is_terminal) or bool(eps.truncated[p, steps[-1]])
+        np.testing.assert_array_equal(pieces.truncated[i], want_trunc)
+    both = np.flatnonzero((src == 1) & (k == 2))[0]
+    assert pieces.terminated[both, pieces.lengths[both] - 1] and pieces.truncated[both, pieces.lengths[both] - 1]
+    assert set(pieces.rewards) == {"dense", "sparse"}
+    for r in pieces.rewards.values():
+        assert r.dtype == np.float32 and r.shape == (src.size, length) and not r.any()
+
+
+def test_hipi_assign_sends_each_step_to_its_best_task_and_counts_the_own_share():
+    """Scores that make task t % 3 (path 0, 6 steps) and (t + 1) % 3 (path 1, 3 steps) certain for step t (every
+    task scores high somewhere in each path, so the normalisation over time keeps them apart): the pieces are those
+    steps, and the own-task share adds, per path, its own-task steps over its length (2/6 + 1/3 per call); a
+    one-step path with its own task as the only candidate adds 1/1."""
+    tasks = np.array([[1.0, 0.0], [0.0, 1.0], [-1.0, 0.0]])
+    ctx, _ = _context(tasks)
+    hipi = HIPIRelabeling(HIPIConfig(), ctx)
+    length = 8
+    eps = _episodes(np.arange(2 * length * 2, dtype=float).reshape(2, length, 2))
+    eps.valid[0, 6:] = False
+    eps.valid[1, 3:] = False
+    t = np.arange(length)
+    q = np.zeros((2, length, 3))
+    q[0, t, t % 3] = 50.0
+    q[1, t, (t + 1) % 3] = 50.0
+    hipi.scores = lambda episodes: (np.arange(3), q)
+    before = hipi.counts[2]
+    for _ in range(2):
+        rows, pieces = hipi.assign(np.array([0, 1]), eps)
+    assert hipi.counts[2] - before == pytest.approx(2 * (2 / 6 + 1 / 3))
+    got = sorted((int(r), tuple(pieces.next_obs[i, : pieces.lengths[i], 0].tolist())) for i, r in enumerate(rows))
+    want = sorted(
+        [(k, tuple(eps.next_obs[0, [s for s in range(6) if s % 3 == k], 0].tolist())) for k in range(3)]
+        + [((s + 1) % 3, (float(eps.next_obs[1, s, 0]),)) for s in range(3)]
+    )
+    assert got == want
+    one = _episodes(np.ones((1, length, 2)), n_valid=1)
+    hipi.scores = lambda episodes: (np.array([1]), np.zeros((1, length, 1)))
+    mid = hipi.counts[2]
+    rows, _ = hipi.assign(np.array([1]), one)
+    assert rows.tolist() == [1] and hipi.counts[2] - mid == pytest.approx(1.0)
