@@ -4,6 +4,7 @@ unbiasedness, and pipeline properties (own-task rows keep PEARL's target, nothin
 
 from __future__ import annotations
 
+import copy
 import csv
 import math
 
@@ -260,6 +261,26 @@ def test_top_return_assignment_by_hand():
     assert sorted(zip(tgt.tolist(), cand.tolist(), strict=True)) == [(0, 1), (0, 2), (1, 0), (1, 2), (2, 0), (2, 1)]
 
 
+def test_top_return_ties_go_to_the_earlier_candidate():
+    """Equal returns rank by candidate index (sparse tasks give many ties): with returns 1, 0, 1, 0, ... the best
+    four are candidates 0, 2, 4, 6, so task 1 gets 0, 2, 4 and task 0 (its own 0 dropped) 2, 4, 6."""
+    returns = np.array([1.0, 0.0] * 30)
+    cand, tgt = top_return_assign(returns, np.arange(60), 60, 3)
+    got = {int(t): sorted(cand[tgt == t].tolist()) for t in (0, 1, 2, 59)}
+    assert got == {0: [2, 4, 6], 1: [0, 2, 4], 2: [0, 4, 6], 59: [0, 2, 4]}
+
+
+def test_clamp_masks_and_floor_statistics_exclude_their_bounds():
+    """A log-ratio exactly at a bound is not clamped (neither mask), and a |V~(s')| exactly at eps is left out of the
+    floor statistics (Eq. 10 divides by it)."""
+    lr, lo, hi = policy_log_ratio(torch.tensor([-1.0, 3.0, -4.0]), torch.tensor([1.0, 1.0, 1.0]), -2.0, 2.0)
+    assert lr.tolist() == [-2.0, 2.0, -2.0] and lo.tolist() == [False, False, True] and hi.tolist() == [False] * 3
+    rv = torch.tensor([0.5, 0.7, 2.0, -1.0])
+    vt = torch.tensor([1e-6, 1.0, 1.0, -1.0])
+    total, count = floor_statistics(rv, vt, torch.ones(4, dtype=torch.bool), torch.zeros(4))
+    assert count == 3 and total == pytest.approx(0.7 + 1.0 + 0.0)
+
+
 # ----------------------------------------------------------------------------------------- the model
 
 
@@ -298,6 +319,149 @@ def _trainer(algo: str, family: str = "point-robot-far", **extra: str) -> Traine
     tr = Trainer.create(cfg)
     tr.collect_iteration()
     return tr
+
+
+def _same(a, b) -> bool:
+    """Deep equality of strategy states (dicts, numpy arrays and tensors with NaNs equal, scalars)."""
+    if isinstance(a, dict):
+        return isinstance(b, dict) and a.keys() == b.keys() and all(_same(a[k], b[k]) for k in a)
+    if isinstance(a, np.ndarray):
+        return isinstance(b, np.ndarray) and a.dtype == b.dtype and np.array_equal(a, b, equal_nan=a.dtype.kind == "f")
+    if isinstance(a, torch.Tensor):
+        return isinstance(b, torch.Tensor) and torch.equal(a, b)
+    if isinstance(a, float) and math.isnan(a):
+        return isinstance(b, float) and math.isnan(b)
+    return type(a) is type(b) and a == b
+
+
+def test_a_fresh_strategy_reads_the_agents_discount_and_scale_and_starts_empty():
+    tr = _trainer("drat", **{"agent.discount": "0.9", "agent.reward_scale": "3", "relabel.rho_d_floor_init": "0.25"})
+    s = tr.relabeler
+    assert (s.gamma, s.reward_scale) == (0.9, 3.0)
+    n = len(tr.split.train)
+    want = {
+        "cache": np.zeros((0, n)),
+        "shared_reward": None,
+        "steps": 0,
+        "epoch": -1,
+        "selection": None,
+        "floor": 0.25,
+        "var_sum": 0.0,
+        "var_count": 0,
+        "heldout_nll": np.full(n, np.nan),
+    }
+    state = s.state_dict()
+    assert _same({k: v for k, v in state.items() if k != "model"}, want)
+
+
+def test_transfer_diagnostics_and_no_transfer_below_two_tasks():
+    """n_transferred is the selection's size and transfer_share the receiving slots' share of the RL rows; with
+    episodes of one task only there is nothing to transfer: zeros, NaN percentile, PEARL's batch."""
+    tr = _trainer("drat", **{"relabel.mix_ratio": "0.5", "reward.rl": "dense"})
+    s = tr.relabeler
+    ids = np.array([0, 1, 2, 3, 0])
+    batch, info = s.sample(ids, np.random.default_rng(4), 0)
+    b = tr.cfg.collect.batch_size
+    receiving = np.isin(ids, s.selection.target).sum()
+    assert info["relabel/n_transferred"] == float(s.selection.target.size)
+    assert info["relabel/transfer_share"] == pytest.approx(receiving * round(0.5 * b) / (ids.size * b))
+    assert info["relabel/selection_top_return"] == 0.0 and 0.0 <= info["relabel/air_percentile"] <= 1.0
+    assert batch.relabeled.dtype == np.bool_ and not batch.relabeled.any()
+    np.testing.assert_array_equal(batch.tasks, tr.split.train[ids])
+
+    lone = _trainer("drat", **{"relabel.mix_ratio": "0.5"})
+    lone.rl_buffer.clear(np.arange(1, len(lone.split.train)))
+    pearl = _trainer("pearl")
+    pearl.rl_buffer.clear(np.arange(1, len(pearl.split.train)))
+    got, info = lone.relabeler.sample(np.array([0, 0]), np.random.default_rng(5), 0)
+    ref, _ = pearl.relabeler.sample(np.array([0, 0]), np.random.default_rng(5), 0)
+    assert lone.relabeler.selection is None
+    assert info["relabel/n_transferred"] == 0.0 and info["relabel/transfer_share"] == 0.0
+    assert math.isnan(info["relabel/air_percentile"]) and math.isnan(info["relabel/selection_top_return"])
+    assert got.relabeled.dtype == np.bool_ and got.relabeled.tolist() == [False, False]
+    np.testing.assert_array_equal(got.tasks, lone.split.train[[0, 0]])
+    np.testing.assert_array_equal(got.rl.obs, ref.rl.obs)
+
+
+def test_forced_top_return_on_tasks_with_different_rewards_relabels_the_rows():
+    """selection = top_return where every task's reward differs: the transferred rows still carry the slot task's
+    reward (recomputed by the family), and the selection is reported as top-return."""
+    tr = _trainer("drat", **{"relabel.mix_ratio": "0.5", "reward.rl": "dense", "relabel.selection": "top_return"})
+    ids = np.array([0, 1, 2, 3])
+    batch, info = tr.relabeler.sample(ids, np.random.default_rng(6), 0)
+    assert tr.relabeler.shared_reward is False and info["relabel/selection_top_return"] == 1.0
+    assert math.isnan(info["relabel/air_percentile"])
+    got = batch.rl
+    want = tr.family.reward(tr.split.train[ids][:, None], got.obs, got.action, got.next_obs, "dense")
+    np.testing.assert_allclose(got.reward, want, atol=1e-6)
+
+
+def test_transferred_rows_cover_the_valid_steps_of_the_slots_trajectories():
+    """Each transferred row is a valid step of a trajectory targeted at the slot's task, read at its own step (the
+    reward is that step's relabelled reward), and over many draws every valid step of those trajectories shows up
+    (with trajectories of unequal lengths)."""
+    over = {"relabel.mix_ratio": "1", "reward.rl": "dense", "collect.batch_size": "64", "relabel.select_every": "1000"}
+    tr = _trainer("air", **over)
+    s = tr.relabeler
+    ids = np.arange(4)
+    s.sample(ids, np.random.default_rng(99), 0)
+    # trajectories that ended early (a prefix of valid steps), so that a wrong step index reads padding
+    for m, n_valid in enumerate([13, 7, 11, 9][: s.selection.target.size]):
+        s.selection.valid[m, n_valid:] = False
+    seen: set[tuple[int, int]] = set()
+    for k in range(12):
+        batch, _ = s.sample(ids, np.random.default_rng(k), 0)
+        sel = s.selection
+        lookup = {
+            (sel.batch.obs[m, t].tobytes(), sel.batch.action[m, t].tobytes()): (m, t)
+            for m in range(sel.target.size)
+            for t in range(sel.valid.shape[1])
+            if sel.valid[m, t]
+        }
+        for i, task in enumerate(ids):
+            if not (sel.target == task).any():
+                continue
+            for j in range(64):
+                m, t = lookup[(batch.rl.obs[i, j].tobytes(), batch.rl.action[i, j].tobytes())]
+                assert sel.target[m] == task
+                assert batch.rl.reward[i, j] == sel.batch.reward[m, t]
+                np.testing.assert_array_equal(batch.rl.next_obs[i, j], sel.batch.next_obs[m, t])
+                seen.add((m, t))
+    targeted = np.isin(sel.target, ids)
+    want = {(m, t) for m in np.flatnonzero(targeted) for t in np.flatnonzero(sel.valid[m])}
+    assert seen == want
+
+
+def test_selection_schedule_and_state_round_trip():
+    """select_every = 3: a new selection at steps 0 and 3 only; the epoch follows the iteration. A fresh strategy
+    given the state (and the same RNG state) holds the same state and draws the same next batch."""
+    over = {"relabel.mix_ratio": "0.5", "reward.rl": "dense", "relabel.select_every": "3"}
+    s = _trainer("drat", **over).relabeler
+    ids = np.array([0, 1, 2, 3])
+    s.sample(ids, np.random.default_rng(1), 0)
+    first = s.selection
+    assert first is not None and s.epoch == 0
+    for _ in range(2):
+        s.sample(ids, np.random.default_rng(2), 0)
+        assert s.selection is first
+    s.sample(ids, np.random.default_rng(2), 1)
+    assert s.selection is not first and s.steps == 4 and s.epoch == 1
+    state = s.state_dict()
+    assert state["steps"] == 4 and state["epoch"] == 1 and set(state["selection"]) == {
+        "batch", "valid", "source", "target", "mc"}  # fmt: skip
+    other = _trainer("drat", **over).relabeler
+    other.load_state_dict(copy.deepcopy(state))
+    assert _same(other.state_dict(), state)
+    assert other.selection.batch.obs.dtype == s.selection.batch.obs.dtype
+    other.rng.bit_generator.state = copy.deepcopy(s.rng.bit_generator.state)
+    other.ctx.torch_rng.set_state(s.ctx.torch_rng.get_state())  # the latents' draws
+    for it in (1, 2):  # a step within the selection, then a new epoch and a new selection
+        a, ia = s.sample(ids, np.random.default_rng(3), it)
+        b, ib = other.sample(ids, np.random.default_rng(3), it)
+        for f in ("obs", "action", "reward", "next_obs", "terminated", "bootstrap"):
+            np.testing.assert_array_equal(getattr(a.rl, f), getattr(b.rl, f), err_msg=f)
+        assert _same(ia, ib)
+    assert _same(other.state_dict(), s.state_dict())
 
 
 @pytest.mark.parametrize("algo", ["drat", "ist", "air"])
@@ -369,6 +533,53 @@ def test_dynamics_only_family_uses_top_return_selection():
 def test_bad_settings_are_config_errors(key, value):
     with pytest.raises(ConfigError, match=key.split(".")[1]):
         validate(apply_overrides(make_config("point-robot-far", algo="drat"), {key: value}))
+
+
+@pytest.mark.parametrize(
+    ("over", "message"),
+    [
+        ({"relabel.select_every": "0"}, "select_every: must be an integer >= 1, got 0"),
+        ({"relabel.air_cache_size": "0"}, "air_cache_size: must be an integer >= 1, got 0"),
+        ({"relabel.top_k": "0"}, "top_k: must be an integer >= 1, got 0"),
+        ({"relabel.mix_ratio": "1.5"}, "mix_ratio: must be in [0, 1], got 1.5"),
+        ({"relabel.sigma": "0"}, "sigma: must be > 0, got 0.0"),
+        ({"relabel.log_ratio_min": "0"}, "log_ratio_min, log_ratio_max: need log_ratio_min < 0 <= log_ratio_max, "
+                                         f"got 0.0, {math.log(10.0)!r}"),
+        ({"relabel.log_ratio_max": "-0.5"}, "log_ratio_min, log_ratio_max: need log_ratio_min < 0 <= "
+                                            "log_ratio_max, got -20.0, -0.5"),
+        ({"relabel.rho_pi_max": "0"}, "rho_pi_max: must be > 0, got 0.0"),
+        ({"relabel.rho_d_floor_init": "2"}, "rho_d_floor_init: must be in [0, 1], got 2.0"),
+        ({"relabel.model_hidden": "(5, 0)"}, "model_hidden[1]: must be > 0, got 0"),
+        ({"relabel.model_lr": "0"}, "model_lr: must be > 0, got 0.0"),
+        ({"relabel.model_batch_size": "0"}, "model_batch_size: must be >= 1, got 0"),
+        ({"relabel.model_holdout_every": "0"}, "model_holdout_every: must be >= 1, got 0"),
+    ],
+)  # fmt: skip
+def test_bad_settings_name_the_setting_and_value(over, message):
+    with pytest.raises(ConfigError) as err:
+        validate(apply_overrides(make_config("point-robot-far", algo="drat"), over))
+    assert str(err.value) == "relabel." + message
+
+
+def test_the_configs_own_checks_of_choices():
+    """The config layer refuses unknown choices first; the strategy config's own check says the same."""
+    with pytest.raises(ConfigError, match=r"^selection: must be auto, air or top_return, got 'best'$"):
+        drat_mod.DRaTConfig(selection="best").check()  # type: ignore[arg-type]
+    with pytest.raises(ConfigError, match=r"^behaviour: must be stored or current, got 'x'$"):
+        drat_mod.DRaTConfig(behaviour="x").check()  # type: ignore[arg-type]
+    with pytest.raises(ConfigError, match=r"^top_k: must be an integer >= 1, got True$"):
+        drat_mod.DRaTConfig(top_k=True).check()
+
+
+def test_settings_at_their_bounds_are_valid():
+    """log_ratio_max may be 0 and any value in (0, 1); mix_ratio and the floor may be 0 or 1."""
+    for over in (
+        {"relabel.log_ratio_max": "0"},
+        {"relabel.log_ratio_max": "0.5"},
+        {"relabel.mix_ratio": "1", "relabel.rho_d_floor_init": "1"},
+        {"relabel.mix_ratio": "0", "relabel.rho_d_floor_init": "0", "relabel.log_ratio_min": "-0.1"},
+    ):
+        validate(apply_overrides(make_config("point-robot-far", algo="drat"), over))
 
 
 def test_floor_statistics_keep_clip_and_drop_by_hand():
@@ -483,3 +694,101 @@ def test_dynamics_losses_ignore_masked_rows():
         ids, *[torch.cat([x[:, :4], y[:, 4:]], 1) for x, y in zip((obs, act, nxt), bad, strict=True)], mask
     )
     np.testing.assert_allclose(per_task.numpy(), -lp[:, :4].mean(1), rtol=1e-5)
+
+
+def test_dynamics_net_forward_prediction_and_loss_match_numpy():
+    """The whole model by hand in NumPy, with non-trivial normalisers (one input dimension of variance 0, so the
+    normaliser's eps 1e-6 matters), bounds away from their initial values, and a mask with a single kept row."""
+    from metarelabel.models.dynamics import TaskDynamicsNet
+
+    d_obs, d_act, hid = 2, 1, 5
+    net = TaskDynamicsNet(3, d_obs, d_act, (hid,), torch.Generator().manual_seed(4))
+    rng = np.random.default_rng(7)
+    with torch.no_grad():
+        net.in_norm.mean.copy_(torch.tensor([0.5, -1.0, 2.0]))
+        net.in_norm.var.copy_(torch.tensor([4.0, 0.0, 0.25]))
+        net.out_norm.mean.copy_(torch.tensor([0.3, -0.2]))
+        net.out_norm.var.copy_(torch.tensor([0.5, 2.0]))
+        net.max_logvar.copy_(torch.tensor([0.2, 0.7]))
+        net.min_logvar.copy_(torch.tensor([-3.0, -1.5]))
+        net.head_w.copy_(torch.as_tensor(rng.normal(size=(3, hid, 2 * d_obs)), dtype=torch.float32))
+        net.head_b.copy_(torch.as_tensor(rng.normal(size=(3, 1, 2 * d_obs)), dtype=torch.float32))
+    ids = torch.tensor([2, 0])
+    obs, act, nxt = (torch.as_tensor(rng.normal(size=(2, 4, k)), dtype=torch.float32) for k in (d_obs, d_act, d_obs))
+    with torch.no_grad():  # the variance-0 input dimension stays within 1e-3 of its mean (x of order 1)
+        obs[..., 1] = -1.0 + 1e-3 * torch.as_tensor(rng.normal(size=(2, 4)), dtype=torch.float32)
+    w, b = net.trunk[0].weight.detach().double().numpy(), net.trunk[0].bias.detach().double().numpy()
+    hw, hb = net.head_w.detach().double().numpy(), net.head_b.detach().double().numpy()
+    o, a, s1 = (x.double().numpy() for x in (obs, act, nxt))
+    mx, mn = np.array([0.2, 0.7]), np.array([-3.0, -1.5])
+
+    def softplus(x):
+        return np.logaddexp(0.0, x)
+
+    x = (np.concatenate([o, a], -1) - [0.5, -1.0, 2.0]) / np.sqrt(np.array([4.0, 0.0, 0.25]) + 1e-6)
+    h = x @ w.T + b
+    h = h / (1 + np.exp(-h))  # SiLU
+    out = np.stack([h[i] @ hw[t] + hb[t] for i, t in enumerate([2, 0])])
+    mean, lv = out[..., :d_obs], out[..., d_obs:]
+    lv = mx - softplus(mx - lv)
+    lv = mn + softplus(lv - mn)
+    sd = np.sqrt(np.array([0.5, 2.0]) + 1e-6)
+    pred = net.predict(ids, obs, act)
+    np.testing.assert_allclose(pred.mean.detach().numpy(), o + [0.3, -0.2] + mean * sd, rtol=1e-4, atol=1e-5)
+    np.testing.assert_allclose(pred.log_std.detach().numpy(), 0.5 * lv + np.log(sd), rtol=1e-4, atol=1e-5)
+    target = (s1 - o - [0.3, -0.2]) / sd
+    per_row = (0.5 * (target - mean) ** 2 * np.exp(-lv) + 0.5 * lv).sum(-1)
+    penalty = 0.01 * (mx.sum() - mn.sum())
+    assert float(net.nll(ids, obs, act, nxt).detach()) == pytest.approx(per_row.mean() + penalty, rel=1e-4)
+    one = torch.zeros(2, 4)
+    one[1, 2] = 1.0
+    assert float(net.nll(ids, obs, act, nxt, one).detach()) == pytest.approx(per_row[1, 2] + penalty, rel=1e-4)
+
+
+def test_dynamics_model_init_and_train_step_fold_in_only_the_kept_rows():
+    from metarelabel.models.dynamics import TaskDynamicsNet
+
+    torch.manual_seed(0)
+    m = TaskDynamicsModel(2, 3, 2, (40, 30), 1e-3, torch.device("cpu"), torch.Generator().manual_seed(5))
+    torch.manual_seed(1)  # the global RNG plays no part: the same generator seed gives the same weights
+    same = TaskDynamicsNet(2, 3, 2, (40, 30), torch.Generator().manual_seed(5))
+    for p, q in zip(m.net.parameters(), same.parameters(), strict=True):
+        torch.testing.assert_close(p, q)
+    assert m.device == torch.device("cpu") and m.steps == 0
+    for lin, fan_in in zip(m.net.trunk, (5, 40), strict=True):  # U(-1/sqrt(fan_in), 1/sqrt(fan_in)), bias 0
+        wt = lin.weight.detach()
+        assert 0.95 / math.sqrt(fan_in) < wt.max() <= 1 / math.sqrt(fan_in)
+        assert -1 / math.sqrt(fan_in) <= wt.min() < -0.95 / math.sqrt(fan_in)
+        assert torch.all(lin.bias == 0)
+    hw = m.net.head_w.detach()
+    assert 0.95 / math.sqrt(30) < hw.max() <= 1 / math.sqrt(30) and -1 / math.sqrt(30) <= hw.min() < -0.95 / math.sqrt(
+        30
+    )
+    assert torch.all(m.net.max_logvar == 0.5) and torch.all(m.net.min_logvar == -10.0)
+
+    g = torch.Generator().manual_seed(2)
+    obs, act, nxt = (
+        torch.randn(2, 6, 3, generator=g),
+        torch.randn(2, 6, 2, generator=g),
+        torch.randn(2, 6, 3, generator=g),
+    )
+    mask = torch.ones(2, 6)
+    mask[0, 4:] = 0.0
+    mask[1, :2] = 0.0
+    keep = mask.bool().numpy()
+    x = torch.cat([obs, act], -1).numpy()[keep]
+    dd = (nxt - obs).numpy()[keep]
+    before = copy.deepcopy(m.net)
+    loss = m.train_step(torch.arange(2), obs, act, nxt, mask)
+    assert m.steps == 1
+    np.testing.assert_allclose(m.net.in_norm.mean.numpy(), x.mean(0), rtol=1e-5, atol=1e-6)
+    np.testing.assert_allclose(m.net.in_norm.var.numpy(), x.var(0), rtol=1e-5, atol=1e-6)
+    np.testing.assert_allclose(m.net.out_norm.mean.numpy(), dd.mean(0), rtol=1e-5, atol=1e-6)
+    np.testing.assert_allclose(m.net.out_norm.var.numpy(), dd.var(0), rtol=1e-5, atol=1e-6)
+    before.in_norm.load_state_dict(m.net.in_norm.state_dict())
+    before.out_norm.load_state_dict(m.net.out_norm.state_dict())
+    with torch.no_grad():
+        want = before.nll(torch.arange(2), obs, act, nxt, mask)
+    assert loss == pytest.approx(float(want), rel=1e-6)
+    m.train_step(torch.arange(2), obs, act, nxt)
+    assert m.steps == 2
