@@ -320,3 +320,85 @@ def test_bench_seed_batch_prints_both_sides_for_each_size(capsys):
         assert r["speedup_gradient_steps"] == pytest.approx(ratio)
     assert main(["bench", "--seed-batch", "1,x"]) == 2
     assert main(["bench", "--seed-batch", "0"]) == 2
+
+
+def test_import_stacks_each_runs_own_optimizer_state():
+    """Agents that already stepped (a resumed run): the stacked Adam state is their states stacked, step kept;
+    runs that stepped differently, or only some with state, are refused."""
+    data = torch.Generator().manual_seed(7)
+    agents = _agents(2, CFG)
+    for s, a in enumerate(agents):
+        for _ in range(s + 1):
+            a.update(_batch(data), torch.Generator().manual_seed(s))
+    with pytest.raises(ValueError, match="different numbers of steps"):
+        SeedBatchedPearl(agents)
+    agents = _agents(3, CFG)
+    for a in agents[:2]:
+        a.update(_batch(data), torch.Generator().manual_seed(1))
+    with pytest.raises(ValueError, match="some runs have optimizer state and some not"):
+        SeedBatchedPearl(agents)
+    agents = _agents(2, CFG)
+    for a in agents:
+        a.update(_batch(data), torch.Generator().manual_seed(2))
+        a.update(_batch(data), torch.Generator().manual_seed(3))
+    want = [{n: copy.deepcopy(getattr(a, n).state_dict()) for n in ("critic_optim", "actor_optim")} for a in agents]
+    step = SeedBatchedPearl(agents)
+    for name, opt in step.optims.items():
+        for i, p in enumerate(q for g in opt.param_groups for q in g["params"]):
+            st = opt.state[p]
+            assert float(st["step"]) == 2
+            for m in ("exp_avg", "exp_avg_sq"):
+                torch.testing.assert_close(st[m], torch.stack([w[name]["state"][i][m] for w in want]))
+
+
+def test_construction_checks_and_shared_precision():
+    with pytest.raises(ValueError, match="needs at least one agent"):
+        SeedBatchedPearl([])
+
+    class Other(PearlAgent):
+        pass
+
+    a, b = _agents(2, CFG)
+    other = Other(OBS, ACT, CFG, torch.device("cpu"), torch.Generator().manual_seed(0))
+    with pytest.raises(TypeError, match="agent 1 is a Other; seed batching supports PearlAgent only"):
+        SeedBatchedPearl([a, other])
+    a, b, c = _agents(3, CFG)
+    b.precision_choice = replace(b.precision_choice, chosen="bf16")
+    c.precision_choice = replace(c.precision_choice, chosen="bf16")
+    SeedBatchedPearl([a, b, c])
+    assert b.precision == c.precision == a.precision == "fp32"  # the group runs in run 0's precision
+    assert not any(p.requires_grad for p in b.parameters())  # views of the stacked weights, trained only there
+
+
+def test_batched_bf16_step_is_each_runs_plain_bf16_step():
+    """Under agent.precision=bf16 both paths autocast the same way (emulated where bf16 is not native)."""
+    cfg = replace(CFG, precision="bf16")
+    with pytest.warns(UserWarning) if not _native_bf16() else _nullcontext():
+        plain, stacked = _agents(2, cfg), _agents(2, cfg)
+    step = SeedBatchedPearl(stacked)
+    data = torch.Generator().manual_seed(8)
+    batches = [_batch(data), _batch(data)]
+    want = [a.update(b, torch.Generator().manual_seed(s)) for s, (a, b) in enumerate(zip(plain, batches, strict=True))]
+    got = step.update(batches, [torch.Generator().manual_seed(s) for s in range(2)])
+    fp32 = [
+        a.update(b, torch.Generator().manual_seed(s))
+        for s, (a, b) in enumerate(zip(_agents(2, CFG), batches, strict=True))
+    ]
+    for w, g, f in zip(want, got, fp32, strict=True):
+        for k in ("train/qf_loss", "train/vf_loss", "train/policy_loss"):
+            # the batched bf16 step is much closer to the plain bf16 step than to fp32 (bf16 really was on)
+            assert abs(float(g[k] - w[k])) < 0.5 * abs(float(w[k] - f[k])), k
+    with pytest.raises(ValueError, match="expected 2 batches and generators, got 2 and 1"):
+        step.update(batches, [None])
+
+
+def _native_bf16() -> bool:
+    from metarelabel.agents.precision import native_bf16
+
+    return native_bf16(torch.device("cpu"))
+
+
+def _nullcontext():
+    import contextlib
+
+    return contextlib.nullcontext()
