@@ -352,8 +352,15 @@ def test_import_stacks_each_runs_own_optimizer_state():
 
 
 def test_construction_checks_and_shared_precision():
-    with pytest.raises(ValueError, match="needs at least one agent"):
+    with pytest.raises(ValueError, match="^SeedBatchedPearl needs at least one agent$"):
         SeedBatchedPearl([])
+    (single,) = _agents(1, CFG)  # one run is a batch of one
+    (info,) = SeedBatchedPearl([single]).update([_batch(torch.Generator().manual_seed(9))], [None])
+    assert torch.isfinite(info["train/qf_loss"])
+    with_history, without = _batch(torch.Generator()), _batch(torch.Generator())
+    with_history = replace(with_history, rl=replace(with_history.rl, history=torch.zeros(T, B, 4)))
+    with pytest.raises(ValueError, match="^some runs' batches have history windows and some not: runs must share"):
+        SeedBatchedPearl(_agents(2, CFG)).update([with_history, without], [None, None])
 
     class Other(PearlAgent):
         pass
