@@ -207,11 +207,17 @@ def test_twin_q_target_with_entropy_term_matches_numpy():
     np.testing.assert_allclose(got.numpy(), expected, rtol=1e-12)
 
 
+def _sac_nets(g: torch.Generator, obs_dim: int, act_dim: int, c: int):
+    """A small policy on (s, phi) and twin Q / target twin Q on (s, phi, a), drawn from ``g``."""
+    policy = TanhGaussianPolicy(obs_dim + c, act_dim, [8], g)
+    qf, tq = EnsembleMLP(2, obs_dim + c + act_dim, 1, [8], g), EnsembleMLP(2, obs_dim + c + act_dim, 1, [8], g)
+    return policy, qf, tq
+
+
 def test_sac_losses_match_numpy_on_real_networks():
     g = torch.Generator().manual_seed(0)
     obs_dim, act_dim, c, n = 3, 2, 2, 7
-    policy = TanhGaussianPolicy(obs_dim + c, act_dim, [8], g)
-    qf, tq = EnsembleMLP(2, obs_dim + c + act_dim, 1, [8], g), EnsembleMLP(2, obs_dim + c + act_dim, 1, [8], g)
+    policy, qf, tq = _sac_nets(g, obs_dim, act_dim, c)
 
     def r(*s):
         return torch.randn(*s, generator=g)
@@ -252,8 +258,7 @@ def test_sac_losses_weigh_rows_scale_rewards_and_report_their_parts():
 
     g = torch.Generator().manual_seed(3)
     obs_dim, act_dim, c, n = 2, 2, 1, 6
-    policy = TanhGaussianPolicy(obs_dim + c, act_dim, [8], g)
-    qf, tq = EnsembleMLP(2, obs_dim + c + act_dim, 1, [8], g), EnsembleMLP(2, obs_dim + c + act_dim, 1, [8], g)
+    policy, qf, tq = _sac_nets(g, obs_dim, act_dim, c)
 
     def rn(*s):
         return torch.randn(*s, generator=g)

@@ -524,8 +524,9 @@ def train(
 
 @contextlib.contextmanager
 def _faults(guards: Sequence[RunGuard]) -> Iterator[None]:
-    """Environment failures become one-line :class:`EnvironmentFault` s naming the run; the run locks are released."""
-    guard = next((g for g in guards if g.run_dir is not None), guards[0])
+    """Environment failures become one-line :class:`EnvironmentFault` s naming the (first) run; the run locks are
+    released."""
+    guard = guards[0]
     try:
         yield
     except (FileExistsError, FileNotFoundError) as e:
@@ -833,9 +834,9 @@ def train_seeds(
     with _faults(guards):
         prepared = [_prepare(c, d, overwrite, resume, g) for c, d, g in zip(plain, dirs, guards, strict=True)]
         cfg0 = prepared[0][0]
-        for (c, d, _), (c0, d0) in zip(prepared, [(cfg0, dirs[0])] * len(dirs), strict=True):
-            if _seedless(c) != _seedless(c0):
-                raise ConfigError(f"{d} and {d0} differ in more than their seed: train them separately")
+        for c, d, _ in prepared[1:]:
+            if _seedless(c) != _seedless(cfg0):
+                raise ConfigError(f"{d} and {dirs[0]} differ in more than their seed: train them separately")
         seeds = [c.seed for c, _, _ in prepared]
         if len(set(seeds)) != len(seeds):
             raise ConfigError(f"train_seeds got the seed twice: {seeds}")

@@ -28,7 +28,7 @@ tolerance at the first step and statistically thereafter, not bit for bit.
 from __future__ import annotations
 
 from collections import defaultdict
-from collections.abc import Sequence
+from collections.abc import Iterator, Sequence
 
 import torch
 from torch import nn
@@ -138,43 +138,47 @@ class SeedBatchedPearl:
 
     # ------------------------------------------------------------------ optimizer state <-> the runs' agents
 
+    def _param_pairs(self, name: str) -> Iterator[tuple[torch.Tensor, list[torch.Tensor]]]:
+        """Each stacked parameter of optimizer ``name`` with the runs' own parameters it stacks (one per run)."""
+        run_opts = [getattr(a, name) for a in self.agents]
+        for gi, g in enumerate(self.optims[name].param_groups):
+            for pi, p in enumerate(g["params"]):
+                yield p, [o.param_groups[gi]["params"][pi] for o in run_opts]
+
     def export_optimizers(self) -> None:
         """Write each run's slice of the stacked Adam state into its agent's own optimizers (before a checkpoint)."""
         for name, opt in self.optims.items():
-            for s, a in enumerate(self.agents):
-                run_opt = getattr(a, name)
-                run_opt.state.clear()
-                for g_run, g in zip(run_opt.param_groups, opt.param_groups, strict=True):
-                    for p_run, p in zip(g_run["params"], g["params"], strict=True):
-                        st = opt.state.get(p)
-                        if st:
-                            run_opt.state[p_run] = {
-                                "step": st["step"].clone(),
-                                "exp_avg": st["exp_avg"][s].clone(),
-                                "exp_avg_sq": st["exp_avg_sq"][s].clone(),
-                            }
+            for a in self.agents:
+                getattr(a, name).state.clear()
+            for p, run_params in self._param_pairs(name):
+                st = opt.state.get(p)
+                if not st:
+                    continue
+                for s, (a, p_run) in enumerate(zip(self.agents, run_params, strict=True)):
+                    getattr(a, name).state[p_run] = {
+                        "step": st["step"].clone(),
+                        "exp_avg": st["exp_avg"][s].clone(),
+                        "exp_avg_sq": st["exp_avg_sq"][s].clone(),
+                    }
 
     def import_optimizers(self) -> None:
         """Stack the runs' own optimizer states (fresh, or loaded from their checkpoints) into the shared one."""
         for name, opt in self.optims.items():
             opt.state.clear()
-            for gi, g in enumerate(opt.param_groups):
-                for pi, p in enumerate(g["params"]):
-                    states = [
-                        getattr(a, name).state.get(getattr(a, name).param_groups[gi]["params"][pi]) for a in self.agents
-                    ]
-                    if not any(states):
-                        continue
-                    if not all(states):
-                        raise ValueError(f"{name}: some runs have optimizer state and some not; resume them alone")
-                    steps = {float(st["step"]) for st in states}
-                    if len(steps) != 1:
-                        raise ValueError(f"{name}: the runs have taken different numbers of steps {sorted(steps)}")
-                    opt.state[p] = {
-                        "step": states[0]["step"].clone(),
-                        "exp_avg": torch.stack([st["exp_avg"] for st in states]).contiguous(),
-                        "exp_avg_sq": torch.stack([st["exp_avg_sq"] for st in states]).contiguous(),
-                    }
+            for p, run_params in self._param_pairs(name):
+                states = [getattr(a, name).state.get(p_run) for a, p_run in zip(self.agents, run_params, strict=True)]
+                if not any(states):
+                    continue
+                if not all(states):
+                    raise ValueError(f"{name}: some runs have optimizer state and some not; resume them alone")
+                steps = {float(st["step"]) for st in states}
+                if len(steps) != 1:
+                    raise ValueError(f"{name}: the runs have taken different numbers of steps {sorted(steps)}")
+                opt.state[p] = {
+                    "step": states[0]["step"].clone(),
+                    "exp_avg": torch.stack([st["exp_avg"] for st in states]).contiguous(),
+                    "exp_avg_sq": torch.stack([st["exp_avg_sq"] for st in states]).contiguous(),
+                }
 
     # ------------------------------------------------------------------ the step
 

@@ -241,6 +241,15 @@ def machine() -> dict[str, Any]:
     }
 
 
+def run_json(code: str, what: str) -> Any:
+    """Run ``python -c code`` in a fresh process (its peak RSS its own) and parse the JSON of its last output line;
+    RuntimeError naming ``what`` with the end of its stderr if it fails."""
+    proc = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=False)
+    if proc.returncode != 0:
+        raise RuntimeError(f"{what} failed:\n{proc.stderr[-2000:]}")
+    return json.loads(proc.stdout.strip().splitlines()[-1])
+
+
 def run_bench(
     presets: list[str],
     family: str = "point-robot",
@@ -268,10 +277,7 @@ def run_bench(
             "import json, sys; from metarelabel.experiments.bench import bench_preset; "
             f"print(json.dumps(bench_preset({family!r}, {p!r}, {steps}, {threads}, {device!r}, {overrides!r})))"
         )
-        proc = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=False)
-        if proc.returncode != 0:
-            raise RuntimeError(f"benchmark of preset {p!r} failed:\n{proc.stderr[-2000:]}")
-        results.append(json.loads(proc.stdout.strip().splitlines()[-1]))
+        results.append(run_json(code, f"benchmark of preset {p!r}"))
     compared = []
     for p in presets if compare else []:
         variants = [{}, *(compare or [])]
@@ -280,10 +286,7 @@ def run_bench(
             f"print(json.dumps(compare_steps({family!r}, {p!r}, {variants!r}, {steps}, {threads}, {device!r}, "
             f"{overrides!r})))"
         )
-        proc = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=False)
-        if proc.returncode != 0:
-            raise RuntimeError(f"comparison on preset {p!r} failed:\n{proc.stderr[-2000:]}")
-        compared.append(json.loads(proc.stdout.strip().splitlines()[-1]))
+        compared.append(run_json(code, f"comparison on preset {p!r}"))
     env_rates = None
     if envs:  # env steps/s, random actions, B = 1 and B = 16, every MuJoCo family (metarelabel.experiments.bench_envs)
         proc = subprocess.run(

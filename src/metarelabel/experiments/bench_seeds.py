@@ -17,10 +17,7 @@ measures batched bf16 runs against the plain fp32 runs one by one, side by side)
 
 from __future__ import annotations
 
-import json
 import statistics
-import subprocess
-import sys
 import time
 from typing import Any
 
@@ -120,6 +117,7 @@ def run_seed_bench(
         raise ConfigError(f"--seed-batch needs run counts >= 1, got {sizes}")
     overrides = {**(overrides or {}), "device": device}
     cfg = validate(apply_overrides(make_config(family, preset=preset), {**overrides, **(batched_overrides or {})}))
+    from metarelabel.experiments.bench import run_json
     from metarelabel.train import seed_batchable
 
     why = seed_batchable(cfg)
@@ -132,10 +130,7 @@ def run_seed_bench(
             f"print(json.dumps(bench_seed_batch_size({s}, {family!r}, {preset!r}, {steps}, {blocks}, {threads}, "
             f"{overrides!r}, {batched_overrides or {}!r})))"
         )
-        proc = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=False)
-        if proc.returncode != 0:
-            raise RuntimeError(f"seed-batch benchmark with S={s} failed:\n{proc.stderr[-2000:]}")
-        results.append(json.loads(proc.stdout.strip().splitlines()[-1]))
+        results.append(run_json(code, f"seed-batch benchmark with S={s}"))
     return {
         "family": family,
         "preset": preset,
