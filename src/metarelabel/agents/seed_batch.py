@@ -6,9 +6,10 @@ agent's own :meth:`~metarelabel.agents.pearl.PearlAgent.critic_part` and
 :meth:`~metarelabel.agents.pearl.PearlAgent.actor_part` once, with the stacked weights substituted by
 :func:`torch.func.functional_call` and batches stacked along a leading run dimension: the networks apply run s's
 weights to row s as one batched matmul per layer (:func:`~metarelabel.agents.networks.linear`), the losses reduce
-over trailing dimensions only, and one Adam step updates the stacked tensors. (``torch.func.vmap`` over the plain
-step computes the same, but measured 5 times slower than one plain step on the ``fast`` networks: its per-operation
-overhead is what the small networks cannot afford.) Adam is elementwise and the runs
+over trailing dimensions only, and one Adam step updates the stacked tensors. (A first prototype ran
+``torch.func.vmap`` over the plain step: it computed the same but was several times slower than one plain step on
+the ``fast`` networks in an exploratory timing that is not kept in the repository; its per-operation overhead is
+what the small networks cannot afford.) Adam is elementwise and the runs
 share no weight, so one optimizer over stacked weights is S independent optimizers, and the sum of the S losses
 gives each run exactly its own gradient.
 
