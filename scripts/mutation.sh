@@ -27,13 +27,20 @@ MODULES=(
   "htr_ec|relabel/htr_ec.py|tests/test_oracle_relabel.py tests/test_relabel.py"
   "evaluate|evaluate.py|tests/test_oracle_eval_protocol.py tests/test_collection.py"
   "replay|data/replay.py|tests/test_oracle_replay.py tests/test_replay.py"
-  "types|data/types.py|tests/test_oracle_replay.py tests/test_replay.py tests/test_agent.py"
+  "types|data/types.py|tests/test_types.py tests/test_oracle_replay.py tests/test_replay.py tests/test_agent.py"
   "collect|collect.py|tests/test_oracle_collection.py tests/test_collection.py"
   "validate|config/validate.py|tests/test_config_cli.py tests/test_presets.py"
   "sac_losses|agents/sac_losses.py|tests/test_mier.py"
   "drat|relabel/drat.py|tests/test_drat.py"
   "dynamics|models/dynamics.py|tests/test_drat.py"
   "hipi|relabel/hipi.py|tests/test_hfr.py"
+  "hfr|relabel/hfr.py|tests/test_hfr.py"
+  "random_task|relabel/random_task.py|tests/test_hfr.py"
+  "mier_model|models/mier_model.py|tests/test_mier.py"
+  "mier|agents/mier.py|tests/test_mier.py"
+  "mql|agents/mql.py|tests/test_mql.py"
+  "mql_history|relabel/mql_history.py|tests/test_mql.py"
+  "base|agents/base.py|tests/test_agent.py tests/test_mql.py tests/test_mier.py tests/test_oracle_eval_protocol.py"
 )
 
 # mutmut's settings for one module: what to mutate, which test files to run
@@ -108,7 +115,7 @@ for row in "${MODULES[@]}"; do
   rm -rf "$dir"
   mkdir -p "$dir"
   echo '*' >"$ROOT/.mutation/.gitignore"
-  cp -r src tests pyproject.toml "$dir"/
+  cp -r src tests examples pyproject.toml "$dir"/
   find "$dir" -name __pycache__ -prune -exec rm -rf {} +
   # the guard test runs mutants of its own; mutmut must not collect it
   rm -f "$dir/tests/test_mutants.py"

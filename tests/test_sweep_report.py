@@ -293,3 +293,30 @@ def test_report_groups_by_config_minus_seed_and_refuses_unnamed_differences(tmp_
     (dup / "eval.json").unlink()
     with pytest.raises(ReportError, match="no eval.json"):
         write_report([dup], tmp_path / "x", figures=False)
+
+
+def test_group_by_algorithm_needs_no_method_specific_keys(tmp_path, capsys):
+    """A method's own settings (absent from the other methods' configs) are determined by the algorithm: grouping
+    by ``algo`` must not ask for them; a setting that differs inside one algorithm's runs still must be named."""
+    runs = tmp_path / "runs"
+
+    def run(name: str, seed: int, algo: str, relabel: dict) -> None:
+        p = fake_run(runs / name, seed, float(seed), 0.0)
+        cfg = json.loads((p / "config.json").read_text())
+        cfg["algo"], cfg["relabel"] = algo, relabel
+        (p / "config.json").write_text(json.dumps(cfg))
+
+    for seed in (0, 1):
+        run(f"pearl_s{seed}", seed, "pearl", {})
+        run(f"ser_s{seed}", seed, "htr-ser", {"k": 0.3})
+        run(f"drat_s{seed}", seed, "drat", {"sigma": 0.5, "mix_ratio": 0.25})
+    res = write_report([runs], tmp_path / "by_algo", group_by=["algo"], figures=False)
+    assert sorted(g.label for g in res.groups) == ["algo=drat", "algo=htr-ser", "algo=pearl"]
+    assert all(g.seeds == [0, 1] for g in res.groups)
+    run("ser_k05_s2", 2, "htr-ser", {"k": 0.5})
+    out = tmp_path / "refused"
+    assert main(["report", str(runs), "-o", str(out), "--group-by", "algo"]) == 2
+    err = capsys.readouterr().err
+    assert "relabel.k (" in err and "relabel.sigma" not in err and not out.exists()
+    both = write_report([runs], tmp_path / "both", group_by=["algo", "relabel.k"], figures=False)
+    assert len(both.groups) == 4

@@ -199,7 +199,8 @@ def group_runs(records: Sequence[RunRecord], group_by: Sequence[str] | None = No
         (those that name them).
 
     Raises:
-        ReportError: no runs; runs differ in a key not named by ``group_by``; two runs of a group share a seed.
+        ReportError: no runs; runs of one group (same values of the ``group_by`` keys) differ in a key not named;
+            two runs of a group share a seed.
     """
     if not records:
         raise ReportError("no runs to report")
@@ -209,12 +210,22 @@ def group_runs(records: Sequence[RunRecord], group_by: Sequence[str] | None = No
         keys = differing
     else:
         keys = _resolve_group_by(group_by, all_keys)
-        unnamed = [k for k in differing if k not in keys]
+        # a key the named keys determine (e.g. a method's own setting, present in its runs only, when grouping by
+        # algorithm) splits no group: only keys that differ inside a group of the named keys must be named
+        seen: dict[tuple[str, str], str] = {}  # (unnamed key, group) -> the key's value in that group
+        unnamed: list[str] = []
+        for r in records:
+            g = canon([r.config.get(k, MISSING) for k in keys])
+            for k in differing:
+                v = canon(r.config.get(k, MISSING))
+                if k not in keys and k not in unnamed and seen.setdefault((k, g), v) != v:
+                    unnamed.append(k)
+        unnamed.sort()
         if unnamed:
             detail = "; ".join(f"{k} ({_values_preview(records, k)})" for k in unnamed)
             raise ReportError(
-                f"the runs also differ in keys that --group-by does not name: {detail}. Add them to --group-by or "
-                "report those runs separately"
+                f"runs with the same --group-by values still differ in keys it does not name: {detail}. Add them "
+                "to --group-by or report those runs separately"
             )
     label_keys = [k for k in keys if k in differing]
     by_values: dict[str, Group] = {}
