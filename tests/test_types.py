@@ -10,8 +10,8 @@ from metarelabel.data.types import (
     STEP_FIELDS,
     Episodes,
     MetaBatch,
-    Transitions,
     TorchTransitions,
+    Transitions,
     context_tensor,
 )
 
