@@ -313,7 +313,14 @@ def test_group_by_algorithm_needs_no_method_specific_keys(tmp_path, capsys):
     res = write_report([runs], tmp_path / "by_algo", group_by=["algo"], figures=False)
     assert sorted(g.label for g in res.groups) == ["algo=drat", "algo=htr-ser", "algo=pearl"]
     assert all(g.seeds == [0, 1] for g in res.groups)
+    # without --group-by the groups are the same, and their labels name the algorithm only (the method-specific
+    # keys that differ with it are in label_keys, for the table's columns)
+    default = write_report([runs], tmp_path / "default", figures=False)
+    assert [g.label for g in default.groups] == [g.label for g in res.groups]
+    assert "relabel.k" in default.label_keys and "relabel.sigma" in default.label_keys
     run("ser_k05_s2", 2, "htr-ser", {"k": 0.5})
+    labels = sorted(g.label for g in write_report([runs], tmp_path / "k", figures=False).groups)
+    assert labels == ["algo=drat", "algo=htr-ser, k=0.3", "algo=htr-ser, k=0.5", "algo=pearl"]
     out = tmp_path / "refused"
     assert main(["report", str(runs), "-o", str(out), "--group-by", "algo"]) == 2
     err = capsys.readouterr().err

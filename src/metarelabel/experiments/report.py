@@ -228,13 +228,17 @@ def group_runs(records: Sequence[RunRecord], group_by: Sequence[str] | None = No
                 "to --group-by or report those runs separately"
             )
     label_keys = [k for k in keys if k in differing]
+    naming = _naming_keys(records, label_keys)
     by_values: dict[str, Group] = {}
-    names = short_keys(label_keys)
+    names = short_keys(naming)
     for r in records:
         values = {k: r.config.get(k, MISSING) for k in keys}
         gkey = canon([values[k] for k in keys])
         if gkey not in by_values:
-            label = ", ".join(f"{names[k]}={format_value(values[k])}" for k in label_keys) or _default_label(r)
+            # a key a group's runs do not set is left out of its label (the set of named values still tells the
+            # groups apart)
+            shown = [k for k in naming if values[k] is not MISSING]
+            label = ", ".join(f"{names[k]}={format_value(values[k])}" for k in shown) or _default_label(r)
             by_values[gkey] = Group(label, values)
         by_values[gkey].runs.append(r)
     groups = sorted(by_values.values(), key=lambda g: [_sort_key(g.values[k]) for k in keys])
@@ -250,6 +254,24 @@ def group_runs(records: Sequence[RunRecord], group_by: Sequence[str] | None = No
             seen[s] = r.run_dir
         g.runs.sort(key=lambda r: _sort_key(r.seed))
     return groups, label_keys
+
+
+def _naming_keys(records: Sequence[RunRecord], label_keys: Sequence[str]) -> list[str]:
+    """The fewest of ``label_keys`` that still tell every group apart, for the groups' labels: ``algo`` first, then
+    keys every run sets, then the rest; a key is kept only where it splits runs the keys before it do not (a
+    method's own settings say nothing once ``algo`` is in the label). Kept in ``label_keys``' order."""
+
+    def parts(ks: Sequence[str]) -> int:
+        return len({canon([r.config.get(k, MISSING) for k in ks]) for r in records})
+
+    order = sorted(label_keys, key=lambda k: (k != "algo", any(k not in r.config for r in records), k))
+    need, kept = parts(label_keys), []
+    for k in order:
+        if parts(kept) == need:
+            break
+        if parts([*kept, k]) > parts(kept):
+            kept.append(k)
+    return [k for k in label_keys if k in kept]
 
 
 def _default_label(r: RunRecord) -> str:
