@@ -10,12 +10,24 @@ import pytest
 import torch
 
 from metarelabel import apply_overrides, make_config
+from metarelabel.config.schema import ConfigError
 from metarelabel.data.replay import TaskReplay
-from metarelabel.data.types import Episodes
+from metarelabel.data.types import Episodes, Transitions
 from metarelabel.envs.point_robot import PointRobot
-from metarelabel.relabel.hfr import HFRConfig, HindsightForesightRelabeling, log_partition, task_distribution
+from metarelabel.relabel.hfr import (
+    HFRConfig,
+    HindsightForesightRelabeling,
+    log_partition,
+    path_context,
+    task_distribution,
+)
 from metarelabel.relabel.hipi import HIPIConfig, HIPIRelabeling, split_by_task, transition_distribution
-from metarelabel.relabel.random_task import relabel_episodes
+from metarelabel.relabel.random_task import (
+    CollectionRelabelConfig,
+    RandomRelabeling,
+    concat_episodes,
+    relabel_episodes,
+)
 from metarelabel.train import Trainer
 from tests.test_config_cli import TINY
 
@@ -264,8 +276,6 @@ def test_sample_rows_draws_each_task_with_its_probability():
 
 
 def test_random_relabel_routes_every_path_at_prob_one_none_at_zero_and_clears_each_round():
-    from metarelabel.relabel.random_task import CollectionRelabelConfig, RandomRelabeling
-
     tasks = np.array([[1.0, 0.0], [0.0, 1.0], [-1.0, 0.0], [0.0, -1.0]])
     ctx, _ = _context(tasks)
     ids = np.arange(4).repeat(3)  # three paths per task, each at a distinct place
@@ -371,3 +381,444 @@ def test_hipi_assign_sends_each_step_to_its_best_task_and_counts_the_own_share()
     mid = hipi.counts[2]
     rows, _ = hipi.assign(np.array([1]), one)
     assert rows.tolist() == [1] and hipi.counts[2] - mid == pytest.approx(1.0)
+
+
+# --------------------------------------------------------------------------------------------- HFR's pieces by hand
+
+
+def test_value_agent_refuses_an_agent_without_twin_q_and_target_v():
+    from metarelabel.relabel.hfr import value_agent
+
+    msg = r"^this strategy reads the agent's twin Q and target V \(a PEARL agent\)$"
+    for agent in (None, SimpleNamespace(qf=1, cfg=1), SimpleNamespace(target_vf=1, cfg=1)):
+        with pytest.raises(TypeError, match=msg):
+            value_agent(SimpleNamespace(agent=agent))
+    ok = FakeAgent()
+    assert value_agent(SimpleNamespace(agent=ok)) is ok
+
+
+def test_hfr_config_allows_one_and_refuses_zero_with_the_setting_named():
+    HFRConfig(utility_batch_size=1, log_z_samples=1).check()
+    for name in ("utility_batch_size", "log_z_samples"):
+        with pytest.raises(ConfigError, match=rf"^{name}: must be >= 1, got 0$"):
+            HFRConfig(**{name: 0}).check()
+
+
+def test_log_partition_is_a_stable_log_mean_exp_over_the_last_axis():
+    rng = np.random.default_rng(1)
+    u = rng.normal(size=(4, 5)) * 3  # columns have different maxima
+    np.testing.assert_allclose(log_partition(u), [np.log(np.mean(np.exp(row))) for row in u], rtol=1e-12)
+    u3 = rng.normal(size=(2, 3, 4))  # leading axes are kept, the last one is reduced
+    want = np.array([[np.log(np.mean(np.exp(u3[i, j]))) for j in range(3)] for i in range(2)])
+    np.testing.assert_allclose(log_partition(u3), want, rtol=1e-12)
+    # rows far apart: each is shifted by its own maximum (a shared one would underflow the second row to -inf)
+    far = np.array([[0.0, 1.0], [-1000.0, -999.0]])
+    base = np.log((1 + np.e) / 2)
+    np.testing.assert_allclose(log_partition(far), [base, -1000.0 + base], rtol=1e-12)
+    # float32 samples are reduced in float64
+    u32 = rng.normal(size=(3, 4)).astype(np.float32)
+    got = log_partition(u32)
+    assert got.dtype == np.float64
+    np.testing.assert_allclose(got, np.log(np.exp(u32.astype(np.float64)).mean(1)), rtol=1e-13)
+
+
+def test_task_distribution_softmax_per_row_is_stable_and_keeps_leading_axes():
+    def softmax(x):
+        e = np.exp(np.asarray(x, np.float64) - np.max(x))
+        return e / e.sum()
+
+    log_z = np.array([0.5, -1.0, 2.0])
+    u = np.array([[0.0, 1.0, 2.0], [3.0, -2.0, 0.5]])
+    got = task_distribution(u, log_z)
+    for p in range(2):
+        np.testing.assert_allclose(got[p], softmax(u[p] - log_z), rtol=1e-12)
+    # utilities of very different scales per row: each row is shifted by its own maximum
+    far = np.array([[1000.0, 1001.0, 999.0], [-1000.0, -1001.0, -999.5], [0.0, 0.1, 0.2]])
+    got = task_distribution(far, np.zeros(3))
+    assert np.isfinite(got).all()
+    for p in range(3):
+        np.testing.assert_allclose(got[p], softmax(far[p] - far[p].max()), rtol=1e-12)
+    u3 = np.random.default_rng(2).normal(size=(2, 4, 3)) * 2
+    got = task_distribution(u3, log_z)
+    for i in range(2):
+        for p in range(4):
+            np.testing.assert_allclose(got[i, p], softmax(u3[i, p] - log_z), rtol=1e-12)
+
+
+class _FixedUniform:
+    """A stand-in generator whose ``random`` returns the given uniforms (one per row)."""
+
+    def __init__(self, values) -> None:
+        self.values = np.asarray(values, np.float64)
+
+    def random(self, shape):
+        return self.values.reshape(shape)
+
+
+def test_sample_rows_inverse_cdf_at_the_edges():
+    from metarelabel.relabel.hfr import sample_rows
+
+    prob = np.array([[0.0, 1.0], [0.5, 0.5], [0.5, 0.5], [0.25, 0.75], [0.5, 0.5]])
+    # u = 0 never picks a zero-probability task; u exactly at a cdf value belongs to the next bucket;
+    # u at the top edge (1.0) stays in the last bucket
+    got = sample_rows(prob, _FixedUniform([0.0, 0.5, 0.4999, 0.25, 1.0]))
+    assert got.tolist() == [1, 1, 0, 1, 1]
+    # rows are weights: the uniform is scaled by each row's total (1 + 3 = 4: u = 0.5 -> 2 lies in task 1's bucket)
+    got = sample_rows(np.array([[1.0, 3.0], [3.0, 1.0]]), _FixedUniform([0.5, 0.5]))
+    assert got.tolist() == [1, 0]
+
+
+class _NoisyAgent(FakeAgent):
+    """FakeAgent whose stochastic action is standard normal noise from ``generator`` (deterministic: 0)."""
+
+    def act(self, obs, z, deterministic=False, generator=None):
+        if deterministic:
+            return SimpleNamespace(action=torch.zeros(obs.shape[0], 2))
+        return SimpleNamespace(action=torch.randn(obs.shape[0], 2, generator=generator))
+
+
+def test_start_state_utility_uses_a_sampled_action_from_the_given_generator():
+    from metarelabel.relabel.hfr import start_state_utility
+
+    p, n, u = 2, 3, 5
+    rng = np.random.default_rng(3)
+    s0 = torch.as_tensor(rng.normal(size=(n, u, 2)), dtype=torch.float32)
+    z = torch.as_tensor(rng.normal(size=(p, n, 1)), dtype=torch.float32)
+    torch.manual_seed(123)  # the global stream must not be the one used
+    got = start_state_utility(_NoisyAgent(), s0, z, torch.Generator().manual_seed(7)).numpy()
+    # a ~ pi(.|s0, z) (REFERENCE: a sampled action, no entropy term): the same draws, rows in (p, n, u) order
+    a0 = torch.randn(p * n * u, 2, generator=torch.Generator().manual_seed(7))[:, 0].numpy().reshape(p, n, u)
+    s = s0.numpy().sum(-1)
+    want = (2 * z.numpy()[..., 0][:, :, None] + s[None] + 3 * a0).mean(-1)  # Q1 = 2 z + sum(s0) + 3 a_0
+    np.testing.assert_allclose(got, want, rtol=1e-5, atol=1e-5)
+
+
+class _QF2(torch.nn.Module):
+    """Q1 = 2 z_0 - z_1 + s_x + s_y + 3 a_0, Q2 = Q1 + 1; input [M, obs 2 + act 2 + z 2]."""
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        q1 = 2 * x[:, 4] - x[:, 5] + x[:, 0] + x[:, 1] + 3 * x[:, 2]
+        return torch.stack([q1, q1 + 1])[..., None]
+
+
+def test_bellman_utility_with_more_paths_than_one_and_a_two_dimensional_latent():
+    from metarelabel.relabel.hfr import bellman_utility
+
+    agent = FakeAgent()
+    agent.qf = _QF2()
+    p, n, u = 2, 3, 4
+    rng = np.random.default_rng(4)
+    obs, nxt = rng.normal(size=(n, u, 2)), rng.normal(size=(n, u, 2))
+    act, rew = rng.normal(size=(n, u, 2)), rng.normal(size=(n, u))
+    term = (rng.random((n, u)) < 0.5).astype(np.float32)
+    zero = np.zeros((n, u), np.float32)
+    batch = Transitions(
+        obs=obs.astype(np.float32),
+        action=act.astype(np.float32),
+        reward=rew.astype(np.float32),
+        next_obs=nxt.astype(np.float32),
+        terminated=term,
+        truncated=zero,
+        log_prob=zero,
+        pre_tanh=np.zeros((n, u, 2), np.float32),
+    )
+    z = rng.normal(size=(p, n, 2))
+    got = bellman_utility(agent, batch, torch.as_tensor(z, dtype=torch.float32), torch.device("cpu")).numpy()
+    assert got.shape == (p, n)
+    for i in range(p):
+        for k in range(n):
+            q1 = 2 * z[i, k, 0] - z[i, k, 1] + obs[k].sum(-1) + 3 * act[k, :, 0]
+            y = rew[k] + (1 - term[k]) * 0.9 * nxt[k, :, 0]  # reward scale 1, V_target(s') = s'_x
+            want = -(np.mean((q1 - y) ** 2) + np.mean((q1 + 1 - y) ** 2))
+            np.testing.assert_allclose(got[i, k], want, rtol=1e-4)
+
+
+def test_path_context_recomputes_the_reward_and_carries_every_other_field():
+    tasks = np.array([[1.0, 0.0], [0.0, 1.0], [-1.0, 0.0]])
+    ctx, _ = _context(tasks)
+    calls = []
+
+    def reward_fn(t, obs, action, next_obs, kind):
+        calls.append(kind)
+        return t[..., 0] + 10 * obs[..., 0] + 100 * action[..., 1] + 1000 * next_obs[..., 1]
+
+    ctx = dataclasses.replace(ctx, reward_fn=reward_fn, context_reward="sparse")
+    rng = np.random.default_rng(5)
+    eps = _episodes(rng.normal(size=(2, 4, 2)), obs0=rng.normal(size=(2, 2)), n_valid=3)
+    eps.action[:] = rng.normal(size=eps.action.shape)
+    eps.pre_tanh[:] = rng.normal(size=eps.pre_tanh.shape)
+    eps.log_prob[:] = rng.normal(size=eps.log_prob.shape)
+    eps.terminated[0, 2] = True
+    eps.truncated[1, 2] = True
+    tr, valid = path_context(ctx, eps, tasks)
+    assert calls == ["sparse"]
+    for i in range(2):
+        for k in range(3):
+            row = i * 3 + k
+            r = tasks[k, 0] + 10 * eps.obs[i, :, 0] + 100 * eps.action[i, :, 1] + 1000 * eps.next_obs[i, :, 1]
+            np.testing.assert_allclose(tr.reward[row], r * eps.valid[i], rtol=1e-5)
+            for name in ("obs", "action", "next_obs", "log_prob", "pre_tanh"):
+                np.testing.assert_array_equal(getattr(tr, name)[row], getattr(eps, name)[i], err_msg=name)
+            np.testing.assert_array_equal(tr.terminated[row], eps.terminated[i].astype(np.float32))
+            np.testing.assert_array_equal(tr.truncated[row], eps.truncated[i].astype(np.float32))
+            np.testing.assert_array_equal(valid[row], eps.valid[i])
+
+
+def test_candidates_are_the_tasks_with_a_stored_episode():
+    tasks = np.array([[1.0, 0.0], [0.0, 1.0], [-1.0, 0.0]])
+    ctx, rl = _context(tasks)
+    eps = _episodes(np.array([[[0.3, 0.0]], [[0.0, 0.4]]]), obs0=np.array([[0.1, 0.0], [0.0, 0.2]]))
+    rl.add(np.array([0, 2]), relabel_episodes(ctx, eps, tasks[[0, 2]]))
+    hfr = HindsightForesightRelabeling(HFRConfig(utility_batch_size=4), ctx)
+    assert hfr.candidates().tolist() == [0, 2]
+    cands, u = hfr.scores(_episodes(np.array([[[0.5, 0.5], [0.6, 0.5]]] * 2)))
+    assert cands.tolist() == [0, 2] and u.shape == (2, 2)
+    # each candidate is scored on its own start state: Q1 = 2 z_k + sum(s0_k) with z_k the path's reward sum
+    pts = np.array([[0.5, 0.5], [0.6, 0.5]])
+    for j, (k, s0) in enumerate(((0, 0.1), (2, 0.2))):
+        zk = -np.linalg.norm(pts - tasks[k], axis=1).sum()
+        np.testing.assert_allclose(u[:, j], 2 * zk + s0, rtol=1e-5)
+
+
+def test_assign_samples_or_takes_the_argmax_and_counts_paths_kept_in_their_task():
+    tasks = np.array([[1.0, 0.0], [0.0, 1.0], [-1.0, 0.0]])
+    ctx, _ = _context(tasks)
+    n_paths = 2000
+    row = np.array([0.0, np.log(2.0) + 0.3, 0.0])
+    eps = _episodes(np.zeros((n_paths, 2, 2)))
+    for use_softmax in (True, False):
+        hfr = HindsightForesightRelabeling(HFRConfig(use_softmax=use_softmax), ctx)
+        hfr.scores = lambda episodes: (np.arange(3), np.tile(row, (episodes.n, 1)))
+        hfr.log_z[:] = [0.0, 0.3, 0.0]  # p = (1, 2, 1) / 4
+        rows, _ = hfr.assign(np.zeros(n_paths, np.int64), eps)
+        freq = np.bincount(rows, minlength=3) / n_paths
+        if use_softmax:
+            np.testing.assert_allclose(freq, [0.25, 0.5, 0.25], atol=0.045)  # > 4 standard errors
+        else:
+            assert freq.tolist() == [0.0, 1.0, 0.0]
+    # the own-task count adds, per call, the paths whose chosen task is their own (argmax: task 1)
+    hfr.counts[2] = 5
+    ids = np.array([1, 0, 1, 1])
+    for k in range(2):
+        hfr.assign(ids, _episodes(np.zeros((4, 2, 2))))
+        assert hfr.counts[2] == 5 + 3 * (k + 1)
+
+
+def test_log_z_is_computed_at_an_iterations_first_sample_reported_and_checkpointed():
+    tasks = np.array([[1.0, 0.0], [0.0, 1.0]])
+    ctx, rl = _context(tasks)
+    hfr = HindsightForesightRelabeling(HFRConfig(utility_batch_size=8, log_z_samples=5), ctx)
+    own = _episodes(np.array([[[1.0, 1.0]] * 3, [[0.0, 0.0]] * 3]), obs0=np.array([[0.0, 0.0], [0.0, 0.0]]))
+    own = relabel_episodes(ctx, own, tasks)
+    rl.add(np.array([0, 1]), own)
+    hfr.route(np.array([0, 1]), own, iteration=0, phase="initial")
+    want = 2 * own.rewards["dense"][:, 0]  # as in the lag test: log Z_k = Q1 at (0, 0) = 2 c_k
+    _, info = hfr.sample(np.array([0, 1]), np.random.default_rng(0), iteration=1)  # a resumed run's first
+    np.testing.assert_allclose(hfr.log_z, want, rtol=1e-5)
+    assert info["relabel/log_z_mean"] == pytest.approx(want.mean(), rel=1e-5)
+    hfr.log_z[:] = [5.0, 7.0]
+    _, info = hfr.sample(np.array([0, 1]), np.random.default_rng(0), iteration=1)
+    assert hfr.log_z.tolist() == [5.0, 7.0] and info["relabel/log_z_mean"] == 6.0  # not recomputed
+    hfr.route(np.array([0, 1, 0, 1]), concat_episodes([own, own]), iteration=1, phase="posterior")
+    state = hfr.state_dict()
+    hfr.log_z[:] = 0.0
+    assert state["log_z"].tolist() == [5.0, 7.0]  # a copy
+    fresh = HindsightForesightRelabeling(HFRConfig(), ctx)
+    fresh.load_state_dict(HindsightForesightRelabeling(HFRConfig(), ctx).state_dict())  # a fresh one's state loads
+    assert fresh.log_z.tolist() == [0.0, 0.0] and fresh.log_z_iteration == -1
+    fresh.load_state_dict(state)
+    state["log_z"][:] = -1.0
+    assert fresh.log_z.tolist() == [5.0, 7.0] and fresh.log_z.dtype == np.float64  # a copy too
+    assert fresh.log_z_iteration == 1
+    np.testing.assert_array_equal(fresh.counts, hfr.counts)
+    assert fresh.counts[0] == 4 and fresh.counts_iteration == 1
+    np.testing.assert_array_equal(fresh.cleared_at, [1, 1])
+    np.testing.assert_array_equal(fresh.sampler.sizes, hfr.sampler.sizes)
+    fresh.sample(np.array([0, 1]), np.random.default_rng(0), iteration=1)
+    assert fresh.log_z.tolist() == [5.0, 7.0]  # the restored iteration: not recomputed
+    fresh.sample(np.array([0, 1]), np.random.default_rng(0), iteration=2)
+    np.testing.assert_allclose(fresh.log_z, want, rtol=1e-5)
+
+
+# --------------------------------------------------------------------------------------------- the shared data flow
+
+
+def test_collection_relabel_config_names_the_setting():
+    for ok in (0.0, 1.0):
+        CollectionRelabelConfig(relabel_prob=ok).check()
+    with pytest.raises(ConfigError, match=r"^relabel_prob: must be in \[0, 1\], got 1.5$"):
+        CollectionRelabelConfig(relabel_prob=1.5).check()
+
+
+def test_concat_episodes_of_one_part_and_of_two():
+    eps = _episodes(np.random.default_rng(6).normal(size=(3, 2, 2)), n_valid=1)
+    eps.rewards["dense"][:] = np.arange(6, dtype=np.float32).reshape(3, 2)
+    one = concat_episodes([eps])
+    two = concat_episodes([eps, eps])
+    for f in dataclasses.fields(Episodes):
+        a, b, c = getattr(eps, f.name), getattr(one, f.name), getattr(two, f.name)
+        if f.name == "rewards":
+            assert set(b) == set(c) == set(a)
+            for k in a:
+                np.testing.assert_array_equal(b[k], a[k])
+                np.testing.assert_array_equal(c[k], np.concatenate([a[k], a[k]]))
+        else:
+            np.testing.assert_array_equal(b, a)
+            np.testing.assert_array_equal(c, np.concatenate([a, a]))
+
+
+def test_relabel_episodes_passes_every_argument_and_masks_padding():
+    """A stand-in family whose reward and success read the task, obs, action and next state: every reward kind and
+    the success flags are recomputed under the new tasks, zero / False on padded steps."""
+    tasks = np.array([[1.0, 0.0], [0.0, 1.0]])
+    ctx, _ = _context(tasks)
+
+    def reward_fn(t, obs, action, next_obs, kind):
+        return t[..., 0] + 10 * obs[..., 0] + 100 * action[..., 1] + 1000 * next_obs[..., 1] + (kind == "sparse")
+
+    def success(t, obs, action, next_obs):
+        return (t[..., 1] + obs[..., 0] + action[..., 0] + next_obs[..., 0]) > 0
+
+    fam = SimpleNamespace(reward_kinds=("dense", "sparse"), success=success)
+    ctx = dataclasses.replace(ctx, family=fam, reward_fn=reward_fn)
+    rng = np.random.default_rng(7)
+    eps = _episodes(rng.normal(size=(2, 5, 2)), obs0=rng.normal(size=(2, 2)), n_valid=4)
+    eps.action[:] = rng.normal(size=eps.action.shape)
+    eps.success[:] = True  # the collected flags: all replaced
+    out = relabel_episodes(ctx, eps, tasks[[1, 0]])
+    for i, k in enumerate((1, 0)):
+        g = tasks[k]
+        base = g[0] + 10 * eps.obs[i, :, 0] + 100 * eps.action[i, :, 1] + 1000 * eps.next_obs[i, :, 1]
+        for kind, extra in (("dense", 0.0), ("sparse", 1.0)):
+            np.testing.assert_allclose(out.rewards[kind][i], (base + extra) * eps.valid[i], rtol=1e-5)
+        want = ((g[1] + eps.obs[i, :, 0] + eps.action[i, :, 0] + eps.next_obs[i, :, 0]) > 0) & eps.valid[i]
+        np.testing.assert_array_equal(out.success[i], want)
+    assert out.success[:, :4].any() and not out.success[:, :4].all()  # both outcomes occur
+    np.testing.assert_array_equal(out.obs, eps.obs)
+
+
+def test_route_keeps_or_moves_each_path_and_clears_the_sampler_each_round():
+    tasks = np.array([[1.0, 0.0], [0.0, 1.0], [-1.0, 0.0], [0.0, -1.0]])
+    ctx, _ = _context(tasks)
+    r = RandomRelabeling(CollectionRelabelConfig(relabel_prob=0.5), ctx)
+    ids = np.arange(4).repeat(3)
+    eps = _episodes(np.random.default_rng(8).normal(size=(12, 3, 2)), n_valid=2)
+    eps.obs[:, 0, 0] = np.arange(12)  # tells the paths apart
+    eps = relabel_episodes(ctx, eps, tasks[ids])
+    one = _episodes(np.random.default_rng(9).normal(size=(12, 3, 2)), n_valid=1)
+    assert r.route(ids, eps, iteration=0, phase="initial") is None
+    assert r.sampler.sizes.tolist() == [6] * 4
+    # the first iteration's own collection (same iteration number as the initial pool) starts a new round
+    r.route(ids, one, iteration=0, phase="prior")
+    assert r.sampler.sizes.tolist() == [3] * 4
+    r.route(ids, one, iteration=0, phase="posterior")
+    assert r.sampler.sizes.tolist() == [6] * 4
+    r.route(ids, one, iteration=0, phase="extra")  # not the sampler's
+    assert r.sampler.sizes.tolist() == [6] * 4
+    for it in (1, 2):
+        r.route(ids, one, iteration=it, phase="prior")
+        assert r.sampler.sizes.tolist() == [3] * 4, it  # each iteration's first write clears
+        before = r.counts[1]
+        rows, out = r.route(ids, eps, iteration=it, phase="posterior")
+        m = int(r.counts[1] - before)
+        assert 0 < m < 12 and len(rows) == 12  # kept paths come back too, then the moved ones
+        src = out.obs[:, 0, 0].astype(int)  # the source path of each returned one
+        kept, moved = src[: 12 - m], src[12 - m :]
+        assert sorted(src.tolist()) == list(range(12))
+        assert (np.diff(kept) > 0).all() and (np.diff(moved) > 0).all()
+        np.testing.assert_array_equal(rows[: 12 - m], ids[kept])
+        np.testing.assert_array_equal(out.rewards["dense"][: 12 - m], eps.rewards["dense"][kept])
+        want = relabel_episodes(ctx, out, tasks[rows])  # each path's rewards under the task it went to
+        np.testing.assert_array_equal(out.rewards["dense"], want.rewards["dense"])
+
+
+def test_route_counts_exactly_and_the_diagnostics():
+    tasks = np.array([[1.0, 0.0], [0.0, 1.0], [-1.0, 0.0], [0.0, -1.0]])
+    ctx, rl = _context(tasks)
+    r = RandomRelabeling(CollectionRelabelConfig(relabel_prob=0.5), ctx)
+    ids = np.arange(4).repeat(3)
+    eps = _episodes(np.random.default_rng(10).normal(size=(12, 3, 2)), n_valid=2)
+    eps.obs[:, 0, 0] = np.arange(12)
+    rl.add(ids, relabel_episodes(ctx, eps, tasks[ids]))
+    for it in (3, 3, 4):
+        before = r.counts.copy() if r.counts_iteration == it else np.zeros(3)  # counts are per iteration
+        rows, out = r.route(ids, eps, iteration=it, phase="posterior")
+        assert r.counts_iteration == it and r.counts[0] == before[0] + 12
+        m = int(r.counts[1] - before[1])
+        assert 0 < m < 12
+        src = out.obs[:, 0, 0].astype(int)
+        kept, moved = src[: 12 - m], src[12 - m :]
+        assert (np.diff(kept) > 0).all() and (np.diff(moved) > 0).all()
+        np.testing.assert_array_equal(rows[: 12 - m], ids[kept])
+        assert r.counts[2] == before[2] + int((rows[12 - m :] == ids[moved]).sum())
+    r.counts[:] = [10, 4, 1]
+    batch, info = r.sample(np.array([2, 0, 2]), np.random.default_rng(0), 4)
+    assert info == {"relabel/path_fraction": 0.4, "relabel/own_task_share": 0.25}
+    np.testing.assert_array_equal(batch.task_ids, [2, 0, 2])
+    np.testing.assert_array_equal(batch.tasks, tasks[[2, 0, 2]])
+    assert batch.relabeled.dtype == bool and batch.relabeled.tolist() == [False] * 3
+    r.counts[:] = 0
+    _, info = r.sample(np.array([1]), np.random.default_rng(0), 4)
+    assert set(info) == {"relabel/path_fraction", "relabel/own_task_share"}
+    assert all(np.isnan(v) for v in info.values())
+
+
+def test_collection_context_reads_the_sampler_only_when_every_task_has_an_original_path():
+    tasks = np.array([[1.0, 0.0], [0.0, 1.0], [-1.0, 0.0]])
+    ctx, _ = _context(tasks)
+    r = RandomRelabeling(CollectionRelabelConfig(relabel_prob=0.5), ctx)
+    far = _episodes(np.full((2, 2, 2), 5.0), n_valid=1)  # one stored step each, far from every goal
+    far = relabel_episodes(ctx, far, tasks[[0, 1]])
+    assert (far.rewards["dense"][:, 0] < 0).all() and (far.rewards["sparse"] == 0).all()
+    r.route(np.array([0, 1]), far, iteration=0, phase="initial")
+    assert r.sampler.sizes.tolist() == [1, 1, 0]
+    ctx_tr = r.collection_context(np.array([0, 1]), 4, np.random.default_rng(0), "sparse")
+    assert ctx_tr is not None and ctx_tr.reward.shape == (2, 4) and (ctx_tr.reward == 0).all()
+    dense = r.collection_context(np.array([1, 0]), 4, np.random.default_rng(0), "dense")
+    np.testing.assert_allclose(dense.reward, far.rewards["dense"][[1, 0], :1].repeat(4, 1), rtol=1e-6)
+    assert r.collection_context(np.array([0, 2]), 4, np.random.default_rng(0), "sparse") is None
+
+
+def test_random_relabel_draws_every_task_and_the_sampler_keeps_the_familys_reward_kinds():
+    tasks = np.array([[1.0, 0.0], [0.0, 1.0], [-1.0, 0.0], [0.0, -1.0]])
+    ctx, _ = _context(tasks)
+    r = RandomRelabeling(CollectionRelabelConfig(), ctx)
+    ids = np.arange(4).repeat(100)
+    eps = _episodes(np.zeros((400, 1, 2)))
+    r.counts[2] = 3
+    rows, _ = r.assign(ids, eps)
+    freq = np.bincount(rows, minlength=4) / 400
+    np.testing.assert_allclose(freq, [0.25] * 4, atol=0.09)  # every task, task 0 included
+    assert r.counts[2] == 3 + int((rows == ids).sum())
+    rows2, _ = r.assign(ids, eps)
+    assert r.counts[2] == 3 + int((rows == ids).sum()) + int((rows2 == ids).sum())
+    one_kind = PointRobot()
+    one_kind.reward_kinds = ("dense",)
+    r1 = RandomRelabeling(CollectionRelabelConfig(), dataclasses.replace(ctx, family=one_kind))
+    assert r1.sampler.reward_kinds == ("dense",)
+
+
+def test_collection_time_state_round_trip():
+    tasks = np.array([[1.0, 0.0], [0.0, 1.0], [-1.0, 0.0]])
+    ctx, _ = _context(tasks)
+    fresh = RandomRelabeling(CollectionRelabelConfig(), ctx)
+    fresh.load_state_dict(RandomRelabeling(CollectionRelabelConfig(), ctx).state_dict())  # a never-used one
+    assert fresh.counts_iteration == -1 and fresh.cleared_at.dtype == np.int64
+    r = RandomRelabeling(CollectionRelabelConfig(relabel_prob=0.5), ctx)
+    eps = _episodes(np.random.default_rng(11).normal(size=(4, 3, 2)), n_valid=2)
+    r.route(np.array([0, 0, 1, 1]), eps, iteration=0, phase="initial")
+    r.route(np.array([1, 1, 1, 1]), eps, iteration=2, phase="posterior")
+    state = r.state_dict()
+    r.counts[:] = -5
+    r.cleared_at[:] = 9
+    fresh.load_state_dict(state)
+    np.testing.assert_array_equal(fresh.cleared_at, [-1, 2, -2])
+    assert fresh.counts[0] == 4 and fresh.counts_iteration == 2
+    state["counts"][:] = 7
+    state["cleared_at"][:] = 7
+    assert fresh.counts[0] == 4 and fresh.cleared_at.tolist() == [-1, 2, -2]  # copies
+    assert fresh.sampler.sizes.tolist() == [4, 8, 0]
+    want = r.sampler.state_dict()
+    got = fresh.sampler.state_dict()
+    for k in ("obs", "next_obs", "reward/dense"):
+        np.testing.assert_array_equal(got[k], want[k])
