@@ -3,7 +3,8 @@
 # and HTR-SER on the far-goal sparse point robot and on the sparse wheeled robot (a MuJoCo goal family), and MQL
 # against PEARL on cheetah-vel; fast presets, 2 seeds, reduced iteration budgets given on the command line.
 #   scripts/reproduce_baselines.sh [PR_ITERS=60] [WHEELED_ITERS=20] [CHEETAH_ITERS=20] [PARTS="pr wheeled cheetah"]
-# PR_ALGOS / WHEELED_ALGOS (environment) replace the algorithm lists of those parts. Part "near" (not in the default
+# PR_ALGOS / WHEELED_ALGOS (environment) replace the algorithm lists of those parts; WORKERS (default 2) is the
+# number of runs trained at once, THREADS (default: the sweep's choice) the torch threads of each. Part "near" (not in the default
 # PARTS) is the point robot with its goals at radius 1 and sparse reward everywhere, PR_ITERS iterations, NEAR_ALGOS
 # (default pearl hfr random-relabel): goals a short budget can reach.
 # Rerunning resumes (metarelabel sweep skips finished runs and continues interrupted ones). Runs go to
@@ -18,6 +19,8 @@ MR=.venv/bin/metarelabel
 OUT=docs/results/baselines
 SPECS=runs/baselines/specs
 mkdir -p "$OUT" "$SPECS"
+CHEETAH_EVAL='"eval.n_train_tasks" = 5
+"eval.every" = 10'
 SPARSE='"reward.rl" = "sparse"
 "reward.context" = "sparse"
 "reward.eval" = "sparse"'
@@ -37,6 +40,7 @@ root = "runs/baselines/$name-$iters"
 [overrides]
 "tensorboard" = false
 "collect.num_iterations" = $iters
+${THREADS:+"num_threads" = $THREADS}
 $extra
 EOF
   echo "$SPECS/$name.toml"
@@ -50,10 +54,12 @@ for part in $PARTS; do
     near) f=$(spec near point-robot "$PR_ITERS" "$SPARSE" ${NEAR_ALGOS:-pearl hfr random-relabel}) ;;
     # shellcheck disable=SC2086
     wheeled) f=$(spec wheeled wheeled-goal "$WHEELED_ITERS" "" ${WHEELED_ALGOS:-pearl hfr htr-ser random-relabel}) ;;
-    cheetah) f=$(spec cheetah cheetah-vel "$CHEETAH_ITERS" "" pearl mql) ;;
+    # MQL adapts each evaluated task by TD3 steps on a recurrent context (about 10 s per task on one core): both
+    # methods evaluate the 30 test tasks but only 5 train tasks, every 10 iterations
+    cheetah) f=$(spec cheetah cheetah-vel "$CHEETAH_ITERS" "$CHEETAH_EVAL" pearl mql) ;;
     *) echo "unknown part $part (pr, near, wheeled, cheetah)" >&2; exit 2 ;;
   esac
-  /usr/bin/time -f "$part: %e s wall" nice $MR sweep "$f" --workers 2
+  /usr/bin/time -f "$part: %e s wall" nice $MR sweep "$f" --workers "${WORKERS:-2}"
 done
 
 {

@@ -218,3 +218,21 @@ def test_td3_critic_loss_is_the_weighted_clipped_double_q_regression():
     want = (w.numpy() * (q - y) ** 2).mean(-1).sum()
     info = agent.td3_step(batch, weight=w, generator=torch.Generator().manual_seed(7))
     assert float(info["train/qf_loss"]) == pytest.approx(float(want), rel=1e-5)
+
+
+def test_history_rewards_are_of_the_context_kind_and_the_rl_reward_of_the_rl_kind():
+    """With RL on the dense reward and the context on the sparse one, a sampled batch's history windows carry the
+    sparse rewards (as the rollout's windows do) and its RL reward the dense one."""
+    tr = tiny_mql(**{"reward.rl": "dense", "reward.context": "sparse", "reward.eval": "sparse"})
+    h, d = tr.cfg.agent.history_length, tr.agent.d
+    agent = tr.agent
+    eps = rollout(tr.envs.get(1), agent, tr.split.train[:1], agent.prior(1).sample(), 20, tr.act_rng, False, "sparse")
+    eps.rewards["sparse"][0, :] = np.arange(20, dtype=np.float32) + 1.0  # distinct from the dense reward
+    tr.rl_buffer.add(np.array([0]), eps)
+    tr.enc_buffer.add(np.array([0]), eps)
+    batch, _ = tr.relabeler.sample(np.array([0]), np.random.default_rng(0), 1)
+    hist = batch.rl.history.reshape(*batch.rl.history.shape[:2], h + 1, d)
+    step = np.rint(hist[0, :, -1, agent.action_dim]).astype(int) - 1  # the newest element's reward names its step
+    assert ((step >= 0) & (step < 20)).all()
+    np.testing.assert_allclose(batch.rl.reward[0], eps.rewards["dense"][0, step], atol=1e-6)
+    np.testing.assert_allclose(hist[0, :, -1, -tr.agent.obs_dim :], eps.obs[0, step], atol=1e-6)
