@@ -547,3 +547,24 @@ def test_sac_update_target_uses_exp_log_alpha_and_discount_and_polyak_moves_targ
     assert float(info["train/q_target"]) == pytest.approx(float(y.mean()), rel=1e-5)
     for t_new, t_old, q in zip(agent.target_qf.parameters(), target_before, agent.qf.parameters(), strict=True):
         torch.testing.assert_close(t_new.detach(), 0.9 * t_old + 0.1 * q.detach())
+
+
+def test_extrapolation_settings_are_read_as_their_types_with_clear_errors(tmp_path, capsys):
+    """The command line's settings are coerced as config overrides are; a bad value is refused before any work,
+    naming the setting and what it expected."""
+    from dataclasses import fields
+
+    from metarelabel.extrapolate import ExtrapolationConfig, _parse_cfg, main
+
+    none = {f.name: None for f in fields(ExtrapolationConfig)}
+    cfg = _parse_cfg({**none, "epochs": "3", "model_lr": "1e-4", "sample_model": "false", "relabel": "none"})
+    assert (cfg.epochs, cfg.model_lr, cfg.sample_model, cfg.relabel) == (3, 1e-4, False, "none")
+    assert cfg.adapt_steps == ExtrapolationConfig.adapt_steps
+    for flag, value, message in [
+        ("--epochs", "x", "epochs: expected an integer"),
+        ("--sample-model", "maybe", "sample_model: expected a boolean"),
+        ("--real-ratio", "1.5", "real_ratio"),
+    ]:
+        assert main([str(tmp_path / "nothing"), flag, value]) == 2
+        err = capsys.readouterr().err
+        assert message in err and "Traceback" not in err, err

@@ -31,6 +31,7 @@ import copy
 import json
 import math
 import sys
+import typing
 from dataclasses import asdict, dataclass, fields, replace
 from pathlib import Path
 from typing import Any, Literal
@@ -40,6 +41,7 @@ import torch
 
 from metarelabel.agents.mier import MierAgent
 from metarelabel.collect import RolloutRng, rollout
+from metarelabel.config.overrides import coerce
 from metarelabel.config.schema import ConfigError, in_unit_interval, non_negative, positive
 from metarelabel.data.replay import TaskReplay
 from metarelabel.data.types import Episodes, TorchTransitions
@@ -377,26 +379,10 @@ def main(argv: list[str] | None = None) -> int:
 
 
 def _parse_cfg(raw: dict[str, str | None]) -> ExtrapolationConfig:
-    values: dict[str, Any] = {}
-    for f in fields(ExtrapolationConfig):
-        v = raw[f.name]
-        if v is None:
-            continue
-        default = getattr(ExtrapolationConfig, f.name)
-        try:
-            if isinstance(default, bool):
-                if v.lower() not in ("true", "false"):
-                    raise ValueError
-                values[f.name] = v.lower() == "true"
-            elif isinstance(default, int):
-                values[f.name] = int(v)
-            elif isinstance(default, float):
-                values[f.name] = float(v)
-            else:
-                values[f.name] = v
-        except ValueError:
-            raise ConfigError(f"{f.name}: cannot read {v!r} as {type(default).__name__}") from None
-    return ExtrapolationConfig(**values)
+    """The command line's settings (None = not given) read as the config's field types, as ``key=value`` overrides
+    are."""
+    hints = typing.get_type_hints(ExtrapolationConfig)
+    return ExtrapolationConfig(**{k: coerce(k, v, hints[k]) for k, v in raw.items() if v is not None})
 
 
 if __name__ == "__main__":
