@@ -17,6 +17,7 @@ from pathlib import Path
 import numpy as np
 
 from metarelabel.experiments.plot import bootstrap_ci, plot_runs
+from metarelabel.experiments.stats import compare_claim
 
 PARTS = {
     "point-robot-dense": ("runs/drat/point-robot-dense", "Point-Robot-Params, dense, one goal (Fig. 3a)"),
@@ -127,21 +128,7 @@ def _table(root: Path, out: Path, part: str) -> tuple[list[str], dict[str, tuple
 def _claim(stats: dict[str, tuple[float, float, float, int]], a: str, b: str) -> str:
     if a not in stats or b not in stats:
         return f"{a} > {b}: not measured"
-    ma, la, ha, na = stats[a]
-    mb, lb, hb, nb = stats[b]
-    if ma == mb:
-        verdict = "equal means (not resolved at this budget)"
-    elif min(na, nb) < 2:
-        verdict = f"{'higher' if ma > mb else 'lower'} mean, but a single seed on one side (no CI)"
-    elif ma > mb and la > hb:
-        verdict = "holds (CIs disjoint)"
-    elif ma > mb:
-        verdict = "higher mean, CIs overlap (not resolved at this budget)"
-    elif ha < lb:
-        verdict = "does not hold (CIs disjoint, the other way)"
-    else:
-        verdict = "lower mean, CIs overlap (not resolved at this budget)"
-    return f"{a} > {b}: {verdict}; {a} {ma:.3f} vs {b} {mb:.3f}"
+    return f"{a} > {b}: {compare_claim(stats[a], stats[b])}; {a} {stats[a][0]:.3f} vs {b} {stats[b][0]:.3f}"
 
 
 def main() -> None:

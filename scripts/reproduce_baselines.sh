@@ -53,7 +53,10 @@ for part in $PARTS; do
     # shellcheck disable=SC2086
     near) f=$(spec near point-robot "$PR_ITERS" "$SPARSE" ${NEAR_ALGOS:-pearl hfr random-relabel}) ;;
     # shellcheck disable=SC2086
-    wheeled) f=$(spec wheeled wheeled-goal "$WHEELED_ITERS" "" ${WHEELED_ALGOS:-pearl hfr htr-ser random-relabel}) ;;
+    # the MuJoCo parts evaluate every test task but only 5 train tasks (the tables and curves are the test tasks')
+    # shellcheck disable=SC2086
+    wheeled) f=$(spec wheeled wheeled-goal "$WHEELED_ITERS" '"eval.n_train_tasks" = 5' \
+                 ${WHEELED_ALGOS:-pearl hfr htr-ser random-relabel}) ;;
     # MQL adapts each evaluated task by TD3 steps on a recurrent context (about 10 s per task on one core): both
     # methods evaluate the 30 test tasks but only 5 train tasks, every 10 iterations
     cheetah) f=$(spec cheetah cheetah-vel "$CHEETAH_ITERS" "$CHEETAH_EVAL" pearl mql) ;;
@@ -95,6 +98,12 @@ done
     echo
     echo "![test return](baselines/$part/AverageReturn_all_test_tasks.png)"
     echo "![test success of the last trajectory](baselines/$part/eval_test_success_last.png)"
+    echo
+    echo "### The claims at this budget"
+    echo
+    echo "Read from the table by \`scripts/baselines_claims.py\`: \"holds\" only where the 95% intervals are disjoint."
+    echo
+    .venv/bin/python scripts/baselines_claims.py "$part"
   done
 } > docs/results/baselines.md
 cat docs/results/baselines.md

@@ -94,3 +94,16 @@ def test_compare_progress_sees_identical_runs_and_one_changed_cell(tiny_runs, tm
     cells[t] = "0.0"
     changed.write_text("\n".join([header, ",".join(cells), *rest]) + "\n")
     assert compare.main([str(src), str(changed)]) == 0
+
+
+def test_baselines_claims_read_the_report_table(tmp_path, monkeypatch):
+    mod = _script("baselines_claims")
+    monkeypatch.setattr(mod, "OUT", tmp_path)
+    (tmp_path / "cheetah").mkdir()
+    cols = "group,algo,n_seeds,return_mean,return_ci_low,return_ci_high,success_mean,success_ci_low,success_ci_high"
+    (tmp_path / "cheetah" / "report.csv").write_text(
+        f"{cols}\nalgo=mql,mql,2,-80,-90,-70,0.1,0.0,0.2\nalgo=pearl,pearl,2,-60,-65,-55,0.1,0.0,0.2\n"
+    )
+    ret, succ = mod.claims("cheetah")
+    assert ret.startswith("- mql ≥ pearl, test return: not competitive (does not hold") and "-80 vs pearl -60" in ret
+    assert succ.startswith("- mql ≥ pearl, last-trajectory test success: competitive (equal means")

@@ -78,3 +78,15 @@ def test_report_writes_iqm_and_mean_and_the_profiles(tmp_path):
         assert (out / name).read_bytes()[:4] == b"\x89PNG"
     md = (out / "report.md").read_text()
     assert "| return IQM |" in md and "rliable" in md and "(profile_test_return.png)" in md
+
+
+def test_compare_claim_reads_the_intervals():
+    from metarelabel.experiments.stats import compare_claim
+
+    assert compare_claim((0.5, 0.4, 0.6, 3), (0.2, 0.1, 0.3, 3)) == "holds (CIs disjoint)"
+    assert compare_claim((0.5, 0.3, 0.6, 3), (0.2, 0.1, 0.3, 3)).startswith("higher mean, CIs overlap")  # touching
+    assert compare_claim((0.2, 0.1, 0.3, 3), (0.5, 0.4, 0.6, 3)) == "does not hold (CIs disjoint, the other way)"
+    assert compare_claim((0.2, 0.1, 0.4, 3), (0.5, 0.4, 0.6, 3)).startswith("lower mean, CIs overlap")
+    assert compare_claim((0.5, 0.5, 0.5, 1), (0.2, 0.1, 0.3, 3)).startswith("higher mean, but a single seed")
+    assert compare_claim((0.1, 0.1, 0.5, 2), (0.2, 0.1, 0.3, 1)).startswith("lower mean, but a single seed")
+    assert compare_claim((0.0, 0.0, 0.0, 2), (0.0, 0.0, 0.0, 2)).startswith("equal means")

@@ -19,7 +19,7 @@ from typing import Any
 
 import numpy as np
 
-__all__ = ["AGGREGATES", "N_BOOT", "aggregate_estimates", "curve_band", "performance_profiles"]
+__all__ = ["AGGREGATES", "N_BOOT", "aggregate_estimates", "compare_claim", "curve_band", "performance_profiles"]
 
 N_BOOT = 2000
 """Bootstrap replications of a report's intervals (rliable's performance-profile default)."""
@@ -139,3 +139,22 @@ def performance_profiles(
         return np.array([library.run_score_deviation(x, t) for t in tau])
 
     return _estimates({k: _matrix(v) for k, v in scores.items()}, profile, reps, ci, seed)
+
+
+def compare_claim(a: tuple[float, float, float, int], b: tuple[float, float, float, int]) -> str:
+    """What two groups' ``(mean, ci_low, ci_high, n_seeds)`` say about the claim "a is above b", in words:
+    ``holds`` only when the intervals are disjoint, ``does not hold`` when they are disjoint the other way, else
+    the means' order with "not resolved" (overlapping intervals, or a single seed on one side)."""
+    ma, la, ha, na = a
+    mb, lb, hb, nb = b
+    if ma == mb:
+        return "equal means (not resolved at this budget)"
+    if min(na, nb) < 2:
+        return f"{'higher' if ma > mb else 'lower'} mean, but a single seed on one side (no CI)"
+    if ma > mb and la > hb:
+        return "holds (CIs disjoint)"
+    if ma > mb:
+        return "higher mean, CIs overlap (not resolved at this budget)"
+    if ha < lb:
+        return "does not hold (CIs disjoint, the other way)"
+    return "lower mean, CIs overlap (not resolved at this budget)"
