@@ -25,18 +25,18 @@ def read(part: str) -> dict[str, dict[str, str]]:
         return {row["algo"]: row for row in csv.DictReader(f)}
 
 
+def stats(row: dict[str, str], key: str) -> tuple[float, float, float, int]:
+    """``(mean, ci_low, ci_high, n_seeds)`` of one metric of one group."""
+    return float(row[f"{key}_mean"]), float(row[f"{key}_ci_low"]), float(row[f"{key}_ci_high"]), int(row["n_seeds"])
+
+
 def claims(part: str) -> list[str]:
     rows, lines = read(part), []
     for a, b in CLAIMS[part]:
         if a not in rows or b not in rows:
             continue
         for key, what in METRICS:
-
-            def stats(r: dict[str, str]) -> tuple[float, float, float, int]:
-                return (float(r[f"{key}_mean"]), float(r[f"{key}_ci_low"]), float(r[f"{key}_ci_high"]),
-                        int(r["n_seeds"]))  # fmt: skip
-
-            sa, sb = stats(rows[a]), stats(rows[b])
+            sa, sb = stats(rows[a], key), stats(rows[b], key)
             verdict = compare_claim(sa, sb)
             if part == "cheetah":  # the claim is "competitive": not below PEARL with disjoint intervals
                 ok = not verdict.startswith("does not hold")
