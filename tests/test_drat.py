@@ -7,6 +7,7 @@ from __future__ import annotations
 import copy
 import csv
 import math
+from types import SimpleNamespace
 
 import numpy as np
 import pytest
@@ -16,6 +17,7 @@ from metarelabel import apply_overrides, make_config, train
 from metarelabel.collect import rollout
 from metarelabel.config import ConfigError
 from metarelabel.config.validate import validate
+from metarelabel.data.types import Episodes
 from metarelabel.models.dynamics import TaskDynamicsModel
 from metarelabel.relabel import drat as drat_mod
 from metarelabel.relabel.drat import (
@@ -792,3 +794,185 @@ def test_dynamics_model_init_and_train_step_fold_in_only_the_kept_rows():
     assert loss == pytest.approx(float(want), rel=1e-6)
     m.train_step(torch.arange(2), obs, act, nxt)
     assert m.steps == 2
+
+
+# ----------------------------------------------------------------------------------------- selection and model data
+
+
+def test_rewards_under_covers_every_task_chunk_with_the_steps_and_the_kind():
+    """The relabelled rewards ``[C, N, L]`` are computed in chunks of tasks; a batch whose state is a million wide
+    (a broadcast view, no memory) makes the chunk 3 tasks, so that 10 tasks take four calls. Every task's rewards
+    must be those of a NumPy computation over all tasks at once, from the state, action and next state of each
+    step and the given reward kind, stored as float32."""
+    c, length, width, n = 2, 3, 1_000_000, 10  # chunk = 2e7 // (2 * 3 * 1e6) = 3
+    rng = np.random.default_rng(0)
+    first = rng.normal(size=(3, c, length, 1))
+    obs, nxt = (np.broadcast_to(x, (c, length, width)) for x in (first[0], first[1]))
+    act = first[2]
+    tasks = rng.normal(size=(n, 2))
+
+    def reward_fn(t, o, a, s1, kind):
+        # o, a, s1: [C, 1, L, .]; t: [1, chunk, 1, task_dim]
+        return t[..., 0] + 10.0 * t[..., 1] + o[..., 0] + 3.0 * a[..., 0] + 7.0 * s1[..., 0] + (kind == "sparse")
+
+    stub = SimpleNamespace(ctx=SimpleNamespace(reward_fn=reward_fn))
+    batch = SimpleNamespace(reward=np.zeros((c, length), np.float32), obs=obs, action=act, next_obs=nxt)
+    got = drat_mod.TrajectoryTransfer._rewards_under(stub, batch, tasks, "sparse")
+    want = (
+        tasks[None, :, None, 0]
+        + 10.0 * tasks[None, :, None, 1]
+        + first[0][:, None, :, 0]
+        + 3.0 * act[:, None, :, 0]
+        + 7.0 * first[1][:, None, :, 0]
+        + 1.0
+    )
+    assert got.dtype == np.float32 and got.shape == (c, n, length)
+    np.testing.assert_array_equal(got, want.astype(np.float32))
+
+
+def _as_episodes(batch, valid, kinds) -> Episodes:
+    """Stored episodes (``sample_episodes``' padded rows) back as collected episodes with the given valid prefix,
+    zero rewards, cut by the time limit at their last valid step."""
+    last = np.arange(valid.shape[1])[None, :] == valid.sum(1)[:, None] - 1
+    return Episodes(
+        obs=batch.obs,
+        action=batch.action,
+        pre_tanh=batch.pre_tanh,
+        rewards={k: np.zeros(valid.shape, np.float32) for k in kinds},
+        next_obs=batch.next_obs,
+        terminated=np.zeros(valid.shape, bool),
+        truncated=last,
+        log_prob=batch.log_prob,
+        success=np.zeros(valid.shape, bool),
+        valid=valid,
+    )
+
+
+def test_selection_takes_every_task_with_a_whole_episode_and_pads_to_the_horizon(monkeypatch):
+    """Candidates come from every task holding at least one whole episode (here tasks 1 and 3 with one episode
+    each), two such tasks are enough for a selection, and the trajectories are padded to the family's horizon
+    (here set above the stored episodes' length: the valid steps are the episodes' prefix)."""
+    tr = _trainer("air", **{"reward.rl": "dense"})
+    s = tr.relabeler
+    rl = s.ctx.rl
+    eps, valid = rl.sample_episodes(np.array([1, 3]), np.random.default_rng(0), "dense")
+    length = int(valid.sum(1).max())
+    rl.clear(np.arange(len(tr.split.train)))
+    n_valid = valid.sum(1)
+    rl.add(np.array([1, 3]), _as_episodes(eps, valid, rl.reward_kinds))
+    assert rl.episode_counts.tolist() == [0, 1, 0, 1]
+    monkeypatch.setattr(tr.family, "horizon", length + 5)
+    s.sample(np.array([1, 3]), np.random.default_rng(1), 0)
+    sel = s.selection
+    assert sel is not None
+    assert sorted(sel.source.tolist()) == [1, 3] and (sel.target != sel.source).all()
+    assert sel.valid.shape == (2, length + 5) and sel.batch.obs.shape[1] == length + 5
+    assert [int(sel.valid[m].sum()) for m in range(2)] == [int(n_valid[[1, 3].index(k)]) for k in sel.source]
+
+
+def test_top_return_selection_reads_the_rl_batchs_reward_kind():
+    """Tasks sharing their reward (one goal): the selected trajectories keep their stored reward, of the RL
+    batch's kind (here sparse, which differs from the dense one on these steps)."""
+    tr = _trainer("drat", "point-robot-params", **{"env.params": '{"fixed_goal": [0.0, 1.0]}', "reward.rl": "sparse"})
+    s = tr.relabeler
+    s.sample(np.array([0, 1]), np.random.default_rng(0), 0)
+    sel = s.selection
+    assert s.shared_reward is True and sel is not None
+    b = sel.batch
+    tasks = tr.split.train[sel.target][:, None]
+    sparse = tr.family.reward(tasks, b.obs, b.action, b.next_obs, "sparse") * sel.valid
+    dense = tr.family.reward(tasks, b.obs, b.action, b.next_obs, "dense") * sel.valid
+    assert not np.allclose(sparse, dense)
+    np.testing.assert_allclose(b.reward, sparse, atol=1e-6)
+
+
+def test_a_state_without_selection_restores_as_such():
+    """A fresh strategy's state (no selection yet) loads into another strategy: same state, still no selection."""
+    a = _trainer("drat").relabeler
+    b = _trainer("drat").relabeler
+    b.sample(np.array([0, 1]), np.random.default_rng(0), 0)
+    assert b.selection is not None
+    b.load_state_dict(copy.deepcopy(a.state_dict()))
+    assert b.selection is None
+    assert _same({k: v for k, v in b.state_dict().items() if k != "model"}, {
+        k: v for k, v in a.state_dict().items() if k != "model"})  # fmt: skip
+
+
+def test_new_epoch_sets_the_floor_to_the_mean_of_the_last_epochs_values_and_resets_them():
+    """rho_d^l is the mean of the previous epoch's collected values (sum / count), kept when none were collected;
+    the sums restart at zero. With no model step yet there is no held-out NLL."""
+    s = _trainer("drat", **{"relabel.rho_d_floor_init": "0.125"}).relabeler
+    for (total, count), want in [((0.0, 0), 0.125), ((0.6, 2), 0.3), ((0.4, 1), 0.4), ((0.0, 0), 0.4)]:
+        s.var_sum, s.var_count = total, count
+        info = s._new_epoch(0)
+        assert info == {"relabel/rho_d_floor": pytest.approx(want)} and s.floor == pytest.approx(want)
+        assert (s.var_sum, s.var_count) == (0.0, 0)
+    assert np.isnan(s.heldout_nll).all() and s.model.steps == 0
+
+
+def _rows_by_hand(s, task_ids, n, rng):
+    """The own-task rows the strategy's dynamics model sees: ``n`` uniform draws per task from the RL replay
+    (the same stream) and which of them come from a held-out episode (serial number a multiple of the setting)."""
+    rl = s.ctx.rl
+    slots = rl.sample_indices(task_ids, n, rng)
+    tr = rl.gather(task_ids, slots, "dense")
+    held = rl.gather_field("ep_id", task_ids, slots) % s.cfg.model_holdout_every == 0
+    return tr, held
+
+
+def test_fit_trains_on_the_slots_own_rows_outside_the_held_out_episodes():
+    """One model step per gradient step on ``model_batch_size`` own-task rows per slot, the rows of held-out
+    episodes (every 2nd here) masked out: the same step by hand on a copy of the model gives the same loss and
+    weights."""
+    s = _trainer("drat", **{"relabel.model_holdout_every": "2", "relabel.model_batch_size": "64"}).relabeler
+    ids = np.array([1, 3, 1])
+    ref = copy.deepcopy(s.model)
+    rng = copy.deepcopy(s.rng)
+    info = s.fit(SimpleNamespace(task_ids=ids), 0)
+    tr, held = _rows_by_hand(s, ids, 64, rng)
+    assert held.any() and (~held).any()  # the premise: both kinds of rows are drawn
+    want = ref.train_step(*(torch.as_tensor(x) for x in (ids, tr.obs, tr.action, tr.next_obs, ~held)))
+    assert info == {"relabel/model_nll": pytest.approx(want, rel=1e-6)}
+    for p, q in zip(s.model.net.parameters(), ref.net.parameters(), strict=True):
+        torch.testing.assert_close(p, q)
+    torch.testing.assert_close(s.model.net.in_norm.mean, ref.net.in_norm.mean)
+
+
+def test_held_out_nll_per_task_by_hand():
+    """At a new epoch after a model step: per task with stored rows, the mean -log p(s' | s, a) over the held-out
+    rows among 4 * model_batch_size own draws (NaN for a task with none); the diagnostics are its NaN-mean and
+    NaN-max. Task 2 is emptied, task 0 holds a single one-step episode (serial 0, held out)."""
+    s = _trainer("drat", **{"relabel.model_holdout_every": "2", "relabel.model_batch_size": "16"}).relabeler
+    rl = s.ctx.rl
+    s.fit(SimpleNamespace(task_ids=np.array([1, 3])), 0)
+    one, one_valid = rl.sample_episodes(np.array([0]), np.random.default_rng(0), "dense")
+    rl.clear(np.array([0, 2]))
+    rl.add(np.array([0]), _as_episodes(one, one_valid & (np.arange(one_valid.shape[1]) < 1), rl.reward_kinds))
+    assert rl.sizes.tolist()[:3] == [1, 100, 0]
+    rng = copy.deepcopy(s.rng)
+    info = s._new_epoch(1)
+    have = np.array([0, 1, 3])
+    tr, held = _rows_by_hand(s, have, 64, rng)
+    lp = s.model.log_prob(*(torch.as_tensor(x) for x in (have, tr.obs, tr.action, tr.next_obs))).numpy()
+    want = np.full(4, np.nan)
+    want[have] = [-lp[i][held[i]].mean() if held[i].any() else np.nan for i in range(3)]
+    assert held[0].all() and held[1].any() and not held[1].all()
+    np.testing.assert_allclose(s.heldout_nll, want, rtol=1e-5)
+    assert info["relabel/model_nll_heldout"] == pytest.approx(np.nanmean(want), rel=1e-5)
+    assert info["relabel/model_nll_heldout_max"] == pytest.approx(np.nanmax(want), rel=1e-5)
+
+
+def test_held_out_nll_with_a_single_task_and_after_one_model_step():
+    """A single task with data still gets its held-out NLL (the others NaN), from the first model step on."""
+    s = _trainer("drat", **{"relabel.model_holdout_every": "2", "relabel.model_batch_size": "16"}).relabeler
+    rl = s.ctx.rl
+    rl.clear(np.array([0, 2, 3]))
+    s.fit(SimpleNamespace(task_ids=np.array([1])), 0)
+    assert s.model.steps == 1
+    rng = copy.deepcopy(s.rng)
+    info = s._new_epoch(1)
+    tr, held = _rows_by_hand(s, np.array([1]), 64, rng)
+    lp = s.model.log_prob(*(torch.as_tensor(x) for x in (np.array([1]), tr.obs, tr.action, tr.next_obs))).numpy()
+    want = -lp[0][held[0]].mean()
+    assert np.isnan(s.heldout_nll[[0, 2, 3]]).all() and s.heldout_nll[1] == pytest.approx(want, rel=1e-5)
+    assert info["relabel/model_nll_heldout"] == pytest.approx(want, rel=1e-5)
