@@ -976,3 +976,83 @@ def test_held_out_nll_with_a_single_task_and_after_one_model_step():
     want = -lp[0][held[0]].mean()
     assert np.isnan(s.heldout_nll[[0, 2, 3]]).all() and s.heldout_nll[1] == pytest.approx(want, rel=1e-5)
     assert info["relabel/model_nll_heldout"] == pytest.approx(want, rel=1e-5)
+
+
+# ----------------------------------------------------------------------------------------- mixing by hand
+
+_ROW_FIELDS = ("obs", "action", "reward", "next_obs", "terminated", "truncated", "log_prob", "pre_tanh")
+
+
+def test_mixed_rows_are_the_uniform_draws_over_the_slots_trajectories_in_index_order():
+    """The mixing by hand: a slot whose task is the target of trajectories m_1 < m_2 < ... (index order, also when
+    24 trajectories with tied targets are selected; a slot may have one) draws its first ``n_mix`` rows uniformly
+    over the valid steps of their concatenation, ``u = floor(U * total)`` with ``U`` from the strategy's stream;
+    the other rows and the slots without trajectories are PEARL's draw."""
+    over = {
+        "relabel.mix_ratio": "0.75",
+        "reward.rl": "dense",
+        "relabel.select_every": "1000",
+        "collect.batch_size": "64",
+    }
+    s = _trainer("air", **over).relabeler
+    s.sample(np.arange(4), np.random.default_rng(0), 0)  # a first selection, kept from now on
+    base = s.selection
+    rng = np.random.default_rng(1)
+    pick = rng.integers(0, base.target.size, 24)  # 24 trajectories from the selected ones, with new targets
+    target = rng.integers(0, 2, 24)  # tasks 0 and 1, task 3 one trajectory, task 2 none
+    target[7] = 3
+    valid = base.valid[pick].copy()
+    for m, n_valid in enumerate(rng.integers(1, valid.shape[1] + 1, 24)):
+        valid[m, n_valid:] = False
+    batch = drat_mod.Transitions(**{k: getattr(base.batch, k)[pick] for k in _ROW_FIELDS})
+    s.selection = drat_mod.Selection(batch, valid, base.source[pick], target, np.full(4, np.nan))
+    ids = np.array([3, 0, 2, 1, 0])  # slot 0 has a single trajectory, slot 2 none
+    stream = copy.deepcopy(s.rng)
+    got, info = s.sample(ids, np.random.default_rng(2), 0)
+    ref = s.ctx.rl.sample(ids, s.ctx.batch_size, np.random.default_rng(2), "dense")  # PEARL's draw
+    n_mix = round(0.75 * s.ctx.batch_size)
+    receiving = [i for i, t in enumerate(ids) if (target == t).any()]
+    u = stream.random((len(receiving), n_mix))
+    want = {k: np.array(getattr(ref, k)) for k in _ROW_FIELDS}
+    for r, i in enumerate(receiving):
+        steps = [(m, t) for m in np.flatnonzero(target == ids[i]) for t in np.flatnonzero(valid[m])]
+        for j in range(n_mix):
+            m, t = steps[int(u[r, j] * len(steps))]
+            for k in _ROW_FIELDS:
+                want[k][i, j] = getattr(batch, k)[m, t]
+    for k in _ROW_FIELDS:
+        np.testing.assert_array_equal(getattr(got.rl, k), want[k], err_msg=k)
+    assert got.rl.bootstrap is None and got.rl.weight is None
+    assert info["relabel/n_transferred"] == 24.0
+    assert info["relabel/transfer_share"] == pytest.approx(4 * n_mix / (5 * s.ctx.batch_size))
+
+
+def test_meta_batch_fields_on_every_path():
+    """Whatever path ``sample`` takes (no selection, nothing mixed at mix_ratio 0, one mixed row per slot, a single
+    receiving slot) the meta-batch holds the requested task ids and their tasks; the bootstrap is float32 and
+    given exactly for the mixed rows, and with nothing mixed no target is computed (PEARL's batch)."""
+    lone = _trainer("drat")
+    lone.rl_buffer.clear(np.arange(1, len(lone.split.train)))
+    batch, _ = lone.relabeler.sample(np.array([0, 0]), np.random.default_rng(0), 0)
+    assert np.array_equal(batch.task_ids, [0, 0])
+
+    none = _trainer("drat", **{"relabel.mix_ratio": "0", "reward.rl": "dense"})
+    ids = np.array([0, 1, 2, 3])
+    batch, info = none.relabeler.sample(ids, np.random.default_rng(0), 0)
+    assert none.relabeler.selection is not None and info["relabel/n_transferred"] > 0
+    assert np.array_equal(batch.task_ids, ids) and np.array_equal(batch.tasks, none.split.train[ids])
+    assert batch.rl.bootstrap is None and info["relabel/transfer_share"] == 0.0
+    assert math.isnan(info["relabel/rho_pi_mean"]) and none.relabeler.var_count == 0
+
+    over = {"relabel.mix_ratio": "0.125", "reward.rl": "dense", "relabel.select_every": "1000"}  # 1 row of 8
+    one = _trainer("drat", **over)
+    s = one.relabeler
+    batch, _ = s.sample(ids, np.random.default_rng(0), 0)
+    recv = np.isin(ids, s.selection.target)
+    assert recv.any()
+    assert batch.rl.bootstrap.dtype == np.float32 and np.array_equal(batch.task_ids, ids)
+    given = np.isfinite(batch.rl.bootstrap)
+    assert np.array_equal(given[:, 0], recv) and not given[:, 1:].any()
+    t = int(s.selection.target[0])
+    batch, _ = s.sample(np.array([t]), np.random.default_rng(1), 0)  # a single receiving slot
+    assert np.array_equal(batch.task_ids, [t]) and np.isfinite(batch.rl.bootstrap[0, 0])
