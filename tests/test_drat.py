@@ -20,6 +20,7 @@ from metarelabel.config.validate import validate
 from metarelabel.data.types import Episodes
 from metarelabel.models.dynamics import TaskDynamicsModel
 from metarelabel.relabel import drat as drat_mod
+from metarelabel.relabel.base import standard_batches
 from metarelabel.relabel.drat import (
     air_assign,
     backward_targets,
@@ -574,9 +575,11 @@ def test_the_configs_own_checks_of_choices():
 
 
 def test_settings_at_their_bounds_are_valid():
-    """log_ratio_max may be 0 and any value in (0, 1); mix_ratio and the floor may be 0 or 1."""
+    """log_ratio_max may be 0 and any value in (0, 1); mix_ratio and the floor may be 0 or 1; the model's batch
+    size and hold-out period may be 1."""
     for over in (
         {"relabel.log_ratio_max": "0"},
+        {"relabel.model_batch_size": "1", "relabel.model_holdout_every": "1"},
         {"relabel.log_ratio_max": "0.5"},
         {"relabel.mix_ratio": "1", "relabel.rho_d_floor_init": "1"},
         {"relabel.mix_ratio": "0", "relabel.rho_d_floor_init": "0", "relabel.log_ratio_min": "-0.1"},
@@ -1031,10 +1034,15 @@ def test_meta_batch_fields_on_every_path():
     """Whatever path ``sample`` takes (no selection, nothing mixed at mix_ratio 0, one mixed row per slot, a single
     receiving slot) the meta-batch holds the requested task ids and their tasks; the bootstrap is float32 and
     given exactly for the mixed rows, and with nothing mixed no target is computed (PEARL's batch)."""
+
+    def pearls(s, ids, seed):
+        return standard_batches(s.ctx, ids, np.random.default_rng(seed))
+
     lone = _trainer("drat")
     lone.rl_buffer.clear(np.arange(1, len(lone.split.train)))
     batch, _ = lone.relabeler.sample(np.array([0, 0]), np.random.default_rng(0), 0)
     assert np.array_equal(batch.task_ids, [0, 0])
+    np.testing.assert_array_equal(batch.context.obs, pearls(lone.relabeler, np.array([0, 0]), 0)[1].obs)
 
     none = _trainer("drat", **{"relabel.mix_ratio": "0", "reward.rl": "dense"})
     ids = np.array([0, 1, 2, 3])
@@ -1042,6 +1050,10 @@ def test_meta_batch_fields_on_every_path():
     assert none.relabeler.selection is not None and info["relabel/n_transferred"] > 0
     assert np.array_equal(batch.task_ids, ids) and np.array_equal(batch.tasks, none.split.train[ids])
     assert batch.rl.bootstrap is None and info["relabel/transfer_share"] == 0.0
+    assert batch.relabeled.dtype == np.bool_ and not batch.relabeled.any()
+    rl, context = pearls(none.relabeler, ids, 0)
+    np.testing.assert_array_equal(batch.rl.obs, rl.obs)
+    np.testing.assert_array_equal(batch.context.obs, context.obs)
     assert math.isnan(info["relabel/rho_pi_mean"]) and none.relabeler.var_count == 0
 
     over = {"relabel.mix_ratio": "0.125", "reward.rl": "dense", "relabel.select_every": "1000"}  # 1 row of 8
@@ -1056,3 +1068,34 @@ def test_meta_batch_fields_on_every_path():
     t = int(s.selection.target[0])
     batch, _ = s.sample(np.array([t]), np.random.default_rng(1), 0)  # a single receiving slot
     assert np.array_equal(batch.task_ids, [t]) and np.isfinite(batch.rl.bootstrap[0, 0])
+
+
+def test_a_strategy_without_an_agent_falls_back_to_discount_099_and_scale_1():
+    """The context's agent is optional (AIR needs none): without one the returns use gamma 0.99 and scale 1."""
+    import dataclasses
+
+    tr = _trainer("air", **{"agent.discount": "0.9", "agent.reward_scale": "3"})
+    ctx = dataclasses.replace(tr.relabeler.ctx, agent=None)
+    s = drat_mod.AIRTransfer(tr.relabeler.cfg, ctx)
+    assert (s.gamma, s.reward_scale) == (0.99, 1.0)
+    assert (tr.relabeler.gamma, tr.relabeler.reward_scale) == (0.9, 3.0)
+
+
+def test_the_dynamics_model_is_initialised_from_the_strategys_stream():
+    """The model's weights come from a generator seeded with the strategy's first draw ``integers(2**62)``, whatever
+    the global torch RNG; it lives on the context's device and steps with the configured learning rate."""
+    import dataclasses
+
+    from metarelabel.models.dynamics import TaskDynamicsNet
+
+    tr = _trainer("drat", **{"relabel.model_hidden": "(12,)", "relabel.model_lr": "0.003"})
+    ctx = dataclasses.replace(tr.relabeler.ctx, rng=np.random.default_rng(7))
+    torch.manual_seed(0)
+    s = drat_mod.DoublyRobustTransfer(tr.relabeler.cfg, ctx)
+    seed = int(np.random.default_rng(7).integers(2**62))
+    torch.manual_seed(1)
+    fam = tr.family
+    want = TaskDynamicsNet(len(tr.split.train), fam.obs_dim, fam.action_dim, (12,), torch.Generator().manual_seed(seed))
+    for p, q in zip(s.model.net.parameters(), want.parameters(), strict=True):
+        torch.testing.assert_close(p, q)
+    assert s.model.device == ctx.device and s.model.optim.param_groups[0]["lr"] == 0.003
