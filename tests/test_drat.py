@@ -565,7 +565,11 @@ def test_bad_settings_name_the_setting_and_value(over, message):
 
 
 def test_the_configs_own_checks_of_choices():
-    """The config layer refuses unknown choices first; the strategy config's own check says the same."""
+    """The config layer refuses unknown choices first; the strategy config's own check says the same, and takes
+    every documented choice."""
+    for selection in ("auto", "air", "top_return"):
+        for behaviour in ("stored", "current"):
+            drat_mod.DRaTConfig(selection=selection, behaviour=behaviour).check()
     with pytest.raises(ConfigError, match=r"^selection: must be auto, air or top_return, got 'best'$"):
         drat_mod.DRaTConfig(selection="best").check()  # type: ignore[arg-type]
     with pytest.raises(ConfigError, match=r"^behaviour: must be stored or current, got 'x'$"):
@@ -833,15 +837,15 @@ def test_rewards_under_covers_every_task_chunk_with_the_steps_and_the_kind():
     np.testing.assert_array_equal(got, want.astype(np.float32))
 
 
-def _as_episodes(batch, valid, kinds) -> Episodes:
+def _as_episodes(batch, valid, kinds, rewards=None) -> Episodes:
     """Stored episodes (``sample_episodes``' padded rows) back as collected episodes with the given valid prefix,
-    zero rewards, cut by the time limit at their last valid step."""
+    the given rewards (default zero), cut by the time limit at their last valid step."""
     last = np.arange(valid.shape[1])[None, :] == valid.sum(1)[:, None] - 1
     return Episodes(
         obs=batch.obs,
         action=batch.action,
         pre_tanh=batch.pre_tanh,
-        rewards={k: np.zeros(valid.shape, np.float32) for k in kinds},
+        rewards=rewards or {k: np.zeros(valid.shape, np.float32) for k in kinds},
         next_obs=batch.next_obs,
         terminated=np.zeros(valid.shape, bool),
         truncated=last,
@@ -1099,3 +1103,26 @@ def test_the_dynamics_model_is_initialised_from_the_strategys_stream():
     for p, q in zip(s.model.net.parameters(), want.parameters(), strict=True):
         torch.testing.assert_close(p, q)
     assert s.model.device == ctx.device and s.model.optim.param_groups[0]["lr"] == 0.003
+
+
+def test_value_error_reference_is_a_receiving_tasks_own_scaled_return():
+    """The Monte-Carlo reference of the value-error diagnostic: for every task receiving trajectories, the scaled
+    discounted return (RL reward kind, here sparse) of one of its own episodes in the encoder buffer, which here
+    holds a single episode per task with known rewards; NaN for the other tasks."""
+    tr = _trainer("drat", **{"reward.rl": "sparse", "agent.discount": "0.9", "agent.reward_scale": "3"})
+    s = tr.relabeler
+    enc = s.ctx.encoder
+    n = len(tr.split.train)
+    eps, valid = enc.sample_episodes(np.arange(n), np.random.default_rng(0), "dense", max_len=tr.family.horizon)
+    valid = valid & (np.arange(valid.shape[1])[None, :] < np.array([20, 13, 7, 17])[:, None])
+    rng = np.random.default_rng(1)
+    rewards = {k: rng.normal(size=valid.shape).astype(np.float32) for k in enc.reward_kinds}
+    enc.clear(np.arange(n))
+    enc.add(np.arange(n), _as_episodes(eps, valid, enc.reward_kinds, rewards))
+    s.sample(np.arange(n), np.random.default_rng(2), 0)
+    sel = s.selection
+    want = np.full(n, np.nan)
+    recv = np.unique(sel.target)
+    disc = 0.9 ** np.arange(valid.shape[1])
+    want[recv] = 3.0 * (rewards["sparse"].astype(np.float64) * valid * disc).sum(1)[recv]
+    np.testing.assert_allclose(sel.mc, want, rtol=1e-6)
