@@ -858,7 +858,8 @@ def _as_episodes(batch, valid, kinds, rewards=None) -> Episodes:
 def test_selection_takes_every_task_with_a_whole_episode_and_pads_to_the_horizon(monkeypatch):
     """Candidates come from every task holding at least one whole episode (here tasks 1 and 3 with one episode
     each), two such tasks are enough for a selection, and the trajectories are padded to the family's horizon
-    (here set above the stored episodes' length: the valid steps are the episodes' prefix)."""
+    (here set above the stored episodes' length: the valid steps are the episodes' prefix, the padding has zero
+    reward)."""
     tr = _trainer("air", **{"reward.rl": "dense"})
     s = tr.relabeler
     rl = s.ctx.rl
@@ -875,6 +876,7 @@ def test_selection_takes_every_task_with_a_whole_episode_and_pads_to_the_horizon
     assert sorted(sel.source.tolist()) == [1, 3] and (sel.target != sel.source).all()
     assert sel.valid.shape == (2, length + 5) and sel.batch.obs.shape[1] == length + 5
     assert [int(sel.valid[m].sum()) for m in range(2)] == [int(n_valid[[1, 3].index(k)]) for k in sel.source]
+    assert (sel.batch.reward[~sel.valid] == 0).all()  # padded steps carry no reward
 
 
 def test_top_return_selection_reads_the_rl_batchs_reward_kind():
