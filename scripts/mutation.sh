@@ -51,6 +51,8 @@ write_setup_cfg() {
     echo "source_paths = src/"
     echo "only_mutate = src/metarelabel/$file"
     printf 'pytest_add_cli_args =\n    -q\n    -p\n    no:cacheprovider\n    -m\n    not slow\n'
+    # the test files read the example configs (tests/test_presets.py: the sweep specs)
+    printf 'also_copy =\n    examples/\n'
     echo "pytest_add_cli_args_test_selection ="
     for t in $tests; do echo "    $t"; done
     # a mutant's run is stopped after (its tests' clean time + 10 s) x 30 of wall time (the machine is shared);

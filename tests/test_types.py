@@ -104,3 +104,20 @@ def test_context_tensor_layout_and_stored_fields():
     z = np.zeros((2, 3))
     ep = Episodes(z, z, z, {"dense": z}, z, v, v, z, v, v)
     assert ep.n == 2 and ep.lengths.tolist() == [2, 1]
+
+
+def test_device_transfer_goes_to_the_given_device_and_keeps_each_optional_field():
+    """``torch.device("meta")`` stands in for an accelerator on a CPU-only machine: every tensor must land on the
+    device asked for. Optional fields are independent: a missing weight does not drop a given bootstrap."""
+    rng = np.random.default_rng(4)
+    meta = torch.device("meta")
+    tr = transitions(rng, optional=True)
+    part = Transitions(**{**vars(tr), "weight": None, "history": None})
+    tt = part.to_torch(meta)
+    assert tt.weight is None and tt.history is None and tt.bootstrap is not None
+    assert all(getattr(tt, k).device == meta for k in ("obs", "reward", "bootstrap", "pre_tanh"))
+    np.testing.assert_array_equal(part.to_torch(torch.device("cpu")).bootstrap.numpy(), tr.bootstrap.astype(np.float32))
+    mb = MetaBatch(np.array([1]), np.zeros((1, 2)), np.array([False]), transitions(rng, t=1), transitions(rng, t=1))
+    tb = mb.to_torch(meta)
+    tensors = [tb.task_ids, tb.tasks, tb.relabeled, tb.rl.obs, tb.rl.action, tb.context.obs, tb.context.reward]
+    assert all(t.device == meta for t in tensors)
