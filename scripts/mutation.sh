@@ -29,7 +29,7 @@ MODULES=(
   "replay|data/replay.py|tests/test_oracle_replay.py tests/test_replay.py"
   "types|data/types.py|tests/test_types.py tests/test_oracle_replay.py tests/test_replay.py tests/test_agent.py"
   "collect|collect.py|tests/test_oracle_collection.py tests/test_collection.py"
-  "validate|config/validate.py|tests/test_config_cli.py tests/test_presets.py"
+  "validate|config/validate.py|tests/test_validate.py tests/test_presets.py tests/test_config_cli.py::test_overrides_are_typed tests/test_config_cli.py::test_bad_overrides_raise_clear_errors tests/test_config_cli.py::test_cli_bad_input_exits_2 tests/test_config_cli.py::test_config_round_trip_and_help"
   "sac_losses|agents/sac_losses.py|tests/test_mier.py"
   "drat|relabel/drat.py|tests/test_drat.py"
   "dynamics|models/dynamics.py|tests/test_drat.py"
