@@ -7,6 +7,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 import torch
+from torch import nn
 
 from metarelabel.agents.base import Action
 from metarelabel.agents.losses import FlatBatch
@@ -193,6 +194,137 @@ def test_learned_initial_context_gets_a_meta_gradient_and_fixed_one_does_not():
     loss.backward()
     assert learned.context_model.phi0.grad is not None and learned.context_model.phi0.grad.abs().sum() > 0
     np.testing.assert_array_equal(fixed.context_model.phi0.numpy(), 0.0)
+
+
+def np_params(m: ContextModel) -> tuple[list[tuple[np.ndarray, np.ndarray]], np.ndarray, np.ndarray]:
+    layers = [(lin.weight.detach().numpy(), lin.bias.detach().numpy()) for lin in m.layers]
+    return layers, m.max_logvar.detach().numpy(), m.min_logvar.detach().numpy()
+
+
+def np_forward(m: ContextModel, obs: np.ndarray, act: np.ndarray, phi: np.ndarray | None):
+    """The model in NumPy: ``[s, a, phi]`` with phi tiled over the rows, leaky ReLU of slope 0.2, soft bounds."""
+    layers, mx, mn = np_params(m)
+    parts = [obs, act] + ([np.repeat(phi[:, None, :], obs.shape[1], 1)] if m.context_dim else [])
+    x = np.concatenate(parts, -1)
+    for w, b in layers[:-1]:
+        z = x @ w.T + b
+        x = np.where(z > 0, z, 0.2 * z)
+    out = x @ layers[-1][0].T + layers[-1][1]
+    d = m.out_dim
+    return out[..., :d], np_soft_bound(out[..., d:], mx, mn)
+
+
+def np_nll(m: ContextModel, b: ModelBatch, phi: np.ndarray | None) -> np.ndarray:
+    """``[T]`` per-task loss: each head's mean over its dimensions and the (valid) rows, heads summed."""
+    obs, act, rew, nxt = (x.numpy() for x in (b.obs, b.action, b.reward, b.next_obs))
+    mu, lv = np_forward(m, obs, act, phi)
+    y = np.concatenate(([rew[..., None]] if m.predict_reward else []) + ([nxt - obs] if m.predict_state else []), -1)
+    per = (mu - y) ** 2 * np.exp(-lv) + lv
+    w = np.ones(obs.shape[:2]) if b.mask is None else b.mask.numpy()
+    total, start = np.zeros(obs.shape[0]), 0
+    for size in m.heads:
+        total += (per[..., start : start + size].mean(-1) * w).sum(1) / w.sum(1)
+        start += size
+    return total
+
+
+def np_penalty(m: ContextModel, weight: float) -> float:
+    _, mx, mn = np_params(m)
+    return weight * (mx.sum() - mn.sum())
+
+
+def np_step(m: ContextModel, b: ModelBatch, phi: np.ndarray, lr: float) -> np.ndarray:
+    """One unclipped inner step with each task's gradient in phi by central finite differences of the NumPy loss."""
+    grad, eps = np.zeros_like(phi), 1e-6
+    for j in range(phi.shape[1]):
+        up, down = phi.copy(), phi.copy()
+        up[:, j] += eps
+        down[:, j] -= eps
+        grad[:, j] = (np_nll(m, b, up) - np_nll(m, b, down)) / (2 * eps)  # task t's loss depends on phi[t] only
+    return phi - lr * grad
+
+
+def scrambled(m: nn.Module, seed: int) -> nn.Module:
+    """``m`` in float64 with random biases and log-variance bounds (zero biases and equal bounds hide mistakes)."""
+    m = m.double()
+    g = torch.Generator().manual_seed(seed)
+    with torch.no_grad():
+        for name, p in m.named_parameters():
+            if name.endswith("bias"):
+                p.copy_(0.5 * torch.randn(p.shape, generator=g, dtype=p.dtype))
+            elif name.endswith("max_logvar"):
+                p.copy_(torch.rand(p.shape, generator=g, dtype=p.dtype))
+            elif name.endswith("min_logvar"):
+                p.copy_(-3.0 - torch.rand(p.shape, generator=g, dtype=p.dtype))
+    return m
+
+
+def test_context_model_forward_and_loss_match_numpy_and_refuse_bad_use():
+    m = scrambled(ContextModel(2, 1, 3, (6, 4), generator=torch.Generator().manual_seed(0)), seed=1)
+    b = batch64(2, 7, 2, 1, seed=3)
+    phi = np.array([[0.3, -1.0, 0.5], [-0.2, 0.8, 1.5]])
+    mu, lv = np_forward(m, b.obs.numpy(), b.action.numpy(), phi)
+    got_mu, got_lv = m(b.obs, b.action, torch.tensor(phi))
+    with torch.no_grad():
+        pre = m.layers[0](torch.cat([b.obs, b.action, torch.tensor(phi)[:, None].expand(2, 7, 3)], -1))
+    assert (pre < 0).any() and (pre > 0).any(), "both parts of the leaky ReLU are used"
+    np.testing.assert_allclose(got_mu.detach().numpy(), mu, rtol=1e-10, atol=1e-12)
+    np.testing.assert_allclose(got_lv.detach().numpy(), lv, rtol=1e-10, atol=1e-12)
+    np.testing.assert_allclose(m.nll(b, torch.tensor(phi)).detach().numpy(), np_nll(m, b, phi), rtol=1e-10)
+    # a fixed phi0 by default: a zero buffer, not a parameter
+    assert "phi0" in dict(m.named_buffers()) and "phi0" not in dict(m.named_parameters())
+    with pytest.raises(ValueError, match="^a ContextModel predicts the reward, the state change or both$"):
+        ContextModel(2, 1, 3, (4,), predict_reward=False, predict_state=False)
+    with pytest.raises(ValueError, match="^this model takes a context phi$"):
+        m(b.obs, b.action)
+
+
+def test_gaussian_nll_splits_any_number_of_heads():
+    rng = np.random.default_rng(4)
+    mean, lv, y = (rng.normal(size=(2, 4, 6)) for _ in range(3))
+    per = (mean - y) ** 2 * np.exp(-lv) + lv
+    expected = per[..., 0:2].mean((1, 2)) + per[..., 2:3].mean((1, 2)) + per[..., 3:6].mean((1, 2))
+    got = gaussian_nll(*(torch.tensor(x) for x in (mean, lv, y)), (2, 1, 3))
+    np.testing.assert_allclose(got.numpy(), expected, rtol=1e-12)
+
+
+@pytest.mark.parametrize("joint", [True, False])
+def test_mier_model_loss_meta_loss_and_adapt_match_numpy(joint):
+    """The model's NLL (both models' in the separate mode), the meta-loss with its bound penalties and diagnostics
+    after one inner step computed in NumPy, and ``adapt`` from a given phi (none or one step)."""
+    model = scrambled(MierModel(2, 1, 2, (5,), joint=joint, generator=torch.Generator().manual_seed(2)), seed=5)
+    assert model.joint is joint and model.context_dim == 2
+    cm, sm = model.context_model, model.state_model
+    assert (sm is None) is joint and cm.heads == ((1, 2) if joint else (1,))
+    adapt, evaluate = batch64(2, 6, 2, 1, seed=6), batch64(2, 6, 2, 1, seed=7)
+    phi = np.array([[0.4, -0.3], [1.0, 0.2]])
+    state = np.zeros(2) if sm is None else np_nll(sm, evaluate, None)
+    np.testing.assert_allclose(
+        model.nll(evaluate, torch.tensor(phi)).detach().numpy(), np_nll(cm, evaluate, phi) + state, rtol=1e-10
+    )
+    # no step: the given phi (not phi0) comes back, and its loss is the loss before any step
+    same, loss0 = cm.adapt(adapt, [], 1e6, torch.tensor(phi))
+    np.testing.assert_allclose(same.numpy(), phi)
+    np.testing.assert_allclose(loss0.numpy(), np_nll(cm, adapt, phi), rtol=1e-10)
+    np.testing.assert_allclose(model.adapt(adapt, [], 1e6, torch.tensor(phi)).numpy(), phi)
+    np.testing.assert_allclose(
+        model.adapt(adapt, [0.3], 1e6, torch.tensor(phi)).numpy(), np_step(cm, adapt, phi, 0.3), rtol=1e-6
+    )
+    # the meta-loss: one inner step from phi0 = 0 on `adapt`, the NLL on `evaluate`, the bound penalties
+    phi1 = np_step(cm, adapt, np.zeros((2, 2)), 0.3)
+    loss, phi_t, info = model.meta_loss(adapt, evaluate, [0.3], 1e6, 0.25)
+    np.testing.assert_allclose(phi_t.numpy(), phi1, rtol=1e-6)
+    post = np_nll(cm, evaluate, phi1).mean()
+    expected = post + np_penalty(cm, 0.25)
+    keys = {"train/model_loss_pre_adapt", "train/model_loss_post_adapt"}
+    if sm is not None:
+        expected += np_nll(sm, evaluate, None).mean() + np_penalty(sm, 0.25)
+        keys.add("train/state_model_loss")
+        assert float(info["train/state_model_loss"]) == pytest.approx(np_nll(sm, evaluate, None).mean(), rel=1e-9)
+    assert set(info) == keys
+    assert float(loss.detach()) == pytest.approx(expected, rel=1e-7)
+    assert float(info["train/model_loss_pre_adapt"]) == pytest.approx(np_nll(cm, adapt, np.zeros((2, 2))).mean())
+    assert float(info["train/model_loss_post_adapt"]) == pytest.approx(post, rel=1e-7)
 
 
 # --------------------------------------------------------------------------------------------- SAC
