@@ -4,18 +4,20 @@ identifies a held-out task and a short end-to-end run."""
 
 from __future__ import annotations
 
+import copy
+
 import numpy as np
 import pytest
 import torch
 from torch import nn
 
 from metarelabel.agents.base import Action
-from metarelabel.agents.losses import FlatBatch
+from metarelabel.agents.losses import FlatBatch, flatten
 from metarelabel.agents.mier import MierAgent, MierConfig
 from metarelabel.agents.networks import EnsembleMLP, TanhGaussianPolicy
 from metarelabel.agents.sac_losses import policy_loss, temperature_loss, twin_q_loss, twin_q_target
 from metarelabel.config.schema import ConfigError
-from metarelabel.data.types import TorchTransitions
+from metarelabel.data.types import TorchMetaBatch, TorchTransitions
 from metarelabel.models.mier_model import (
     ContextModel,
     MierModel,
@@ -517,6 +519,182 @@ def test_mier_config_rejects_bad_values():
         MierConfig(fast_adapt_lr=0.0).check()
     with pytest.raises(ConfigError, match="model_hidden"):
         MierConfig(model_hidden=()).check()
+
+
+def test_mier_config_names_each_bad_setting_and_accepts_the_edges():
+    MierConfig().check()
+    MierConfig(fast_adapt_steps=0, logvar_bound_weight=0.0, discount=0.0, soft_target_tau=1.0).check()
+    MierConfig(discount=1.0, model_hidden=(1,), init="fan_in").check()
+    for name in ("context_dim", "fast_adapt_lr", "inner_grad_clip", "model_lr", "outer_grad_clip", "net_size",
+                 "n_layers", "policy_lr", "qf_lr", "alpha_lr", "rl_reward_scale"):  # fmt: skip
+        with pytest.raises(ConfigError, match=rf"^{name}: must be > 0, got 0$"):
+            MierConfig(**{name: 0}).check()
+    for name in ("fast_adapt_steps", "logvar_bound_weight"):
+        with pytest.raises(ConfigError, match=rf"^{name}: must be >= 0, got -1$"):
+            MierConfig(**{name: -1}).check()
+    for bad in (-0.1, 1.5):
+        with pytest.raises(ConfigError, match=rf"^discount: must be in \[0, 1\], got {bad}$"):
+            MierConfig(discount=bad).check()
+    with pytest.raises(ConfigError, match="^model_hidden: needs at least one hidden layer$"):
+        MierConfig(model_hidden=()).check()
+    with pytest.raises(ConfigError, match=r"^model_hidden\[1\]: must be > 0, got 0$"):
+        MierConfig(model_hidden=(4, 0)).check()
+    for bad in (0.0, 1.5):
+        with pytest.raises(ConfigError, match=rf"^soft_target_tau: must be in \(0, 1\], got {bad}$"):
+            MierConfig(soft_target_tau=bad).check()
+    with pytest.raises(ConfigError, match="^init: must be 'rlkit' or 'fan_in', got 'xavier'$"):
+        MierConfig(init="xavier").check()  # type: ignore[arg-type]
+
+
+AGENT_LRS = {"model_lr": 2e-3, "qf_lr": 5e-3, "policy_lr": 7e-4, "alpha_lr": 4e-2}
+
+
+def adam_first_step(p0: torch.Tensor, grad: torch.Tensor, lr: float) -> torch.Tensor:
+    """Adam's first step in closed form: the bias-corrected moments are ``g`` and ``g^2``."""
+    return p0 - lr * grad / (grad.abs() + 1e-8)
+
+
+@pytest.mark.parametrize("joint", [True, False])
+def test_agent_builds_its_networks_from_the_config_and_the_generator(joint):
+    cfg = MierConfig(context_dim=2, model_hidden=(6, 5), joint_model=joint, learn_initial_context=not joint,
+                     net_size=4, n_layers=2, init="fan_in", **AGENT_LRS)  # fmt: skip
+    torch.manual_seed(123)
+    agent = MierAgent(3, 2, cfg, torch.device("cpu"), torch.Generator().manual_seed(9))
+    torch.manual_seed(456)  # the global RNG plays no part
+    g = torch.Generator().manual_seed(9)
+    model = MierModel(3, 2, 2, (6, 5), joint=joint, learn_initial_context=not joint, generator=g)
+    policy = TanhGaussianPolicy(5, 2, [4, 4], g, init="fan_in")
+    qf = EnsembleMLP(2, 7, 1, [4, 4], g, init="fan_in")
+    for mine, ref in ((agent.model, model), (agent.policy, policy), (agent.qf, qf), (agent.target_qf, qf)):
+        a, b = mine.state_dict(), ref.state_dict()
+        assert a.keys() == b.keys() and all(torch.equal(a[k], b[k]) for k in a)
+    assert (agent.model.state_model is None) is joint
+    assert ("context_model.phi0" in dict(agent.model.named_parameters())) is (not joint)
+    assert (agent.obs_dim, agent.action_dim, agent.latent_dim, agent.device) == (3, 2, 2, torch.device("cpu"))
+    # the target is a copy with its own frozen tensors; log alpha starts at 0 (alpha = 1)
+    assert all(not p.requires_grad for p in agent.target_qf.parameters())
+    assert all(p.requires_grad for p in agent.qf.parameters())
+    assert not {id(p) for p in agent.target_qf.parameters()} & {id(p) for p in agent.qf.parameters()}
+    assert agent.log_alpha.shape == () and float(agent.log_alpha.detach()) == 0.0 and agent.log_alpha.requires_grad
+    # the optimizers: the model's parameters at model_lr; the critics, the policy and log alpha at their own rates
+    (mg,) = agent.model_optim.param_groups
+    assert mg["lr"] == 2e-3 and [id(p) for p in mg["params"]] == [id(p) for p in agent.model.parameters()]
+    groups = agent.sac_optim.param_groups
+    assert [gr["lr"] for gr in groups] == [5e-3, 7e-4, 4e-2]
+    for gr, mod in zip(
+        groups, ([*agent.qf.parameters()], [*agent.policy.parameters()], [agent.log_alpha]), strict=True
+    ):
+        assert [id(p) for p in gr["params"]] == [id(p) for p in mod]
+
+
+def agent_and_batch(**kw):
+    agent = tiny_agent(**{**AGENT_LRS, **kw})
+    with torch.no_grad():  # a target that differs from the critic
+        for p in agent.target_qf.parameters():
+            p.add_(0.05)
+    _, batch, _ = relabel_setup(joint=True)
+    g = torch.Generator().manual_seed(11)
+    other = TorchTransitions(**{k: v + 0.3 * torch.randn(v.shape, generator=g) for k, v in batch.__dict__.items()
+                                if v is not None})  # fmt: skip
+    return agent, batch, other
+
+
+def test_sac_update_steps_each_network_on_its_own_loss_with_its_learning_rate():
+    """Every gradient after the SAC step is the gradient of its own loss (critics: the critic loss; policy: the
+    actor loss; log alpha: the temperature loss), drawn with the given generator, and every parameter took Adam's
+    first step at its group's rate."""
+    agent, batch, _ = agent_and_batch(rl_reward_scale=2.0, discount=0.8, target_entropy=-0.5)
+    ref = copy.deepcopy(agent)
+    phi = torch.randn(2, 2, generator=torch.Generator().manual_seed(5))
+    fb = flatten(batch, phi)
+    g = torch.Generator().manual_seed(3)
+    with torch.no_grad():  # the critics' target by hand, next actions drawn first
+        nxt = ref.policy(torch.cat([fb.next_obs, fb.z], -1), generator=g)
+        qn = ref.target_qf(torch.cat([fb.next_obs, fb.z, nxt.action], -1)).squeeze(-1)
+        y = 2.0 * fb.reward + (1 - fb.terminated) * 0.8 * (qn.min(0).values - nxt.log_prob)  # alpha = 1
+    q = ref.qf(torch.cat([fb.obs, fb.z, fb.action], -1)).squeeze(-1)
+    q_grads = torch.autograd.grad((0.5 * (q - y).pow(2).mean(-1)).sum(), list(ref.qf.parameters()))
+    out = ref.policy(torch.cat([fb.obs, fb.z], -1), generator=g)
+    qa = ref.qf(torch.cat([fb.obs, fb.z, out.action], -1)).squeeze(-1).min(0).values
+    pi_grads = torch.autograd.grad((out.log_prob - qa).mean(), list(ref.policy.parameters()))
+    a_grad = -(out.log_prob.detach() - 0.5).mean()  # d/d log_alpha of -mean(log_alpha (log_pi + target_entropy))
+    torch.manual_seed(77)  # the global RNG plays no part
+    info = agent.sac_update(batch, phi, generator=torch.Generator().manual_seed(3))
+    assert float(info["train/log_pi"]) == pytest.approx(float(out.log_prob.detach().mean()), rel=1e-5)
+    for mod, grads, lr in ((agent.qf, q_grads, 5e-3), (agent.policy, pi_grads, 7e-4)):
+        before = ref.qf if mod is agent.qf else ref.policy
+        for p, p0, gr in zip(mod.parameters(), before.parameters(), grads, strict=True):
+            torch.testing.assert_close(p.grad, gr, rtol=1e-4, atol=1e-7)
+            torch.testing.assert_close(p.detach(), adam_first_step(p0.detach(), gr, lr), rtol=1e-5, atol=1e-7)
+    assert float(agent.log_alpha.grad) == pytest.approx(float(a_grad), rel=1e-5)
+    assert float(agent.log_alpha.detach()) == pytest.approx(
+        float(adam_first_step(torch.tensor(0.0), a_grad, 4e-2)), rel=1e-5
+    )
+
+
+def test_model_update_clips_each_tensors_meta_gradient_and_update_reports_phi_norm():
+    agent, context, rl = agent_and_batch(fast_adapt_lr=0.05, fast_adapt_steps=3, inner_grad_clip=0.5,
+                                         outer_grad_clip=0.5, logvar_bound_weight=0.1)  # fmt: skip
+    ref = copy.deepcopy(agent)
+    lrs = [0.05] * 3
+    adapt_b = ModelBatch(context.obs, context.action, context.reward, context.next_obs)
+    eval_b = ModelBatch(rl.obs, rl.action, rl.reward, rl.next_obs)
+    loss, phi_t, _ = ref.model.meta_loss(adapt_b, eval_b, lrs, 0.5, 0.1)
+    raw = torch.autograd.grad(loss, list(ref.model.parameters()))
+    norms = [float(gr.norm()) for gr in raw]
+    assert max(norms) > 0.5 > min(norms), "some tensors are clipped, some are not"
+    clipped = [gr * min(1.0, 0.5 / n) for gr, n in zip(raw, norms, strict=True)]
+    mb = TorchMetaBatch(torch.arange(2), torch.zeros(2, 1), torch.zeros(2, dtype=torch.bool), rl=rl, context=context)
+    info = agent.update(mb, generator=torch.Generator().manual_seed(4))
+    assert float(info["train/model_loss"]) == pytest.approx(float(loss.detach()), rel=1e-6)
+    assert "phi_t" not in info
+    assert float(info["train/phi_norm"]) == pytest.approx(float(phi_t.norm(dim=-1).mean()), rel=1e-6)
+    params = zip(agent.model.parameters(), ref.model.parameters(), clipped, strict=True)
+    for p, p0, gr in params:
+        torch.testing.assert_close(p.grad, gr, rtol=1e-4, atol=1e-9)
+        torch.testing.assert_close(p.detach(), adam_first_step(p0.detach(), gr, 2e-3), rtol=1e-5, atol=1e-7)
+    # the SAC step of `update` draws from the given generator: a second agent with another global RNG agrees
+    twin = copy.deepcopy(ref)
+    torch.manual_seed(1)
+    twin.update(mb, generator=torch.Generator().manual_seed(4))
+    torch.manual_seed(2)
+    again = copy.deepcopy(ref)
+    again.update(mb, generator=torch.Generator().manual_seed(4))
+    for a, b in zip(twin.policy.parameters(), again.policy.parameters(), strict=True):
+        torch.testing.assert_close(a, b, rtol=0, atol=0)
+    # the SAC step read phi_T: the critics' parameters after the step match those of sac_update on ref's phi_T
+    ref.model_update(context, rl)
+    ref.sac_update(rl, phi_t, torch.Generator().manual_seed(4))
+    for a, b in zip(agent.qf.parameters(), ref.qf.parameters(), strict=True):
+        torch.testing.assert_close(a, b)
+
+
+def test_infer_masks_padded_rows_and_online_belief_starts_at_the_prior():
+    agent = tiny_agent(fast_adapt_lr=0.2, fast_adapt_steps=3, inner_grad_clip=0.3)
+    _, batch, _ = relabel_setup(joint=True)
+    mask = torch.tensor([[1.0, 1.0, 1.0, 0.0, 0.0], [0.0, 0.0, 1.0, 1.0, 1.0]])
+    keep = torch.tensor([[0, 1, 2], [2, 3, 4]])
+
+    def rows(x):
+        return torch.stack([x[t, keep[t]] for t in range(2)])
+
+    valid = ModelBatch(rows(batch.obs), rows(batch.action), rows(batch.reward), rows(batch.next_obs))
+    phi = agent.infer(batch, mask).sample()
+    torch.testing.assert_close(phi, agent.model.adapt(valid, [0.2] * 3, 0.3))
+    assert not torch.allclose(phi, agent.infer(batch).sample())
+    belief = agent.online_belief(3)
+    torch.testing.assert_close(belief.current().sample(), torch.zeros(3, 2))
+    belief.observe(batch, mask.bool())
+    torch.testing.assert_close(belief.current().sample(), phi)
+
+
+def test_log_prob_is_the_density_of_the_acted_action_for_batched_inputs():
+    agent = tiny_agent()
+    g = torch.Generator().manual_seed(2)
+    obs, z = torch.randn(4, 3, 3, generator=g), torch.randn(4, 3, 2, generator=g)
+    act = agent.act(obs.reshape(12, 3), z.reshape(12, 2), generator=g)
+    lp = agent.log_prob(obs, z, act.pre_tanh.reshape(4, 3, 2))
+    torch.testing.assert_close(lp, act.log_prob.reshape(4, 3))
 
 
 # --------------------------------------------------------------------------------------------- learning
