@@ -151,6 +151,10 @@ def test_one_inner_step_equals_a_hand_computed_gradient_step_on_phi(clip):
 def test_clip_per_task_rescales_only_rows_above_the_norm():
     g = torch.tensor([[3.0, 4.0], [0.3, 0.4], [0.0, 0.0]])
     np.testing.assert_allclose(clip_per_task(g, 1.0).numpy(), [[0.6, 0.8], [0.3, 0.4], [0.0, 0.0]], rtol=1e-6)
+    # norms below 1 above a smaller bound are rescaled too (to 0.1 here), and rows below it are kept
+    small = torch.tensor([[0.3, 0.4], [3e-3, 4e-3], [0.0, 0.05]], dtype=torch.float64)
+    np.testing.assert_allclose(clip_per_task(small, 0.1).numpy(), [[0.06, 0.08], [3e-3, 4e-3], [0.0, 0.05]], rtol=1e-12)
+    np.testing.assert_allclose(clip_per_task(small, 1e-3).numpy()[1], [6e-4, 8e-4], rtol=1e-12)
 
 
 # --------------------------------------------------------------------------------------------- meta-gradient
