@@ -76,9 +76,13 @@ if [[ "${1:-}" == "--survivors" ]]; then
       IFS='|' read -r n file tests <<<"$row"
       if [[ $n == "$name" ]]; then write_setup_cfg "$dir" "$file" "$tests"; fi
     done
+    mutated=$(sed -n 's/^only_mutate = //p' "$dir/setup.cfg")
     for d in "$dir" "$dir/mutants"; do
       rm -rf "$d/tests" && cp -r tests "$d/" && rm -f "$d/tests/test_mutants.py"
       find "$d/tests" -name __pycache__ -prune -exec rm -rf {} +
+      # the other source files as they are now (the tests may use code added since the first run); the mutated
+      # file keeps the first run's mutants
+      (cd src && find . -name '*.py' ! -path "./${mutated#src/}" -exec cp --parents {} "$d/src/" \;)
     done
     start=$(date +%s)
     # shellcheck disable=SC2086
