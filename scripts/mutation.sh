@@ -64,14 +64,14 @@ write_setup_cfg() {
   cp "$dir/setup.cfg" "$dir/mutants/setup.cfg" 2>/dev/null || true
 }
 
-# --survivors NAME...: rerun the survivors (and untested mutants) of an earlier run of these modules against the current tests
+# --survivors NAME...: rerun the survivors (and untested or unchecked mutants) of an earlier run of these modules against the current tests
 # (the tests are copied in again; mutmut re-collects which tests cover what for the changed test files)
 if [[ "${1:-}" == "--survivors" ]]; then
   shift
   for name in "$@"; do
     dir=$ROOT/.mutation/$name
     [[ -f $dir/results.txt ]] || { echo "$name: no earlier run in $dir"; continue; }
-    names=$(grep -E ': (survived|no tests)' "$dir/results.txt" | sed -E 's/: (survived|no tests)//')
+    names=$(grep -E ': (survived|no tests|not checked)' "$dir/results.txt" | sed -E 's/: (survived|no tests|not checked)//')
     for row in "${MODULES[@]}"; do
       IFS='|' read -r n file tests <<<"$row"
       if [[ $n == "$name" ]]; then write_setup_cfg "$dir" "$file" "$tests"; fi

@@ -90,7 +90,7 @@ def test_tasks_sampled_per_iteration_must_exist():
     refused(section(cfg, "collect", num_tasks_sample=8),
             r"^collect\.num_tasks_sample \(8\) exceeds env\.n_train_tasks \(7\)$")  # fmt: skip
     # no task count set: the family's own count applies later, no bound here
-    validate(section(section(base(), "env", n_train_tasks=None), "collect", num_tasks_sample=10**6))
+    validate(section(section(base(), "env", n_train_tasks=None), "collect", num_tasks_sample=MAX_INT))
 
 
 def test_names_must_be_non_empty_strings():
@@ -133,6 +133,7 @@ def test_leaves_walk_nested_sections_and_tuples():
     assert leaves["agent.encoder_hidden[0]"] == cfg.agent.encoder_hidden[0]
     assert leaves["agent.encoder_hidden[1]"] == cfg.agent.encoder_hidden[1]
     assert leaves["seed"] == cfg.seed and "env.family" in leaves and "collect" not in leaves
+    assert leaves["agent.latent_dim"] == cfg.agent.latent_dim  # the fields before a tuple are kept
 
 
 def test_algorithm_alias_and_section_types(monkeypatch):
@@ -195,3 +196,84 @@ def test_an_obvious_memory_excess_is_refused_naming_both_sizes(monkeypatch):
 def test_physical_memory_is_this_machines():
     total = V._physical_memory()
     assert total is not None and total > 2**28  # a POSIX machine with at least 256 MiB
+
+
+def test_the_encoder_buffer_check_adds_the_three_phases():
+    empty = {"num_initial_steps": 0, "num_steps_prior": 0, "num_steps_posterior": 0}
+    for pair in (("num_steps_prior", "num_steps_posterior"), ("num_initial_steps", "num_steps_prior")):
+        validate(section(base(), "collect", **{**empty, **dict.fromkeys(pair, 1)}))
+
+
+def test_wandb_needs_its_package(monkeypatch):
+    real = V.importlib.util.find_spec
+
+    def find_spec(installed: bool):
+        return lambda name: (object() if installed else None) if name == "wandb" else real(name)
+
+    for installed in (False, True):
+        monkeypatch.setattr(V.importlib.util, "find_spec", find_spec(installed))
+        validate(replace(base(), wandb=False))
+        if installed:
+            validate(replace(base(), wandb=True))
+        else:
+            refused(replace(base(), wandb=True),
+                    r"^wandb=true needs the wandb package: pip install 'metarelabel\[wandb\]'$")  # fmt: skip
+
+
+def test_every_missing_capability_and_every_reward_kind_is_named(monkeypatch):
+    family = V._check_family(base())
+    bare = type("Bare", (), {"capabilities": frozenset(), "reward_kinds": family.reward_kinds})()
+    monkeypatch.setattr(V, "_check_family", lambda cfg: bare)
+    both = r"^algo htr-ser needs what family point-robot does not provide: hindsight_task \(.*\); reward_fn \("
+    refused(base(algo="htr-ser"), both)
+    monkeypatch.undo()
+    refused(section(base(), "reward", rl="shaped"), r"^reward\.rl='shaped': point-robot has dense, sparse reward$")
+
+
+def test_a_section_without_its_own_check_is_accepted(monkeypatch):
+    """A plugin's section class need not define ``check``."""
+    from dataclasses import dataclass
+
+    @dataclass
+    class BareAgentConfig:
+        net_size: int = 8
+
+    real = V.get_algorithm("pearl")
+    attrs = {"name": "pearl", "agent_config": BareAgentConfig, "strategy_config": real.strategy_config}
+    fake = type("FakeAlgorithm", (), {**attrs, "requires": real.requires})()
+    monkeypatch.setattr(V, "get_algorithm", lambda name: fake)
+    validate(replace(base(), agent=BareAgentConfig()))
+
+
+def test_memory_bound_of_agents_without_some_sizes():
+    from types import SimpleNamespace
+
+    cfg = base()
+    c, e = cfg.collect, cfg.eval
+    rows = c.meta_batch * c.batch_size
+    ctx = (
+        4 * (cfg.env.n_test_tasks + (e.n_train_tasks or cfg.env.n_test_tasks)) * e.num_evals * e.num_steps_per_eval * 3
+    )
+    # MQL's agent has no encoder: only the five networks count
+    mql = base(algo="mql")
+    w, n = mql.agent.net_size, mql.agent.n_layers
+    assert memory_lower_bound(mql) == 4 * (3 * 5 * (n - 1) * w * w + rows * 5 * n * w) + ctx
+    # a plugin agent that names only a width, or only a depth: the missing one counts as 0
+    assert memory_lower_bound(replace(cfg, agent=SimpleNamespace(net_size=64))) == ctx
+    assert memory_lower_bound(replace(cfg, agent=SimpleNamespace(n_layers=3))) == ctx
+    # three layers (two hidden-to-hidden weight matrices), one layer (none), two evaluation runs
+    for layers in (1, 3):
+        deep = section(cfg, "agent", n_layers=layers)
+        w, h = cfg.agent.net_size, list(cfg.agent.encoder_hidden)
+        weights = 5 * (layers - 1) * w * w + h[0] * h[1]
+        assert memory_lower_bound(deep) == 4 * (3 * weights + rows * (5 * layers * w + sum(h))) + ctx
+    twice = section(cfg, "eval", num_evals=2)
+    assert memory_lower_bound(twice) - memory_lower_bound(cfg) == ctx
+
+
+def test_memory_message_in_gib(monkeypatch):
+    cfg = section(base(), "agent", net_size=20_000)
+    need = memory_lower_bound(cfg)
+    assert 20 * 2**30 < need < 30 * 2**30
+    monkeypatch.setattr(V, "_physical_memory", lambda: 8 * 2**30)
+    refused(cfg, rf"^agent/collect sizes need at least {need / 2**30:.1f} GiB .*; this machine has 8\.0 GiB$")

@@ -97,7 +97,7 @@ def _check_collect_eval(cfg: RunConfig) -> None:
             f"collect.embedding_batch_size ({c.embedding_batch_size}) exceeds what a task's buffer can hold "
             f"(collect.replay_buffer_size = {c.replay_buffer_size})"
         )
-    if c.num_tasks_sample > (cfg.env.n_train_tasks or 10**9):
+    if cfg.env.n_train_tasks is not None and c.num_tasks_sample > cfg.env.n_train_tasks:
         raise ConfigError(
             f"collect.num_tasks_sample ({c.num_tasks_sample}) exceeds env.n_train_tasks ({cfg.env.n_train_tasks})"
         )
