@@ -1,7 +1,7 @@
 """Write docs/results/drat.md from the runs of scripts/reproduce_drat.sh.
 
-Per family: the final test return (mean over seeds, 95% percentile-bootstrap CI of the mean) and learning curves
-with bootstrap bands, then the rho_pi curve (paper Fig. 4) and the value-error curves (Fig. 5) of DRaT's seed 0
+Per family: the final test return (mean over seeds, 95% stratified-bootstrap CI of the mean: rliable's, as in
+``metarelabel report``) and learning curves with bootstrap bands, then the rho_pi curve (paper Fig. 4) and the value-error curves (Fig. 5) of DRaT's seed 0
 on the dense point robot, and which of the paper's qualitative claims hold at this budget, computed from the table.
 Only runs that exist are reported; a part that was not run says so.
 """
@@ -16,8 +16,8 @@ from pathlib import Path
 
 import numpy as np
 
-from metarelabel.experiments.plot import bootstrap_ci, plot_runs
-from metarelabel.experiments.stats import compare_claim
+from metarelabel.experiments.plot import plot_runs
+from metarelabel.experiments.stats import aggregate_estimates, compare_claim
 
 PARTS = {
     "point-robot-dense": ("runs/drat/point-robot-dense", "Point-Robot-Params, dense, one goal (Fig. 3a)"),
@@ -101,7 +101,7 @@ def _table(root: Path, out: Path, part: str) -> tuple[list[str], dict[str, tuple
         ev = [json.loads((r / "eval.json").read_text())["summary"] for r in runs]
         ret = np.array([e["AverageReturn_all_test_tasks"] for e in ev])
         first = np.array([e["eval_test/return_first"] for e in ev])
-        mean, lo, hi = (float(v) for v in bootstrap_ci(ret, n_boot=10_000, rng=np.random.default_rng(0)))
+        mean, lo, hi = aggregate_estimates({algo: ret})[algo]["mean"]  # rliable's bootstrap, as the report's
         if len(runs) < 2:
             lo = hi = math.nan
         stats[algo] = (mean, lo, hi, len(runs))

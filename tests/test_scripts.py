@@ -107,3 +107,22 @@ def test_baselines_claims_read_the_report_table(tmp_path, monkeypatch):
     ret, succ = mod.claims("cheetah")
     assert ret.startswith("- mql ≥ pearl, test return: not competitive (does not hold") and "-80 vs pearl -60" in ret
     assert succ.startswith("- mql ≥ pearl, last-trajectory test success: competitive (equal means")
+
+
+def test_drat_results_table_reads_each_algorithms_runs(tiny_runs, tmp_path):
+    import shutil
+
+    mod = _script("drat_results")
+    root = tmp_path / "part"
+    for seed in (0, 1):
+        shutil.copytree(tiny_runs / f"s{seed}", root / "pearl" / f"s{seed}")
+    (root / "drat" / "s0").mkdir(parents=True)  # unfinished: no eval.json
+    out = tmp_path / "out"
+    out.mkdir()
+    lines, stats = mod._table(root, out, "dense")
+    ret = [json.loads((tiny_runs / f"s{s}" / "eval.json").read_text())["summary"]["AverageReturn_all_test_tasks"]
+           for s in (0, 1)]  # fmt: skip
+    mean, lo, hi, n = stats["pearl"]
+    assert n == 2 and mean == pytest.approx(sum(ret) / 2) and lo <= mean <= hi
+    assert "drat" not in stats and any("Unfinished" in line and "drat" in line for line in lines)
+    assert (out / "dense_test_return.png").is_file()
