@@ -1,8 +1,9 @@
 """Write docs/results/drat.md from the runs of scripts/reproduce_drat.sh.
 
 Per family: the final test return (mean over seeds, 95% stratified-bootstrap CI of the mean: rliable's, as in
-``metarelabel report``) and learning curves with bootstrap bands, then the rho_pi curve (paper Fig. 4) and the value-error curves (Fig. 5) of DRaT's seed 0
-on the dense point robot, and which of the paper's qualitative claims hold at this budget, computed from the table.
+``metarelabel report``) and learning curves with bootstrap bands, then the rho_pi curve (paper Fig. 4) and the
+value-error curves (Fig. 5) of DRaT's seed 0 on the dense point robot, and which of the paper's qualitative claims
+hold at this budget, computed from the table.
 Only runs that exist are reported; a part that was not run says so.
 """
 
