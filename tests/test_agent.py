@@ -10,6 +10,7 @@ import pytest
 import torch
 from torch.distributions import Normal, kl_divergence
 
+from metarelabel.agents.base import Agent
 from metarelabel.agents.networks import LOG_STD_MAX, LOG_STD_MIN, MLP, EnsembleMLP, TanhGaussianPolicy, hidden_bound
 from metarelabel.agents.pearl import PearlAgent
 from metarelabel.agents.posterior import OnlinePosterior, Posterior, encode_posterior, product_of_gaussians
@@ -462,3 +463,72 @@ def test_log_std_is_clamped_to_its_bounds():
     _, log_std = pol.distribution(torch.randn(4, 3, generator=g))
     assert torch.all(log_std[:, 0] == LOG_STD_MAX) and torch.all(log_std[:, 1] == LOG_STD_MIN)
     assert (LOG_STD_MIN, LOG_STD_MAX) == (-20.0, 2.0)
+
+
+class _TinyAgent(Agent):
+    """A minimal concrete agent with two networks and two optimizers, for the base class's defaults."""
+
+    optimizer_names = ("opt_a", "opt_b")
+    config_class = dict
+
+    def __init__(self, obs_dim, action_dim, cfg, device, generator=None):
+        super().__init__()
+        self.obs_dim, self.action_dim, self.latent_dim, self.device, self.cfg = obs_dim, action_dim, 1, device, cfg
+        torch.manual_seed(cfg["seed"])
+        self.a, self.b = torch.nn.Linear(obs_dim, 2), torch.nn.Linear(2, action_dim)
+        self.opt_a = torch.optim.Adam(self.a.parameters(), lr=cfg["lr"])
+        self.opt_b = torch.optim.Adam(self.b.parameters(), lr=cfg["lr"] * 2)
+
+    def step(self, x):
+        self.opt_a.zero_grad()
+        self.opt_b.zero_grad()
+        self.b(self.a(x)).pow(2).sum().backward()
+        self.opt_a.step()
+        self.opt_b.step()
+
+    def _unused(self, *args, **kwargs):
+        raise AssertionError("not used by these tests")
+
+    prior = infer = online_belief = act = log_prob = update = _unused
+
+
+def _tiny(seed: int) -> _TinyAgent:
+    return _TinyAgent.build(3, 2, {"lr": 0.1, "seed": seed}, torch.device("cpu"))
+
+
+def test_agent_base_checkpoints_networks_and_every_named_optimizer():
+    agent = _tiny(0)
+    assert (agent.obs_dim, agent.action_dim, agent.cfg["lr"], agent.device.type) == (3, 2, 0.1, "cpu")
+    x = torch.arange(6.0).reshape(2, 3)
+    for _ in range(2):
+        agent.step(x)
+    state = agent.full_state()
+    assert set(state) == {"modules", "opt_a", "opt_b"}
+    assert state["opt_b"]["param_groups"][0]["lr"] == 0.2 and state["opt_a"]["state"][0]["step"] == 2
+    other = _tiny(1)
+    other.step(-x)  # its own optimizer state, which loading must replace
+    other.load_full_state(copy.deepcopy(state))
+    for p, q in zip(agent.parameters(), other.parameters(), strict=True):
+        assert torch.equal(p, q)
+    for n in ("opt_a", "opt_b"):
+        mine, theirs = getattr(agent, n).state_dict()["state"], getattr(other, n).state_dict()["state"]
+        assert mine.keys() == theirs.keys()
+        for k in mine:
+            assert torch.equal(mine[k]["exp_avg"], theirs[k]["exp_avg"]) and mine[k]["step"] == theirs[k]["step"]
+    # the same next step from the restored agent
+    agent.step(x)
+    other.step(x)
+    for p, q in zip(agent.parameters(), other.parameters(), strict=True):
+        assert torch.equal(p, q)
+
+
+def test_agent_base_load_weights_advance_and_adapt_defaults():
+    agent, fresh = _tiny(0), _tiny(1)
+    agent.step(torch.ones(1, 3))
+    fresh.load_weights(agent.full_state())  # the networks only
+    assert all(torch.equal(p, q) for p, q in zip(agent.parameters(), fresh.parameters(), strict=True))
+    assert fresh.opt_a.state_dict()["state"] == {}
+    z = torch.randn(4, 1)
+    assert agent.advance(z, torch.zeros(4, 3), torch.zeros(4, 2), torch.zeros(4)) is z
+    with pytest.raises(NotImplementedError, match="^_TinyAgent does not adapt by gradient steps$"):
+        agent.adapt(None, None, None)
