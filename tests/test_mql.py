@@ -236,3 +236,40 @@ def test_history_rewards_are_of_the_context_kind_and_the_rl_reward_of_the_rl_kin
     assert ((step >= 0) & (step < 20)).all()
     np.testing.assert_allclose(batch.rl.reward[0], eps.rewards["dense"][0, step], atol=1e-6)
     np.testing.assert_allclose(hist[0, :, -1, -tr.agent.obs_dim :], eps.obs[0, step], atol=1e-6)
+
+
+def test_history_sampling_batch_fields_and_adaptation_tasks():
+    """RL on the sparse reward, context on the dense one, two requested tasks (one with a single stored step):
+    the batch's tasks, relabelled flags, RL reward kind, context reward kind and float32 windows; the adaptation
+    draw reads every non-empty train task (a one-step task included) and no empty one."""
+    tr = tiny_mql(**{"reward.rl": "sparse", "reward.context": "dense", "reward.eval": "sparse"})
+    h, d, agent = tr.cfg.agent.history_length, tr.agent.d, tr.agent
+    eps = rollout(tr.envs.get(2), agent, tr.split.train[:2], agent.prior(2).sample(), 20, tr.act_rng, False, "dense")
+    eps.rewards["sparse"][:] = 1000.0 + np.arange(20, dtype=np.float32)  # names its step, differs from dense
+    eps.rewards["dense"][:] = -np.arange(20, dtype=np.float32) - 1.0
+    eps.valid[1, 1:] = False  # the second episode is one step long
+    tr.rl_buffer.add(np.array([0, 2]), eps)
+    tr.enc_buffer.add(np.array([0, 2]), eps)
+    ids = np.array([0, 2])
+    batch, info = tr.relabeler.sample(ids, np.random.default_rng(0), 1)
+    assert info == {}
+    np.testing.assert_array_equal(batch.tasks, tr.relabeler.ctx.train_tasks[ids])
+    assert batch.relabeled.dtype == np.bool_ and batch.relabeled.shape == (2,) and not batch.relabeled.any()
+    rl = batch.rl
+    b = rl.reward.shape[1]
+    assert rl.history.dtype == np.float32 and rl.history.shape == (2, b, (h + 1) * d)
+    step = np.rint(rl.reward[0] - 1000.0).astype(int)  # the RL reward is the sparse one
+    assert ((step >= 0) & (step < 20)).all()
+    np.testing.assert_allclose(rl.obs[0], eps.obs[0, step], atol=1e-6)
+    np.testing.assert_allclose(rl.reward[1], 1000.0)  # the one stored step of task 2
+    hist = rl.history.reshape(2, b, h + 1, d)
+    np.testing.assert_allclose(hist[0, :, -1, agent.action_dim], -step - 1.0)  # windows: the dense reward
+    one = np.concatenate([eps.action[1, 0], [-1.0], eps.obs[1, 0]]).astype(np.float32)
+    np.testing.assert_allclose(hist[1], np.broadcast_to(np.concatenate([np.zeros((h, d)), one[None]]), hist[1].shape))
+    ctx_step = np.rint(-batch.context.reward[0] - 1.0).astype(int)  # the context reward is the dense one
+    np.testing.assert_allclose(batch.context.obs[0], eps.obs[0, ctx_step], atol=1e-6)
+    np.testing.assert_allclose(batch.context.reward[1], -1.0)
+    draw = tr.relabeler.adaptation_data()(5)
+    assert draw.reward.shape == (2, 5)  # tasks 0 and 2 (1, 3, ... are empty)
+    np.testing.assert_allclose(draw.obs[1], np.broadcast_to(eps.obs[1, 0], draw.obs[1].shape), atol=1e-6)
+    np.testing.assert_allclose(draw.reward[1], 1000.0)
