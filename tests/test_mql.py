@@ -14,6 +14,8 @@ from metarelabel.agents.mql import (
     effective_sample_size,
     episode_windows,
     fit_logistic,
+    flat,
+    new_task_transitions,
     propensity,
     proximal_penalty,
 )
@@ -273,3 +275,180 @@ def test_history_sampling_batch_fields_and_adaptation_tasks():
     assert draw.reward.shape == (2, 5)  # tasks 0 and 2 (1, 3, ... are empty)
     np.testing.assert_allclose(draw.obs[1], np.broadcast_to(eps.obs[1, 0], draw.obs[1].shape), atol=1e-6)
     np.testing.assert_allclose(draw.reward[1], 1000.0)
+
+
+def _random_batch(tr: Trainer, n: int, seed: int) -> TorchTransitions:
+    g = torch.Generator().manual_seed(seed)
+    h, d = tr.cfg.agent.history_length, tr.agent.d
+    obs_dim, act_dim = tr.family.obs_dim, tr.family.action_dim
+
+    def r(*s):
+        return torch.randn(*s, generator=g)
+
+    return TorchTransitions(
+        r(n, obs_dim), r(n, act_dim).tanh(), r(n), r(n, obs_dim), (torch.arange(n) % 3 == 1).float(),
+        torch.zeros(n), torch.zeros(n), r(n, act_dim), history=r(n, (h + 1) * d),
+    )  # fmt: skip
+
+
+def test_td3_target_smoothing_clips_the_noise_and_the_action_on_both_sides():
+    """Target noise std 10 clipped at +-0.9, target action clamped to [-1, 1], target means near +-0.76: both clips
+    bind on both sides (checked below), and the loss is the regression onto the target recomputed here."""
+    tr = tiny_mql(**{"agent.target_noise": "10.0", "agent.noise_clip": "0.9"})
+    agent, cfg = tr.agent, tr.cfg.agent
+    batch, d = _random_batch(tr, 8, 1), agent.d
+    with torch.no_grad():
+        list(agent.target["actor"].parameters())[-1].copy_(torch.tensor([1.0, -1.0]))  # target means near +-0.76
+        nxt_hist = batch.history[:, d:]
+        mean2 = agent.policy_mean(batch.next_obs, nxt_hist, target=True).numpy()
+        raw = 10.0 * torch.randn(mean2.shape, generator=torch.Generator().manual_seed(3)).numpy()
+        noise = np.clip(raw, -0.9, 0.9)
+        a2 = np.clip(mean2 + noise, -1.0, 1.0)
+        assert (raw > 0.9).any() and (raw < -0.9).any() and (mean2 + noise > 1).any() and (mean2 + noise < -1).any()
+        qn = agent.q_values(batch.next_obs, torch.from_numpy(a2).float(), nxt_hist, target=True).numpy()
+        y = batch.reward.numpy() + (1.0 - batch.terminated.numpy()) * cfg.discount * qn.min(0)
+        q = agent.q_values(batch.obs, batch.action, batch.history[:, :-d]).numpy()
+    want = ((q - y) ** 2).mean(-1).sum()
+    info = agent.td3_step(batch, generator=torch.Generator().manual_seed(3))
+    assert float(info["train/qf_loss"]) == pytest.approx(float(want), rel=1e-5)
+    assert float(info["train/q_mean"]) == pytest.approx(float(q.mean()), rel=1e-5)
+
+
+def test_td3_policy_delay_weighted_actor_loss_proximal_terms_and_untouched_critic_gradients():
+    tr = tiny_mql()
+    agent = tr.agent
+    batch, d = _random_batch(tr, 6, 2), agent.d
+    w = torch.tensor([0.1, 2.0, 0.5, 1.0, 3.0, 0.0])
+    with pytest.raises(ValueError, match=r"^MQL trains on transitions with their history windows \(Transitions\.hi"):
+        agent.td3_step(TorchTransitions(**{**batch.__dict__, "history": None}))
+    first = agent.td3_step(batch, weight=w, prox=0.5)  # prox without anchors: no term, no error
+    assert agent.total_it == 1 and set(first) == {"train/qf_loss", "train/q_mean"}  # policy_delay 2
+    anchors = [p.detach() + 0.01 for p in (*agent.actor_params(), *agent.critic_params())]
+    n_actor, n_critic = (sum(p.numel() for p in ps) for ps in (agent.actor_params(), agent.critic_params()))
+    plain = copy.deepcopy(agent)
+    no_prox = copy.deepcopy(agent)
+    seen = {}
+    real_step = agent.critic_optim.step
+
+    def spy_step(*a, **k):
+        out = real_step(*a, **k)
+        seen["grads"] = [p.grad.clone() for p in agent.critic_params()]
+        seen["critic"] = copy.deepcopy(agent.critic)
+        seen["critic_ctx"] = copy.deepcopy(agent.critic_ctx)
+        seen["actor"] = (copy.deepcopy(agent.actor_ctx), copy.deepcopy(agent.actor))
+        return out
+
+    agent.critic_optim.step = spy_step  # type: ignore[method-assign]
+    info = agent.td3_step(batch, weight=w, anchors=anchors, prox=0.3, generator=torch.Generator().manual_seed(0))
+    assert agent.total_it == 2 and set(info) == {"train/qf_loss", "train/q_mean", "train/policy_loss"}
+    for p, g in zip(agent.critic_params(), seen["grads"], strict=True):  # the actor step adds no critic gradient
+        assert torch.equal(p.grad, g)
+    base = plain.td3_step(batch, weight=w, generator=torch.Generator().manual_seed(0))
+    both = no_prox.td3_step(batch, weight=w, anchors=anchors, generator=torch.Generator().manual_seed(0))
+    for k in base:  # anchors without a coefficient: no term
+        assert float(both[k]) == pytest.approx(float(base[k]), rel=1e-6)
+    assert float(info["train/qf_loss"]) == pytest.approx(float(base["train/qf_loss"]) + 0.3 * 1e-4 * n_critic, rel=1e-5)
+    with torch.no_grad():  # the actor loss: -mean(w * Q1(s, pi(s))) on the critic after its step, plus the term
+        actx, actor = seen["actor"]
+        hist = batch.history[:, :-d]
+        a = torch.tanh(actor(torch.cat([batch.obs, actx(hist)], -1)))
+        q1 = seen["critic"](torch.cat([batch.obs, a, seen["critic_ctx"](hist)], -1))[0, :, 0]
+        want = -(w * q1).mean() + 0.3 * 1e-4 * n_actor
+    assert float(info["train/policy_loss"]) == pytest.approx(float(want), rel=1e-5)
+    assert abs(float((w * q1).mean() - w.mean() * q1.mean())) > 10 * 1e-5 * abs(float(want))  # weights matter
+    third = agent.td3_step(batch)
+    assert agent.total_it == 3 and "train/policy_loss" not in third
+
+
+def test_update_is_one_td3_step_on_the_flat_batch_with_the_given_generator():
+    tr = tiny_mql()
+    tr.collect_iteration()
+    raw, _ = tr.relabeler.sample(np.array([0, 1]), np.random.default_rng(0), 1)
+    batch = raw.to_torch(tr.device)
+    twin = copy.deepcopy(tr.agent)
+    torch.manual_seed(123)
+    got = tr.agent.update(batch, generator=torch.Generator().manual_seed(5))
+    torch.manual_seed(456)
+    want = twin.td3_step(flat(batch.rl), generator=torch.Generator().manual_seed(5))
+    assert float(got["train/qf_loss"]) == float(want["train/qf_loss"])
+
+
+def test_proximal_penalty_refuses_unequal_lengths():
+    with pytest.raises(ValueError):
+        proximal_penalty([torch.ones(2), torch.ones(1)], [torch.zeros(2)], 1.0)
+
+
+def test_q_values_features_and_beliefs_by_hand():
+    tr = tiny_mql(**{"agent.enable_beta_obs_cxt": "true"})
+    agent = tr.agent
+    batch, d = _random_batch(tr, 5, 4), agent.d
+    with torch.no_grad():
+        for p in agent.target.parameters():
+            p.add_(0.05)
+        hist = batch.history[:, :-d]
+        for target, ctx, critic in (
+            (False, agent.critic_ctx, agent.critic),
+            (True, agent.target["critic_ctx"], agent.target["critic"]),
+        ):
+            q = agent.q_values(batch.obs, batch.action, hist, target=target)
+            assert q.shape == (2, 5)
+            want = critic(torch.cat([batch.obs, batch.action, ctx(hist)], -1))[..., 0]
+            torch.testing.assert_close(q, want)
+        f = agent.features(batch, agent.critic_ctx)
+        torch.testing.assert_close(f, torch.cat([agent.critic_ctx(hist), batch.obs], -1))
+    tr2 = tiny_mql()
+    f2 = tr2.agent.features(batch, tr2.agent.critic_ctx)
+    torch.testing.assert_close(f2, tr2.agent.critic_ctx(hist).detach())
+    ctx = TorchTransitions(*(torch.zeros(3, 7, *s) for s in ((2,), (2,), (), (2,), (), (), (), (2,))))
+    for belief in (agent.prior(3), agent.infer(ctx), agent.online_belief(3)):
+        z = belief.sample()
+        assert z.shape == (3, tr.cfg.agent.history_length * d) and not z.any()
+
+
+def test_log_prob_is_the_gaussian_density_around_the_actor():
+    tr = tiny_mql(**{"agent.expl_noise": "0.3"})
+    agent = tr.agent
+    g = torch.Generator().manual_seed(0)
+    obs, z = torch.randn(4, 2, generator=g), torch.randn(4, agent.latent_dim, generator=g)
+    pre = torch.randn(4, 2, generator=g)
+    with torch.no_grad():
+        mean = agent.policy_mean(obs, z).numpy()
+    a = np.tanh(pre.numpy())
+    want = (-0.5 * ((a - mean) / 0.3) ** 2 - np.log(0.3) - 0.5 * np.log(2 * np.pi)).sum(-1)
+    np.testing.assert_allclose(agent.log_prob(obs, z, pre).detach().numpy(), want, rtol=1e-5)
+    act = agent.act(obs, z, generator=torch.Generator().manual_seed(1))
+    noise = torch.randn(4, 2, generator=torch.Generator().manual_seed(1)).numpy()
+    stored = np.clip(mean + 0.3 * noise, -1, 1)
+    np.testing.assert_allclose(act.action.numpy(), stored, atol=1e-5)
+    want = (-0.5 * ((act.action.numpy() - mean) / 0.3) ** 2 - np.log(0.3) - 0.5 * np.log(2 * np.pi)).sum(-1)
+    np.testing.assert_allclose(act.log_prob.numpy(), want, rtol=1e-5)
+
+
+def test_episode_windows_in_float64_and_a_one_step_first_episode():
+    obs = torch.tensor([[1.0], [2.0], [3.0]], dtype=torch.float64)
+    action = torch.tensor([[10.0], [20.0], [30.0]], dtype=torch.float64)
+    reward = torch.tensor([100.0, 200.0, 300.0], dtype=torch.float64)
+    starts = torch.tensor([True, True, False])
+    out = episode_windows(obs, action, reward, starts, 1)
+    assert out.dtype == torch.float64
+    want = [[0, 0, 0, 10, 100, 1], [0, 0, 0, 20, 200, 2], [20, 200, 2, 30, 300, 3]]
+    np.testing.assert_array_equal(out.numpy(), np.array(want, np.float64))
+
+
+def test_new_task_transitions_start_an_episode_after_every_terminal_or_truncated_step():
+    """Steps 0..5 with step 1 terminated, step 3 truncated only, step 4 both; step 5 invalid."""
+    n = 6
+    obs = torch.arange(n, dtype=torch.float32)[:, None].repeat(1, 2)
+    action = -obs
+    reward = 10 + torch.arange(n, dtype=torch.float32)
+    term = torch.tensor([0.0, 1.0, 0.0, 0.0, 1.0, 0.0])
+    trunc = torch.tensor([0.0, 0.0, 0.0, 1.0, 1.0, 0.0])
+    ctx = TorchTransitions(obs[None], action[None], reward[None], obs[None] + 1, term[None], trunc[None],
+                           torch.zeros(1, n), action[None])  # fmt: skip
+    valid = torch.tensor([[1, 1, 1, 1, 1, 0]])
+    out = new_task_transitions(ctx, valid, 2)
+    starts = torch.tensor([True, False, True, False, True, True])
+    want = episode_windows(obs, action, reward, starts, 2)[:5]
+    torch.testing.assert_close(out.history, want)
+    torch.testing.assert_close(out.reward, reward[:5])
+    torch.testing.assert_close(out.truncated, trunc[:5])
