@@ -452,3 +452,66 @@ def test_new_task_transitions_start_an_episode_after_every_terminal_or_truncated
     torch.testing.assert_close(out.history, want)
     torch.testing.assert_close(out.reward, reward[:5])
     torch.testing.assert_close(out.truncated, trunc[:5])
+
+
+def test_adaptation_phases_recomputed_by_hand():
+    """Spying on td3_step and the meta-training draws: the classifier refitted here on the meta-trained critic
+    GRU's features gives the ESS, the mean beta and every main-phase weight; the requested sizes, the phases'
+    batches, anchors, coefficient and generator are the documented ones."""
+    from metarelabel.evaluate import episode_context
+
+    tr = tiny_mql()
+    tr.collect_iteration()
+    tr.train_steps(3)
+    agent, cfg, d = tr.agent, tr.cfg.agent, tr.agent.d
+    eps = rollout(tr.envs.get(1), agent, tr.split.test[:1], agent.prior(1).sample(), 20, tr.act_rng)
+    ctx, valid = episode_context(eps, "sparse", tr.device), torch.from_numpy(eps.valid)
+    draw, calls, drawn = tr.relabeler.adaptation_data(), [], []
+
+    def data(n):
+        calls.append(n)
+        drawn.append(draw(n))
+        return drawn[-1]
+
+    steps, real = [], agent.td3_step
+
+    def spy(batch, weight=None, anchors=None, prox=0.0, generator=None):
+        steps.append((batch, weight, anchors, prox, generator))
+        return real(batch, weight=weight, anchors=anchors, prox=prox, generator=generator)
+
+    ctx0 = copy.deepcopy(agent.critic_ctx)
+    params0 = [p.detach().clone() for p in (*agent.actor_params(), *agent.critic_params())]
+    agent.td3_step = spy  # type: ignore[method-assign]
+    g = torch.Generator().manual_seed(0)
+    info = agent.adapt(ctx, valid, data, generator=g)
+    n_train, new = drawn[0].reward.shape[0], new_task_transitions(ctx, valid, cfg.history_length)
+    n_new = new.reward.shape[0]
+    per_main = -(-cfg.sample_mult * cfg.adapt_batch_size // n_train)
+    assert n_train == 4 and calls == [1, n_new // n_train + 2, 1] + [per_main] * cfg.main_snap_iter_nums
+    with torch.no_grad():
+        old = flat(drawn[1].to_torch(tr.device))
+        x = torch.cat([ctx0(new.history[:, :-d]), ctx0(old.history[:, :-d])])
+        y = torch.cat([-torch.ones(n_new), torch.ones(old.reward.shape[0])])
+        w, b = fit_logistic(x, y, cfg.lam_csc)
+        w, b = w.float(), b.float()
+        beta_old = propensity(ctx0(old.history[:, :-d]) @ w + b, cfg.beta_clip, cfg.beta_cutoff)
+    assert set(info) == {"adapt/n_new", "adapt/ess", "adapt/beta_mean", "adapt/prox_coef"}
+    assert info["adapt/ess"] == pytest.approx(effective_sample_size(beta_old), rel=1e-4)
+    assert info["adapt/beta_mean"] == pytest.approx(float(beta_old.mean()), rel=1e-4)
+    assert info["adapt/prox_coef"] == cfg.prox_coef and info["adapt/n_new"] == n_new
+    assert len(steps) == cfg.snap_iter_nums + cfg.main_snap_iter_nums
+    for batch, weight, anchors, prox, gen in steps[: cfg.snap_iter_nums]:  # the new task's data alone
+        torch.testing.assert_close(batch.history, new.history)
+        assert weight is None and anchors is None and prox == 0.0 and gen is g
+    for i, (batch, weight, anchors, prox, gen) in enumerate(steps[cfg.snap_iter_nums :]):
+        want = flat(drawn[3 + i].to_torch(tr.device))
+        torch.testing.assert_close(batch.history, want.history)
+        with torch.no_grad():
+            beta = propensity(ctx0(want.history[:, :-d]) @ w + b, cfg.beta_clip, cfg.beta_cutoff)
+        torch.testing.assert_close(weight, beta, rtol=1e-5, atol=1e-6)
+        assert prox == cfg.prox_coef and gen is g and len(anchors) == len(params0)
+        for a, p in zip(anchors, params0, strict=True):
+            assert torch.equal(a, p)
+    steps.clear()
+    info = agent.adapt(ctx, valid, None, generator=g)  # no meta-training data: the first phase only
+    assert set(info) == {"adapt/n_new", "adapt/prox_coef"} and len(steps) == cfg.snap_iter_nums
