@@ -223,8 +223,8 @@ def test_td3_critic_loss_is_the_weighted_clipped_double_q_regression():
 
 
 def test_history_rewards_are_of_the_context_kind_and_the_rl_reward_of_the_rl_kind():
-    """With RL on the dense reward and the context on the sparse one, a sampled batch's history windows carry the
-    sparse rewards (as the rollout's windows do) and its RL reward the dense one."""
+    """With RL on the dense reward and the context on the sparse one, a sampled batch's history windows and its
+    context batch carry the sparse rewards (as the rollout's windows do) and its RL reward the dense one."""
     tr = tiny_mql(**{"reward.rl": "dense", "reward.context": "sparse", "reward.eval": "sparse"})
     h, d = tr.cfg.agent.history_length, tr.agent.d
     agent = tr.agent
@@ -238,6 +238,9 @@ def test_history_rewards_are_of_the_context_kind_and_the_rl_reward_of_the_rl_kin
     assert ((step >= 0) & (step < 20)).all()
     np.testing.assert_allclose(batch.rl.reward[0], eps.rewards["dense"][0, step], atol=1e-6)
     np.testing.assert_allclose(hist[0, :, -1, -tr.agent.obs_dim :], eps.obs[0, step], atol=1e-6)
+    ctx_step = np.rint(batch.context.reward[0]).astype(int) - 1  # the context batch: the sparse reward too
+    assert ((ctx_step >= 0) & (ctx_step < 20)).all()
+    np.testing.assert_allclose(batch.context.obs[0], eps.obs[0, ctx_step], atol=1e-6)
 
 
 def test_history_sampling_batch_fields_and_adaptation_tasks():
@@ -515,3 +518,117 @@ def test_adaptation_phases_recomputed_by_hand():
     steps.clear()
     info = agent.adapt(ctx, valid, None, generator=g)  # no meta-training data: the first phase only
     assert set(info) == {"adapt/n_new", "adapt/prox_coef"} and len(steps) == cfg.snap_iter_nums
+
+
+def test_agent_construction_from_its_generator():
+    """Networks drawn in order from the given generator only (the global RNG reseeded in between plays no
+    part), with the configured sizes; targets are frozen copies; each optimizer holds its side at ``lr``."""
+    from metarelabel.agents.mql import ContextGRU, MQLAgent, MQLConfig
+    from metarelabel.agents.networks import MLP, EnsembleMLP
+
+    cfg = MQLConfig(net_size=5, n_layers=2, context_hidden=3, history_length=4, lr=0.02)
+    torch.manual_seed(0)
+    agent = MQLAgent(2, 1, cfg, torch.device("cpu"), torch.Generator().manual_seed(9))
+    torch.manual_seed(1)
+    g = torch.Generator().manual_seed(9)
+    refs = [ContextGRU(4, 3, g), MLP(5, 1, [5, 5], g, init="fan_in"), ContextGRU(4, 3, g)]
+    refs.append(EnsembleMLP(2, 6, 1, [5, 5], g, init="fan_in"))
+    names = ("actor_ctx", "actor", "critic_ctx", "critic")
+    for name, ref in zip(names, refs, strict=True):
+        mine, theirs = getattr(agent, name).state_dict(), ref.state_dict()
+        assert mine.keys() == theirs.keys()
+        for k in mine:
+            assert torch.equal(mine[k], theirs[k]), (name, k)
+            assert torch.equal(agent.target[name].state_dict()[k], theirs[k]), (name, k)
+    assert agent.d == 4 and agent.latent_dim == 16 and agent.total_it == 0 and agent.device == torch.device("cpu")
+    assert all(p.requires_grad for p in agent.parameters() if all(p is not q for q in agent.target.parameters()))
+    assert not any(p.requires_grad for p in agent.target.parameters())
+    for opt, params in ((agent.actor_optim, agent.actor_params()), (agent.critic_optim, agent.critic_params())):
+        assert [id(p) for p in opt.param_groups[0]["params"]] == [id(p) for p in params]
+        assert opt.param_groups[0]["lr"] == 0.02 and len(opt.param_groups) == 1
+    ids = {id(p) for p in agent.actor_params()} | {id(p) for p in agent.critic_params()}
+    own = [p for n, p in agent.named_parameters() if not n.startswith("target.")]
+    assert ids == {id(p) for p in own} and len(ids) == len(agent.actor_params()) + len(agent.critic_params())
+
+
+def test_context_gru_by_hand():
+    """Uniform(+-1/sqrt(hidden)) weights from the generator, and the last hidden state of a GRU run over the
+    window's ``H`` elements (NumPy recursion), for leading dimensions [2, 3]."""
+    from metarelabel.agents.mql import ContextGRU
+
+    d, hid, h = 3, 4, 5
+    gru = ContextGRU(d, hid, torch.Generator().manual_seed(2))
+    g = torch.Generator().manual_seed(2)
+    bound = 1.0 / np.sqrt(hid)
+    for p in gru.gru.parameters():
+        torch.testing.assert_close(p.detach(), torch.rand(p.shape, generator=g) * 2 * bound - bound)
+    ps = [p.detach().numpy() for p in gru.gru.parameters()]
+    assert all(np.abs(p).max() <= bound for p in ps) and min(p.min() for p in ps) < -0.8 * bound
+    wih, whh, bih, bhh = (p.detach().double().numpy() for p in (gru.gru.weight_ih_l0, gru.gru.weight_hh_l0,
+                                                                 gru.gru.bias_ih_l0, gru.gru.bias_hh_l0))  # fmt: skip
+    window = torch.randn(2, 3, h * d, generator=torch.Generator().manual_seed(3))
+    x = window.double().numpy().reshape(6, h, d)
+    state = np.zeros((6, hid))
+
+    def sig(v):
+        return 1 / (1 + np.exp(-v))
+
+    for t in range(h):
+        gi, gh = x[:, t] @ wih.T + bih, state @ whh.T + bhh
+        r, z = sig(gi[:, :hid] + gh[:, :hid]), sig(gi[:, hid : 2 * hid] + gh[:, hid : 2 * hid])
+        n = np.tanh(gi[:, 2 * hid :] + r * gh[:, 2 * hid :])
+        state = (1 - z) * n + z * state
+    out = gru(window).detach().numpy()
+    assert out.shape == (2, 3, hid)
+    np.testing.assert_allclose(out.reshape(6, hid), state, atol=1e-5)
+
+
+def test_advance_and_policy_mean_by_hand():
+    tr = tiny_mql()
+    agent, d = tr.agent, tr.agent.d
+    g = torch.Generator().manual_seed(0)
+    z = torch.randn(2, agent.latent_dim, generator=g)
+    obs, action, reward = torch.randn(2, 2, generator=g), torch.randn(2, 2, generator=g), torch.tensor([5.0, 6.0])
+    want = np.concatenate([z.numpy()[:, d:], action.numpy(), reward.numpy()[:, None], obs.numpy()], -1)
+    np.testing.assert_array_equal(agent.advance(z, obs, action, reward).numpy(), want)
+    with torch.no_grad():
+        for p in agent.target.parameters():
+            p.add_(0.05)
+        for target, ctx, actor in ((False, agent.actor_ctx, agent.actor),
+                                   (True, agent.target["actor_ctx"], agent.target["actor"])):  # fmt: skip
+            want = torch.tanh(actor(torch.cat([obs, ctx(z)], -1)))
+            torch.testing.assert_close(agent.policy_mean(obs, z, target=target), want)
+        assert not torch.allclose(agent.policy_mean(obs, z), agent.policy_mean(obs, z, target=True))
+
+
+def test_config_check_names_each_setting_and_keeps_its_bounds():
+    from dataclasses import replace
+
+    from metarelabel.agents.mql import MQLConfig
+    from metarelabel.config.schema import ConfigError
+
+    base = MQLConfig()
+    positive = ("net_size", "n_layers", "context_hidden", "history_length", "lr", "policy_delay", "sample_mult",
+                "adapt_batch_size", "lam_csc")  # fmt: skip
+    for name in positive:
+        with pytest.raises(ConfigError, match=rf"^{name}: must be > 0, got 0$"):
+            replace(base, **{name: 0}).check()
+    for name in ("target_noise", "noise_clip", "expl_noise", "beta_clip", "beta_cutoff", "prox_coef",
+                 "snap_iter_nums", "main_snap_iter_nums"):  # fmt: skip
+        replace(base, **{name: 0}).check()
+        with pytest.raises(ConfigError, match=rf"^{name}: must be >= 0, got -1$"):
+            replace(base, **{name: -1}).check()
+    for v in (0.0, 1.0):
+        replace(base, discount=v).check()
+    with pytest.raises(ConfigError, match=r"^discount: must be in \[0, 1\], got 1.5$"):
+        replace(base, discount=1.5).check()
+    replace(base, soft_target_tau=1.0).check()
+    for v in (0.0, 1.5):
+        with pytest.raises(ConfigError, match=rf"^soft_target_tau: must be in \(0, 1\], got {v!r}$"):
+            replace(base, soft_target_tau=v).check()
+
+
+def test_propensity_keeps_a_weight_equal_to_the_cutoff():
+    at = float(torch.exp(-torch.tensor(0.5)))
+    got = propensity(torch.tensor([0.5, 0.6, -3.0]), 2.0, at).numpy()
+    np.testing.assert_allclose(got, [at, 0.0, np.exp(2.0)], rtol=1e-6)
