@@ -541,7 +541,9 @@ def test_agent_construction_from_its_generator():
             assert torch.equal(mine[k], theirs[k]), (name, k)
             assert torch.equal(agent.target[name].state_dict()[k], theirs[k]), (name, k)
     assert agent.d == 4 and agent.latent_dim == 16 and agent.total_it == 0 and agent.device == torch.device("cpu")
-    assert all(p.requires_grad for p in agent.parameters() if all(p is not q for q in agent.target.parameters()))
+    own_ids = {id(p) for p in (*agent.actor_params(), *agent.critic_params())}
+    assert not own_ids & {id(p) for p in agent.target.parameters()}  # copies, not shared parameters
+    assert all(p.requires_grad for p in (*agent.actor_params(), *agent.critic_params()))
     assert not any(p.requires_grad for p in agent.target.parameters())
     for opt, params in ((agent.actor_optim, agent.actor_params()), (agent.critic_optim, agent.critic_params())):
         assert [id(p) for p in opt.param_groups[0]["params"]] == [id(p) for p in params]
@@ -632,3 +634,18 @@ def test_propensity_keeps_a_weight_equal_to_the_cutoff():
     at = float(torch.exp(-torch.tensor(0.5)))
     got = propensity(torch.tensor([0.5, 0.6, -3.0]), 2.0, at).numpy()
     np.testing.assert_allclose(got, [at, 0.0, np.exp(2.0)], rtol=1e-6)
+
+
+def test_fit_logistic_reaches_the_optimum_of_an_ill_conditioned_problem():
+    """Features on scales 0.1 to 10 with an offset, C = 5: the returned (w, b), float64, zero the objective's
+    gradient (written out by hand) to 1e-5; 20 L-BFGS iterations or a looser change tolerance would not."""
+    rng = np.random.default_rng(0)
+    x = rng.normal(size=(60, 6)) @ np.diag([10, 3, 1, 0.3, 0.1, 5.0]) + 2.0
+    y = np.where(x[:, 0] / 10 + x[:, 2] + rng.normal(size=60) * 0.5 > 0.2, 1.0, -1.0)
+    c = 5.0
+    w, b = fit_logistic(torch.tensor(x), torch.tensor(y), c)
+    assert w.dtype == torch.float64 and b.dtype == torch.float64 and w.shape == (6,) and b.shape == ()
+    f = x @ w.numpy() + float(b)
+    s = -y / (1 + np.exp(y * f))  # d/df log(1 + exp(-y f))
+    grad = np.r_[c * x.T @ s + w.numpy(), c * s.sum()]
+    assert np.abs(grad).max() < 1e-5
