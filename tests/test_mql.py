@@ -289,7 +289,7 @@ def _random_batch(tr: Trainer, n: int, seed: int) -> TorchTransitions:
         return torch.randn(*s, generator=g)
 
     return TorchTransitions(
-        r(n, obs_dim), r(n, act_dim).tanh(), r(n), r(n, obs_dim), (torch.arange(n) % 3 == 1).float(),
+        r(n, obs_dim), r(n, act_dim).tanh(), r(n), r(n, obs_dim), (torch.arange(n) % 3 == 2).float(),
         torch.zeros(n), torch.zeros(n), r(n, act_dim), history=r(n, (h + 1) * d),
     )  # fmt: skip
 
@@ -302,6 +302,8 @@ def test_td3_target_smoothing_clips_the_noise_and_the_action_on_both_sides():
     batch, d = _random_batch(tr, 8, 1), agent.d
     with torch.no_grad():
         list(agent.target["actor"].parameters())[-1].copy_(torch.tensor([1.0, -1.0]))  # target means near +-0.76
+        for p in list(agent.target["critic"].parameters())[-2:]:  # a target Q that the action moves visibly
+            p.mul_(300.0)
         nxt_hist = batch.history[:, d:]
         mean2 = agent.policy_mean(batch.next_obs, nxt_hist, target=True).numpy()
         raw = 10.0 * torch.randn(mean2.shape, generator=torch.Generator().manual_seed(3)).numpy()
@@ -361,6 +363,8 @@ def test_td3_policy_delay_weighted_actor_loss_proximal_terms_and_untouched_criti
     assert abs(float((w * q1).mean() - w.mean() * q1.mean())) > 10 * 1e-5 * abs(float(want))  # weights matter
     third = agent.td3_step(batch)
     assert agent.total_it == 3 and "train/policy_loss" not in third
+    fourth = agent.td3_step(batch, prox=0.5)  # an actor step with a coefficient but no anchors: no term
+    assert agent.total_it == 4 and "train/policy_loss" in fourth
 
 
 def test_update_is_one_td3_step_on_the_flat_batch_with_the_given_generator():
@@ -526,13 +530,13 @@ def test_agent_construction_from_its_generator():
     from metarelabel.agents.mql import ContextGRU, MQLAgent, MQLConfig
     from metarelabel.agents.networks import MLP, EnsembleMLP
 
-    cfg = MQLConfig(net_size=5, n_layers=2, context_hidden=3, history_length=4, lr=0.02)
+    cfg = MQLConfig(net_size=7, n_layers=2, context_hidden=3, history_length=4, lr=0.02)  # fan-in 5 != 7 units
     torch.manual_seed(0)
     agent = MQLAgent(2, 1, cfg, torch.device("cpu"), torch.Generator().manual_seed(9))
     torch.manual_seed(1)
     g = torch.Generator().manual_seed(9)
-    refs = [ContextGRU(4, 3, g), MLP(5, 1, [5, 5], g, init="fan_in"), ContextGRU(4, 3, g)]
-    refs.append(EnsembleMLP(2, 6, 1, [5, 5], g, init="fan_in"))
+    refs = [ContextGRU(4, 3, g), MLP(5, 1, [7, 7], g, init="fan_in"), ContextGRU(4, 3, g)]
+    refs.append(EnsembleMLP(2, 6, 1, [7, 7], g, init="fan_in"))
     names = ("actor_ctx", "actor", "critic_ctx", "critic")
     for name, ref in zip(names, refs, strict=True):
         mine, theirs = getattr(agent, name).state_dict(), ref.state_dict()
