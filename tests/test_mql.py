@@ -642,7 +642,8 @@ def test_propensity_keeps_a_weight_equal_to_the_cutoff():
 
 def test_fit_logistic_reaches_the_optimum_of_an_ill_conditioned_problem():
     """Features on scales 0.1 to 10 with an offset, C = 5: the returned (w, b), float64, zero the objective's
-    gradient (written out by hand) to 1e-5; 20 L-BFGS iterations or a looser change tolerance would not."""
+    gradient (written out by hand) to 1e-5; 20 L-BFGS iterations or a looser change tolerance would not. And a
+    separable problem on a large scale, where L-BFGS needs its line search."""
     rng = np.random.default_rng(0)
     x = rng.normal(size=(60, 6)) @ np.diag([10, 3, 1, 0.3, 0.1, 5.0]) + 2.0
     y = np.where(x[:, 0] / 10 + x[:, 2] + rng.normal(size=60) * 0.5 > 0.2, 1.0, -1.0)
@@ -653,3 +654,10 @@ def test_fit_logistic_reaches_the_optimum_of_an_ill_conditioned_problem():
     s = -y / (1 + np.exp(y * f))  # d/df log(1 + exp(-y f))
     grad = np.r_[c * x.T @ s + w.numpy(), c * s.sum()]
     assert np.abs(grad).max() < 1e-5
+    # separable data on a scale of 100 (C = 10): fixed unit steps without the line search diverge here
+    x = np.random.default_rng(1).normal(size=(40, 3)) * 100 + 300
+    y = np.where(x[:, 0] > 300, 1.0, -1.0)
+    w, b = fit_logistic(torch.tensor(x), torch.tensor(y), 10.0)
+    f = x @ w.numpy() + float(b)
+    s = -y / (1 + np.exp(np.minimum(y * f, 700)))
+    assert np.abs(np.r_[10.0 * x.T @ s + w.numpy(), 10.0 * s.sum()]).max() < 1e-4
