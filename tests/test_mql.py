@@ -14,6 +14,8 @@ from metarelabel.agents.mql import (
     effective_sample_size,
     episode_windows,
     fit_logistic,
+    flat,
+    new_task_transitions,
     propensity,
     proximal_penalty,
 )
@@ -221,8 +223,8 @@ def test_td3_critic_loss_is_the_weighted_clipped_double_q_regression():
 
 
 def test_history_rewards_are_of_the_context_kind_and_the_rl_reward_of_the_rl_kind():
-    """With RL on the dense reward and the context on the sparse one, a sampled batch's history windows carry the
-    sparse rewards (as the rollout's windows do) and its RL reward the dense one."""
+    """With RL on the dense reward and the context on the sparse one, a sampled batch's history windows and its
+    context batch carry the sparse rewards (as the rollout's windows do) and its RL reward the dense one."""
     tr = tiny_mql(**{"reward.rl": "dense", "reward.context": "sparse", "reward.eval": "sparse"})
     h, d = tr.cfg.agent.history_length, tr.agent.d
     agent = tr.agent
@@ -236,3 +238,426 @@ def test_history_rewards_are_of_the_context_kind_and_the_rl_reward_of_the_rl_kin
     assert ((step >= 0) & (step < 20)).all()
     np.testing.assert_allclose(batch.rl.reward[0], eps.rewards["dense"][0, step], atol=1e-6)
     np.testing.assert_allclose(hist[0, :, -1, -tr.agent.obs_dim :], eps.obs[0, step], atol=1e-6)
+    ctx_step = np.rint(batch.context.reward[0]).astype(int) - 1  # the context batch: the sparse reward too
+    assert ((ctx_step >= 0) & (ctx_step < 20)).all()
+    np.testing.assert_allclose(batch.context.obs[0], eps.obs[0, ctx_step], atol=1e-6)
+
+
+def test_history_sampling_batch_fields_and_adaptation_tasks():
+    """RL on the sparse reward, context on the dense one, two requested tasks (one with a single stored step):
+    the batch's tasks, relabelled flags, RL reward kind, context reward kind and float32 windows; the adaptation
+    draw reads every non-empty train task (a one-step task included) and no empty one."""
+    tr = tiny_mql(**{"reward.rl": "sparse", "reward.context": "dense", "reward.eval": "sparse"})
+    h, d, agent = tr.cfg.agent.history_length, tr.agent.d, tr.agent
+    eps = rollout(tr.envs.get(2), agent, tr.split.train[:2], agent.prior(2).sample(), 20, tr.act_rng, False, "dense")
+    eps.rewards["sparse"][:] = 1000.0 + np.arange(20, dtype=np.float32)  # names its step, differs from dense
+    eps.rewards["dense"][:] = -np.arange(20, dtype=np.float32) - 1.0
+    eps.valid[1, 1:] = False  # the second episode is one step long
+    tr.rl_buffer.add(np.array([0, 2]), eps)
+    tr.enc_buffer.add(np.array([0, 2]), eps)
+    ids = np.array([0, 2])
+    batch, info = tr.relabeler.sample(ids, np.random.default_rng(0), 1)
+    assert info == {}
+    np.testing.assert_array_equal(batch.tasks, tr.relabeler.ctx.train_tasks[ids])
+    assert batch.relabeled.dtype == np.bool_ and batch.relabeled.shape == (2,) and not batch.relabeled.any()
+    rl = batch.rl
+    b = rl.reward.shape[1]
+    assert rl.history.dtype == np.float32 and rl.history.shape == (2, b, (h + 1) * d)
+    step = np.rint(rl.reward[0] - 1000.0).astype(int)  # the RL reward is the sparse one
+    assert ((step >= 0) & (step < 20)).all()
+    np.testing.assert_allclose(rl.obs[0], eps.obs[0, step], atol=1e-6)
+    np.testing.assert_allclose(rl.reward[1], 1000.0)  # the one stored step of task 2
+    hist = rl.history.reshape(2, b, h + 1, d)
+    np.testing.assert_allclose(hist[0, :, -1, agent.action_dim], -step - 1.0)  # windows: the dense reward
+    one = np.concatenate([eps.action[1, 0], [-1.0], eps.obs[1, 0]]).astype(np.float32)
+    np.testing.assert_allclose(hist[1], np.broadcast_to(np.concatenate([np.zeros((h, d)), one[None]]), hist[1].shape))
+    ctx_step = np.rint(-batch.context.reward[0] - 1.0).astype(int)  # the context reward is the dense one
+    np.testing.assert_allclose(batch.context.obs[0], eps.obs[0, ctx_step], atol=1e-6)
+    np.testing.assert_allclose(batch.context.reward[1], -1.0)
+    draw = tr.relabeler.adaptation_data()(5)
+    assert draw.reward.shape == (2, 5)  # tasks 0 and 2 (1, 3, ... are empty)
+    np.testing.assert_allclose(draw.obs[1], np.broadcast_to(eps.obs[1, 0], draw.obs[1].shape), atol=1e-6)
+    np.testing.assert_allclose(draw.reward[1], 1000.0)
+
+
+def _random_batch(tr: Trainer, n: int, seed: int) -> TorchTransitions:
+    g = torch.Generator().manual_seed(seed)
+    h, d = tr.cfg.agent.history_length, tr.agent.d
+    obs_dim, act_dim = tr.family.obs_dim, tr.family.action_dim
+
+    def r(*s):
+        return torch.randn(*s, generator=g)
+
+    return TorchTransitions(
+        r(n, obs_dim), r(n, act_dim).tanh(), r(n), r(n, obs_dim), (torch.arange(n) % 3 == 2).float(),
+        torch.zeros(n), torch.zeros(n), r(n, act_dim), history=r(n, (h + 1) * d),
+    )  # fmt: skip
+
+
+def test_td3_target_smoothing_clips_the_noise_and_the_action_on_both_sides():
+    """Target noise std 10 clipped at +-0.9, target action clamped to [-1, 1], target means near +-0.76: both clips
+    bind on both sides (checked below), and the loss is the regression onto the target recomputed here."""
+    tr = tiny_mql(**{"agent.target_noise": "10.0", "agent.noise_clip": "0.9"})
+    agent, cfg = tr.agent, tr.cfg.agent
+    batch, d = _random_batch(tr, 8, 1), agent.d
+    with torch.no_grad():
+        list(agent.target["actor"].parameters())[-1].copy_(torch.tensor([1.0, -1.0]))  # target means near +-0.76
+        for p in list(agent.target["critic"].parameters())[-2:]:  # a target Q that the action moves visibly
+            p.mul_(300.0)
+        nxt_hist = batch.history[:, d:]
+        mean2 = agent.policy_mean(batch.next_obs, nxt_hist, target=True).numpy()
+        raw = 10.0 * torch.randn(mean2.shape, generator=torch.Generator().manual_seed(3)).numpy()
+        noise = np.clip(raw, -0.9, 0.9)
+        a2 = np.clip(mean2 + noise, -1.0, 1.0)
+        assert (raw > 0.9).any() and (raw < -0.9).any() and (mean2 + noise > 1).any() and (mean2 + noise < -1).any()
+        qn = agent.q_values(batch.next_obs, torch.from_numpy(a2).float(), nxt_hist, target=True).numpy()
+        y = batch.reward.numpy() + (1.0 - batch.terminated.numpy()) * cfg.discount * qn.min(0)
+        q = agent.q_values(batch.obs, batch.action, batch.history[:, :-d]).numpy()
+    want = ((q - y) ** 2).mean(-1).sum()
+    info = agent.td3_step(batch, generator=torch.Generator().manual_seed(3))
+    assert float(info["train/qf_loss"]) == pytest.approx(float(want), rel=1e-5)
+    assert float(info["train/q_mean"]) == pytest.approx(float(q.mean()), rel=1e-5)
+
+
+def test_td3_policy_delay_weighted_actor_loss_proximal_terms_and_untouched_critic_gradients():
+    tr = tiny_mql()
+    agent = tr.agent
+    batch, d = _random_batch(tr, 6, 2), agent.d
+    w = torch.tensor([0.1, 2.0, 0.5, 1.0, 3.0, 0.0])
+    with pytest.raises(ValueError, match=r"^MQL trains on transitions with their history windows \(Transitions\.hi"):
+        agent.td3_step(TorchTransitions(**{**batch.__dict__, "history": None}))
+    first = agent.td3_step(batch, weight=w, prox=0.5)  # prox without anchors: no term, no error
+    assert agent.total_it == 1 and set(first) == {"train/qf_loss", "train/q_mean"}  # policy_delay 2
+    anchors = [p.detach() + 0.01 for p in (*agent.actor_params(), *agent.critic_params())]
+    n_actor, n_critic = (sum(p.numel() for p in ps) for ps in (agent.actor_params(), agent.critic_params()))
+    plain = copy.deepcopy(agent)
+    no_prox = copy.deepcopy(agent)
+    seen = {}
+    real_step = agent.critic_optim.step
+
+    def spy_step(*a, **k):
+        out = real_step(*a, **k)
+        seen["grads"] = [p.grad.clone() for p in agent.critic_params()]
+        seen["critic"] = copy.deepcopy(agent.critic)
+        seen["critic_ctx"] = copy.deepcopy(agent.critic_ctx)
+        seen["actor"] = (copy.deepcopy(agent.actor_ctx), copy.deepcopy(agent.actor))
+        return out
+
+    agent.critic_optim.step = spy_step  # type: ignore[method-assign]
+    info = agent.td3_step(batch, weight=w, anchors=anchors, prox=0.3, generator=torch.Generator().manual_seed(0))
+    assert agent.total_it == 2 and set(info) == {"train/qf_loss", "train/q_mean", "train/policy_loss"}
+    for p, g in zip(agent.critic_params(), seen["grads"], strict=True):  # the actor step adds no critic gradient
+        assert torch.equal(p.grad, g)
+    base = plain.td3_step(batch, weight=w, generator=torch.Generator().manual_seed(0))
+    both = no_prox.td3_step(batch, weight=w, anchors=anchors, generator=torch.Generator().manual_seed(0))
+    for k in base:  # anchors without a coefficient: no term
+        assert float(both[k]) == pytest.approx(float(base[k]), rel=1e-6)
+    assert float(info["train/qf_loss"]) == pytest.approx(float(base["train/qf_loss"]) + 0.3 * 1e-4 * n_critic, rel=1e-5)
+    with torch.no_grad():  # the actor loss: -mean(w * Q1(s, pi(s))) on the critic after its step, plus the term
+        actx, actor = seen["actor"]
+        hist = batch.history[:, :-d]
+        a = torch.tanh(actor(torch.cat([batch.obs, actx(hist)], -1)))
+        q1 = seen["critic"](torch.cat([batch.obs, a, seen["critic_ctx"](hist)], -1))[0, :, 0]
+        want = -(w * q1).mean() + 0.3 * 1e-4 * n_actor
+    assert float(info["train/policy_loss"]) == pytest.approx(float(want), rel=1e-5)
+    assert abs(float((w * q1).mean() - w.mean() * q1.mean())) > 10 * 1e-5 * abs(float(want))  # weights matter
+    third = agent.td3_step(batch)
+    assert agent.total_it == 3 and "train/policy_loss" not in third
+    fourth = agent.td3_step(batch, prox=0.5)  # an actor step with a coefficient but no anchors: no term
+    assert agent.total_it == 4 and "train/policy_loss" in fourth
+
+
+def test_update_is_one_td3_step_on_the_flat_batch_with_the_given_generator():
+    tr = tiny_mql()
+    tr.collect_iteration()
+    raw, _ = tr.relabeler.sample(np.array([0, 1]), np.random.default_rng(0), 1)
+    batch = raw.to_torch(tr.device)
+    twin = copy.deepcopy(tr.agent)
+    torch.manual_seed(123)
+    got = tr.agent.update(batch, generator=torch.Generator().manual_seed(5))
+    torch.manual_seed(456)
+    want = twin.td3_step(flat(batch.rl), generator=torch.Generator().manual_seed(5))
+    assert float(got["train/qf_loss"]) == float(want["train/qf_loss"])
+
+
+def test_proximal_penalty_refuses_unequal_lengths():
+    with pytest.raises(ValueError):
+        proximal_penalty([torch.ones(2), torch.ones(1)], [torch.zeros(2)], 1.0)
+
+
+def test_q_values_features_and_beliefs_by_hand():
+    tr = tiny_mql(**{"agent.enable_beta_obs_cxt": "true"})
+    agent = tr.agent
+    batch, d = _random_batch(tr, 5, 4), agent.d
+    with torch.no_grad():
+        for p in agent.target.parameters():
+            p.add_(0.05)
+        hist = batch.history[:, :-d]
+        for target, ctx, critic in (
+            (False, agent.critic_ctx, agent.critic),
+            (True, agent.target["critic_ctx"], agent.target["critic"]),
+        ):
+            q = agent.q_values(batch.obs, batch.action, hist, target=target)
+            assert q.shape == (2, 5)
+            want = critic(torch.cat([batch.obs, batch.action, ctx(hist)], -1))[..., 0]
+            torch.testing.assert_close(q, want)
+        f = agent.features(batch, agent.critic_ctx)
+        torch.testing.assert_close(f, torch.cat([agent.critic_ctx(hist), batch.obs], -1))
+    tr2 = tiny_mql()
+    f2 = tr2.agent.features(batch, tr2.agent.critic_ctx)
+    torch.testing.assert_close(f2, tr2.agent.critic_ctx(hist).detach())
+    ctx = TorchTransitions(*(torch.zeros(3, 7, *s) for s in ((2,), (2,), (), (2,), (), (), (), (2,))))
+    for belief in (agent.prior(3), agent.infer(ctx), agent.online_belief(3)):
+        z = belief.sample()
+        assert z.shape == (3, tr.cfg.agent.history_length * d) and not z.any()
+
+
+def test_log_prob_is_the_gaussian_density_around_the_actor():
+    tr = tiny_mql(**{"agent.expl_noise": "0.3"})
+    agent = tr.agent
+    g = torch.Generator().manual_seed(0)
+    obs, z = torch.randn(4, 2, generator=g), torch.randn(4, agent.latent_dim, generator=g)
+    pre = torch.randn(4, 2, generator=g)
+    with torch.no_grad():
+        mean = agent.policy_mean(obs, z).numpy()
+    a = np.tanh(pre.numpy())
+    want = (-0.5 * ((a - mean) / 0.3) ** 2 - np.log(0.3) - 0.5 * np.log(2 * np.pi)).sum(-1)
+    np.testing.assert_allclose(agent.log_prob(obs, z, pre).detach().numpy(), want, rtol=1e-5)
+    act = agent.act(obs, z, generator=torch.Generator().manual_seed(1))
+    noise = torch.randn(4, 2, generator=torch.Generator().manual_seed(1)).numpy()
+    stored = np.clip(mean + 0.3 * noise, -1, 1)
+    np.testing.assert_allclose(act.action.numpy(), stored, atol=1e-5)
+    want = (-0.5 * ((act.action.numpy() - mean) / 0.3) ** 2 - np.log(0.3) - 0.5 * np.log(2 * np.pi)).sum(-1)
+    np.testing.assert_allclose(act.log_prob.numpy(), want, rtol=1e-5)
+
+
+def test_episode_windows_in_float64_and_a_one_step_first_episode():
+    obs = torch.tensor([[1.0], [2.0], [3.0]], dtype=torch.float64)
+    action = torch.tensor([[10.0], [20.0], [30.0]], dtype=torch.float64)
+    reward = torch.tensor([100.0, 200.0, 300.0], dtype=torch.float64)
+    starts = torch.tensor([True, True, False])
+    out = episode_windows(obs, action, reward, starts, 1)
+    assert out.dtype == torch.float64
+    want = [[0, 0, 0, 10, 100, 1], [0, 0, 0, 20, 200, 2], [20, 200, 2, 30, 300, 3]]
+    np.testing.assert_array_equal(out.numpy(), np.array(want, np.float64))
+
+
+def test_new_task_transitions_start_an_episode_after_every_terminal_or_truncated_step():
+    """Steps 0..5 with step 1 terminated, step 3 truncated only, step 4 both; step 5 invalid."""
+    n = 6
+    obs = torch.arange(n, dtype=torch.float32)[:, None].repeat(1, 2)
+    action = -obs
+    reward = 10 + torch.arange(n, dtype=torch.float32)
+    term = torch.tensor([0.0, 1.0, 0.0, 0.0, 1.0, 0.0])
+    trunc = torch.tensor([0.0, 0.0, 0.0, 1.0, 1.0, 0.0])
+    ctx = TorchTransitions(obs[None], action[None], reward[None], obs[None] + 1, term[None], trunc[None],
+                           torch.zeros(1, n), action[None])  # fmt: skip
+    valid = torch.tensor([[1, 1, 1, 1, 1, 0]])
+    out = new_task_transitions(ctx, valid, 2)
+    starts = torch.tensor([True, False, True, False, True, True])
+    want = episode_windows(obs, action, reward, starts, 2)[:5]
+    torch.testing.assert_close(out.history, want)
+    torch.testing.assert_close(out.reward, reward[:5])
+    torch.testing.assert_close(out.truncated, trunc[:5])
+
+
+def test_adaptation_phases_recomputed_by_hand():
+    """Spying on td3_step and the meta-training draws: the classifier refitted here on the meta-trained critic
+    GRU's features gives the ESS, the mean beta and every main-phase weight; the requested sizes, the phases'
+    batches, anchors, coefficient and generator are the documented ones."""
+    from metarelabel.evaluate import episode_context
+
+    tr = tiny_mql()
+    tr.collect_iteration()
+    tr.train_steps(3)
+    agent, cfg, d = tr.agent, tr.cfg.agent, tr.agent.d
+    eps = rollout(tr.envs.get(1), agent, tr.split.test[:1], agent.prior(1).sample(), 20, tr.act_rng)
+    ctx, valid = episode_context(eps, "sparse", tr.device), torch.from_numpy(eps.valid)
+    draw, calls, drawn = tr.relabeler.adaptation_data(), [], []
+
+    def data(n):
+        calls.append(n)
+        drawn.append(draw(n))
+        return drawn[-1]
+
+    steps, real = [], agent.td3_step
+
+    def spy(batch, weight=None, anchors=None, prox=0.0, generator=None):
+        steps.append((batch, weight, anchors, prox, generator))
+        return real(batch, weight=weight, anchors=anchors, prox=prox, generator=generator)
+
+    ctx0 = copy.deepcopy(agent.critic_ctx)
+    params0 = [p.detach().clone() for p in (*agent.actor_params(), *agent.critic_params())]
+    agent.td3_step = spy  # type: ignore[method-assign]
+    g = torch.Generator().manual_seed(0)
+    info = agent.adapt(ctx, valid, data, generator=g)
+    n_train, new = drawn[0].reward.shape[0], new_task_transitions(ctx, valid, cfg.history_length)
+    n_new = new.reward.shape[0]
+    per_main = -(-cfg.sample_mult * cfg.adapt_batch_size // n_train)
+    assert n_train == 4 and calls == [1, n_new // n_train + 2, 1] + [per_main] * cfg.main_snap_iter_nums
+    with torch.no_grad():
+        old = flat(drawn[1].to_torch(tr.device))
+        x = torch.cat([ctx0(new.history[:, :-d]), ctx0(old.history[:, :-d])])
+        y = torch.cat([-torch.ones(n_new), torch.ones(old.reward.shape[0])])
+        w, b = fit_logistic(x, y, cfg.lam_csc)
+        w, b = w.float(), b.float()
+        beta_old = propensity(ctx0(old.history[:, :-d]) @ w + b, cfg.beta_clip, cfg.beta_cutoff)
+    assert set(info) == {"adapt/n_new", "adapt/ess", "adapt/beta_mean", "adapt/prox_coef"}
+    assert info["adapt/ess"] == pytest.approx(effective_sample_size(beta_old), rel=1e-4)
+    assert info["adapt/beta_mean"] == pytest.approx(float(beta_old.mean()), rel=1e-4)
+    assert info["adapt/prox_coef"] == cfg.prox_coef and info["adapt/n_new"] == n_new
+    assert len(steps) == cfg.snap_iter_nums + cfg.main_snap_iter_nums
+    for batch, weight, anchors, prox, gen in steps[: cfg.snap_iter_nums]:  # the new task's data alone
+        torch.testing.assert_close(batch.history, new.history)
+        assert weight is None and anchors is None and prox == 0.0 and gen is g
+    for i, (batch, weight, anchors, prox, gen) in enumerate(steps[cfg.snap_iter_nums :]):
+        want = flat(drawn[3 + i].to_torch(tr.device))
+        torch.testing.assert_close(batch.history, want.history)
+        with torch.no_grad():
+            beta = propensity(ctx0(want.history[:, :-d]) @ w + b, cfg.beta_clip, cfg.beta_cutoff)
+        torch.testing.assert_close(weight, beta, rtol=1e-5, atol=1e-6)
+        assert prox == cfg.prox_coef and gen is g and len(anchors) == len(params0)
+        for a, p in zip(anchors, params0, strict=True):
+            assert torch.equal(a, p)
+    steps.clear()
+    info = agent.adapt(ctx, valid, None, generator=g)  # no meta-training data: the first phase only
+    assert set(info) == {"adapt/n_new", "adapt/prox_coef"} and len(steps) == cfg.snap_iter_nums
+
+
+def test_agent_construction_from_its_generator():
+    """Networks drawn in order from the given generator only (the global RNG reseeded in between plays no
+    part), with the configured sizes; targets are frozen copies; each optimizer holds its side at ``lr``."""
+    from metarelabel.agents.mql import ContextGRU, MQLAgent, MQLConfig
+    from metarelabel.agents.networks import MLP, EnsembleMLP
+
+    cfg = MQLConfig(net_size=7, n_layers=2, context_hidden=3, history_length=4, lr=0.02)  # fan-in 5 != 7 units
+    torch.manual_seed(0)
+    agent = MQLAgent(2, 1, cfg, torch.device("cpu"), torch.Generator().manual_seed(9))
+    torch.manual_seed(1)
+    g = torch.Generator().manual_seed(9)
+    refs = [ContextGRU(4, 3, g), MLP(5, 1, [7, 7], g, init="fan_in"), ContextGRU(4, 3, g)]
+    refs.append(EnsembleMLP(2, 6, 1, [7, 7], g, init="fan_in"))
+    names = ("actor_ctx", "actor", "critic_ctx", "critic")
+    for name, ref in zip(names, refs, strict=True):
+        mine, theirs = getattr(agent, name).state_dict(), ref.state_dict()
+        assert mine.keys() == theirs.keys()
+        for k in mine:
+            assert torch.equal(mine[k], theirs[k]), (name, k)
+            assert torch.equal(agent.target[name].state_dict()[k], theirs[k]), (name, k)
+    assert agent.d == 4 and agent.latent_dim == 16 and agent.total_it == 0 and agent.device == torch.device("cpu")
+    own_ids = {id(p) for p in (*agent.actor_params(), *agent.critic_params())}
+    assert not own_ids & {id(p) for p in agent.target.parameters()}  # copies, not shared parameters
+    assert all(p.requires_grad for p in (*agent.actor_params(), *agent.critic_params()))
+    assert not any(p.requires_grad for p in agent.target.parameters())
+    for opt, params in ((agent.actor_optim, agent.actor_params()), (agent.critic_optim, agent.critic_params())):
+        assert [id(p) for p in opt.param_groups[0]["params"]] == [id(p) for p in params]
+        assert opt.param_groups[0]["lr"] == 0.02 and len(opt.param_groups) == 1
+    ids = {id(p) for p in agent.actor_params()} | {id(p) for p in agent.critic_params()}
+    own = [p for n, p in agent.named_parameters() if not n.startswith("target.")]
+    assert ids == {id(p) for p in own} and len(ids) == len(agent.actor_params()) + len(agent.critic_params())
+
+
+def test_context_gru_by_hand():
+    """Uniform(+-1/sqrt(hidden)) weights from the generator, and the last hidden state of a GRU run over the
+    window's ``H`` elements (NumPy recursion), for leading dimensions [2, 3]."""
+    from metarelabel.agents.mql import ContextGRU
+
+    d, hid, h = 3, 4, 5
+    gru = ContextGRU(d, hid, torch.Generator().manual_seed(2))
+    g = torch.Generator().manual_seed(2)
+    bound = 1.0 / np.sqrt(hid)
+    for p in gru.gru.parameters():
+        torch.testing.assert_close(p.detach(), torch.rand(p.shape, generator=g) * 2 * bound - bound)
+    ps = [p.detach().numpy() for p in gru.gru.parameters()]
+    assert all(np.abs(p).max() <= bound for p in ps) and min(p.min() for p in ps) < -0.8 * bound
+    wih, whh, bih, bhh = (p.detach().double().numpy() for p in (gru.gru.weight_ih_l0, gru.gru.weight_hh_l0,
+                                                                 gru.gru.bias_ih_l0, gru.gru.bias_hh_l0))  # fmt: skip
+    window = torch.randn(2, 3, h * d, generator=torch.Generator().manual_seed(3))
+    x = window.double().numpy().reshape(6, h, d)
+    state = np.zeros((6, hid))
+
+    def sig(v):
+        return 1 / (1 + np.exp(-v))
+
+    for t in range(h):
+        gi, gh = x[:, t] @ wih.T + bih, state @ whh.T + bhh
+        r, z = sig(gi[:, :hid] + gh[:, :hid]), sig(gi[:, hid : 2 * hid] + gh[:, hid : 2 * hid])
+        n = np.tanh(gi[:, 2 * hid :] + r * gh[:, 2 * hid :])
+        state = (1 - z) * n + z * state
+    out = gru(window).detach().numpy()
+    assert out.shape == (2, 3, hid)
+    np.testing.assert_allclose(out.reshape(6, hid), state, atol=1e-5)
+
+
+def test_advance_and_policy_mean_by_hand():
+    tr = tiny_mql()
+    agent, d = tr.agent, tr.agent.d
+    g = torch.Generator().manual_seed(0)
+    z = torch.randn(2, agent.latent_dim, generator=g)
+    obs, action, reward = torch.randn(2, 2, generator=g), torch.randn(2, 2, generator=g), torch.tensor([5.0, 6.0])
+    want = np.concatenate([z.numpy()[:, d:], action.numpy(), reward.numpy()[:, None], obs.numpy()], -1)
+    np.testing.assert_array_equal(agent.advance(z, obs, action, reward).numpy(), want)
+    with torch.no_grad():
+        for p in agent.target.parameters():
+            p.add_(0.05)
+        for target, ctx, actor in ((False, agent.actor_ctx, agent.actor),
+                                   (True, agent.target["actor_ctx"], agent.target["actor"])):  # fmt: skip
+            want = torch.tanh(actor(torch.cat([obs, ctx(z)], -1)))
+            torch.testing.assert_close(agent.policy_mean(obs, z, target=target), want)
+        assert not torch.allclose(agent.policy_mean(obs, z), agent.policy_mean(obs, z, target=True))
+
+
+def test_config_check_names_each_setting_and_keeps_its_bounds():
+    from dataclasses import replace
+
+    from metarelabel.agents.mql import MQLConfig
+    from metarelabel.config.schema import ConfigError
+
+    base = MQLConfig()
+    positive = ("net_size", "n_layers", "context_hidden", "history_length", "lr", "policy_delay", "sample_mult",
+                "adapt_batch_size", "lam_csc")  # fmt: skip
+    for name in positive:
+        with pytest.raises(ConfigError, match=rf"^{name}: must be > 0, got 0$"):
+            replace(base, **{name: 0}).check()
+    for name in ("target_noise", "noise_clip", "expl_noise", "beta_clip", "beta_cutoff", "prox_coef",
+                 "snap_iter_nums", "main_snap_iter_nums"):  # fmt: skip
+        replace(base, **{name: 0}).check()
+        with pytest.raises(ConfigError, match=rf"^{name}: must be >= 0, got -1$"):
+            replace(base, **{name: -1}).check()
+    for v in (0.0, 1.0):
+        replace(base, discount=v).check()
+    with pytest.raises(ConfigError, match=r"^discount: must be in \[0, 1\], got 1.5$"):
+        replace(base, discount=1.5).check()
+    replace(base, soft_target_tau=1.0).check()
+    for v in (0.0, 1.5):
+        with pytest.raises(ConfigError, match=rf"^soft_target_tau: must be in \(0, 1\], got {v!r}$"):
+            replace(base, soft_target_tau=v).check()
+
+
+def test_propensity_keeps_a_weight_equal_to_the_cutoff():
+    at = float(torch.exp(-torch.tensor(0.5)))
+    got = propensity(torch.tensor([0.5, 0.6, -3.0]), 2.0, at).numpy()
+    np.testing.assert_allclose(got, [at, 0.0, np.exp(2.0)], rtol=1e-6)
+
+
+def test_fit_logistic_reaches_the_optimum_of_an_ill_conditioned_problem():
+    """Features on scales 0.1 to 10 with an offset, C = 5: the returned (w, b), float64, zero the objective's
+    gradient (written out by hand) to 1e-5; 20 L-BFGS iterations or a looser change tolerance would not. And a
+    separable problem on a large scale, where L-BFGS needs its line search."""
+    rng = np.random.default_rng(0)
+    x = rng.normal(size=(60, 6)) @ np.diag([10, 3, 1, 0.3, 0.1, 5.0]) + 2.0
+    y = np.where(x[:, 0] / 10 + x[:, 2] + rng.normal(size=60) * 0.5 > 0.2, 1.0, -1.0)
+    c = 5.0
+    w, b = fit_logistic(torch.tensor(x), torch.tensor(y), c)
+    assert w.dtype == torch.float64 and b.dtype == torch.float64 and w.shape == (6,) and b.shape == ()
+    f = x @ w.numpy() + float(b)
+    s = -y / (1 + np.exp(y * f))  # d/df log(1 + exp(-y f))
+    grad = np.r_[c * x.T @ s + w.numpy(), c * s.sum()]
+    assert np.abs(grad).max() < 1e-5
+    # separable data on a scale of 100 (C = 10): fixed unit steps without the line search diverge here
+    x = np.random.default_rng(1).normal(size=(40, 3)) * 100 + 300
+    y = np.where(x[:, 0] > 300, 1.0, -1.0)
+    w, b = fit_logistic(torch.tensor(x), torch.tensor(y), 10.0)
+    f = x @ w.numpy() + float(b)
+    s = -y / (1 + np.exp(np.minimum(y * f, 700)))
+    assert np.abs(np.r_[10.0 * x.T @ s + w.numpy(), 10.0 * s.sum()]).max() < 1e-4
