@@ -166,17 +166,23 @@ def test_hfr_bellman_utility_by_hand():
         np.testing.assert_allclose(u[0, k], -((q1 - y) ** 2 + (q1 + 1 - y) ** 2), rtol=1e-5)
 
 
-def test_partition_estimate_and_its_one_iteration_lag():
-    u = np.array([[0.0, 1.0, -2.0], [3.0, 3.0, 3.0]])
-    np.testing.assert_allclose(log_partition(u), np.log(np.exp(u).mean(1)), rtol=1e-12)
+def _hfr_with_own_paths() -> tuple[HindsightForesightRelabeling, Episodes]:
+    """HFR over two tasks, each holding one own path from the initial collection: task k's path stays at
+    (k, 1 - k), so its dense reward is a constant c_k per step."""
     tasks = np.array([[1.0, 0.0], [0.0, 1.0]])
     ctx, rl = _context(tasks)
     hfr = HindsightForesightRelabeling(HFRConfig(utility_batch_size=8, log_z_samples=5), ctx)
-    # task k's own path stays at (k, 1 - k): its dense reward is a constant c_k per step
     own = _episodes(np.array([[[1.0, 1.0]] * 3, [[0.0, 0.0]] * 3]), obs0=np.array([[0.0, 0.0], [0.0, 0.0]]))
     own = relabel_episodes(ctx, own, tasks)
     rl.add(np.array([0, 1]), own)
     hfr.route(np.array([0, 1]), own, iteration=0, phase="initial")
+    return hfr, own
+
+
+def test_partition_estimate_and_its_one_iteration_lag():
+    u = np.array([[0.0, 1.0, -2.0], [3.0, 3.0, 3.0]])
+    np.testing.assert_allclose(log_partition(u), np.log(np.exp(u).mean(1)), rtol=1e-12)
+    hfr, own = _hfr_with_own_paths()
     c = own.rewards["dense"][:, 0]
     assert (hfr.log_z == 0).all()  # iteration 0's paths are relabelled with log Z = 0
     hfr.sample(np.array([0, 1]), np.random.default_rng(0), iteration=0)
@@ -605,13 +611,7 @@ def test_assign_samples_or_takes_the_argmax_and_counts_paths_kept_in_their_task(
 
 
 def test_log_z_is_computed_at_an_iterations_first_sample_reported_and_checkpointed():
-    tasks = np.array([[1.0, 0.0], [0.0, 1.0]])
-    ctx, rl = _context(tasks)
-    hfr = HindsightForesightRelabeling(HFRConfig(utility_batch_size=8, log_z_samples=5), ctx)
-    own = _episodes(np.array([[[1.0, 1.0]] * 3, [[0.0, 0.0]] * 3]), obs0=np.array([[0.0, 0.0], [0.0, 0.0]]))
-    own = relabel_episodes(ctx, own, tasks)
-    rl.add(np.array([0, 1]), own)
-    hfr.route(np.array([0, 1]), own, iteration=0, phase="initial")
+    hfr, own = _hfr_with_own_paths()
     want = 2 * own.rewards["dense"][:, 0]  # as in the lag test: log Z_k = Q1 at (0, 0) = 2 c_k
     _, info = hfr.sample(np.array([0, 1]), np.random.default_rng(0), iteration=1)  # a resumed run's first
     np.testing.assert_allclose(hfr.log_z, want, rtol=1e-5)
@@ -623,8 +623,8 @@ def test_log_z_is_computed_at_an_iterations_first_sample_reported_and_checkpoint
     state = hfr.state_dict()
     hfr.log_z[:] = 0.0
     assert state["log_z"].tolist() == [5.0, 7.0]  # a copy
-    fresh = HindsightForesightRelabeling(HFRConfig(), ctx)
-    fresh.load_state_dict(HindsightForesightRelabeling(HFRConfig(), ctx).state_dict())  # a fresh one's state loads
+    fresh = HindsightForesightRelabeling(HFRConfig(), hfr.ctx)
+    fresh.load_state_dict(HindsightForesightRelabeling(HFRConfig(), hfr.ctx).state_dict())  # a fresh one's state loads
     assert fresh.log_z.tolist() == [0.0, 0.0] and fresh.log_z_iteration == -1
     fresh.load_state_dict(state)
     state["log_z"][:] = -1.0
