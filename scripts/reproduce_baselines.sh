@@ -4,9 +4,9 @@
 # against PEARL on cheetah-vel; fast presets, 2 seeds, reduced iteration budgets given on the command line.
 #   scripts/reproduce_baselines.sh [PR_ITERS=60] [WHEELED_ITERS=20] [CHEETAH_ITERS=20] [PARTS="pr wheeled cheetah"]
 # PR_ALGOS / WHEELED_ALGOS (environment) replace the algorithm lists of those parts; WORKERS (default 2) is the
-# number of runs trained at once, THREADS (default: the sweep's choice) the torch threads of each. Part "near" (not in the default
-# PARTS) is the point robot with its goals at radius 1 and sparse reward everywhere, PR_ITERS iterations, NEAR_ALGOS
-# (default pearl hfr random-relabel): goals a short budget can reach.
+# number of runs trained at once, THREADS (default: the sweep's choice) the torch threads of each. Part "near" (not
+# in the default PARTS) is the point robot with its goals at radius 1 and sparse reward everywhere, PR_ITERS
+# iterations, NEAR_ALGOS (default pearl hfr random-relabel): goals a short budget can reach.
 # Rerunning resumes (metarelabel sweep skips finished runs and continues interrupted ones). Runs go to
 # runs/baselines/<part>-<iters>/, the report tables and curves to docs/results/baselines/<part>/.
 set -euo pipefail
@@ -57,8 +57,8 @@ for part in $PARTS; do
     # shellcheck disable=SC2086
     wheeled) f=$(spec wheeled wheeled-goal "$WHEELED_ITERS" '"eval.n_train_tasks" = 5' \
                  ${WHEELED_ALGOS:-pearl hfr htr-ser random-relabel}) ;;
-    # MQL adapts each evaluated task by TD3 steps on a recurrent context (about 10 s per task on one core): both
-    # methods evaluate the 30 test tasks but only 5 train tasks, every 10 iterations
+    # MQL adapts each evaluated task with 110 TD3 steps on its recurrent context, the costliest part of its run:
+    # both methods evaluate the 30 test tasks but only 5 train tasks, every 10 iterations
     cheetah) f=$(spec cheetah cheetah-vel "$CHEETAH_ITERS" "$CHEETAH_EVAL" pearl mql) ;;
     *) echo "unknown part $part (pr, near, wheeled, cheetah)" >&2; exit 2 ;;
   esac
