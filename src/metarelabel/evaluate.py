@@ -119,7 +119,6 @@ def episode_context(eps: Episodes, reward_kind: str, device: torch.device) -> To
     ).to_torch(device)
 
 
-@torch.no_grad()
 def adapt_online(
     family: TaskFamily,
     env: BatchedEnv,
@@ -136,57 +135,58 @@ def adapt_online(
     ``env`` must have ``n_tasks * cfg.num_evals`` slots. ``adapt(context [n, L, ...], valid [n, L])`` is called
     once, with the exploration trajectories' context, before the first trajectory that uses the belief.
     """
-    n_tasks = tasks.shape[0]
-    n = n_tasks * cfg.num_evals
-    if env.n != n:
-        raise ValueError(f"env has {env.n} slots, evaluation needs {n}")
-    slot_tasks = np.repeat(tasks, cfg.num_evals, axis=0)
-    belief = agent.online_belief(n)
-    returns: list[np.ndarray] = []
-    success: list[np.ndarray] = []
-    played: list[np.ndarray] = []
-    steps = np.zeros(n, np.int64)  # transitions each run has played
-    prior = agent.prior(n)
-    pending: list[tuple[Episodes, np.ndarray]] = []
-    k = 0
-    while (active := steps < cfg.num_steps_per_eval).any():
-        if adapt is not None and k == cfg.num_exp_traj_eval and pending:
-            ctx = [episode_context(e, context_reward, agent.device) for e, _ in pending]
-            valid = torch.from_numpy(np.concatenate([e.valid & a[:, None] for e, a in pending], 1)).to(agent.device)
-            adapt(_cat_steps(ctx), valid)
-        if k >= cfg.num_exp_traj_eval:
-            # fold the trajectories gathered since the last inference into the running belief
-            for eps, was_active in pending:
-                valid = torch.from_numpy(eps.valid & was_active[:, None]).to(agent.device)
-                belief.observe(episode_context(eps, context_reward, agent.device), valid)
-            pending = []
-            z = belief.current().sample(rng.torch)
-        else:
-            z = prior.sample(rng.torch)
-        # every slot steps (one batched env); the trajectories of runs that already have enough are discarded
-        eps = rollout(
-            env,
-            agent,
-            slot_tasks,
-            z,
-            family.horizon,
-            rng,
-            deterministic=cfg.deterministic,
-            context_reward=context_reward,
+    with torch.no_grad():
+        n_tasks = tasks.shape[0]
+        n = n_tasks * cfg.num_evals
+        if env.n != n:
+            raise ValueError(f"env has {env.n} slots, evaluation needs {n}")
+        slot_tasks = np.repeat(tasks, cfg.num_evals, axis=0)
+        belief = agent.online_belief(n)
+        returns: list[np.ndarray] = []
+        success: list[np.ndarray] = []
+        played: list[np.ndarray] = []
+        steps = np.zeros(n, np.int64)  # transitions each run has played
+        prior = agent.prior(n)
+        pending: list[tuple[Episodes, np.ndarray]] = []
+        k = 0
+        while (active := steps < cfg.num_steps_per_eval).any():
+            if adapt is not None and k == cfg.num_exp_traj_eval and pending:
+                ctx = [episode_context(e, context_reward, agent.device) for e, _ in pending]
+                valid = torch.from_numpy(np.concatenate([e.valid & a[:, None] for e, a in pending], 1)).to(agent.device)
+                adapt(_cat_steps(ctx), valid)
+            if k >= cfg.num_exp_traj_eval:
+                # fold the trajectories gathered since the last inference into the running belief
+                for eps, was_active in pending:
+                    valid = torch.from_numpy(eps.valid & was_active[:, None]).to(agent.device)
+                    belief.observe(episode_context(eps, context_reward, agent.device), valid)
+                pending = []
+                z = belief.current().sample(rng.torch)
+            else:
+                z = prior.sample(rng.torch)
+            # every slot steps (one batched env); the trajectories of runs that already have enough are discarded
+            eps = rollout(
+                env,
+                agent,
+                slot_tasks,
+                z,
+                family.horizon,
+                rng,
+                deterministic=cfg.deterministic,
+                context_reward=context_reward,
+            )
+            returns.append(np.where(active, (eps.rewards[eval_reward] * eps.valid).sum(1).astype(np.float64), np.nan))
+            success.append(family.episode_success(eps.success, eps.valid) & active)
+            played.append(active)
+            steps += np.where(active, eps.valid.sum(1), 0)
+            pending.append((eps, active))
+            k += 1
+        shape = (n_tasks, cfg.num_evals, k)
+        return AdaptationResult(
+            np.stack(returns, -1).reshape(shape),
+            np.stack(success, -1).reshape(shape),
+            np.stack(played, -1).reshape(shape),
+            math.ceil(cfg.num_steps_per_eval / family.horizon),
         )
-        returns.append(np.where(active, (eps.rewards[eval_reward] * eps.valid).sum(1).astype(np.float64), np.nan))
-        success.append(family.episode_success(eps.success, eps.valid) & active)
-        played.append(active)
-        steps += np.where(active, eps.valid.sum(1), 0)
-        pending.append((eps, active))
-        k += 1
-    shape = (n_tasks, cfg.num_evals, k)
-    return AdaptationResult(
-        np.stack(returns, -1).reshape(shape),
-        np.stack(success, -1).reshape(shape),
-        np.stack(played, -1).reshape(shape),
-        math.ceil(cfg.num_steps_per_eval / family.horizon),
-    )
 
 
 def _cat_steps(parts: list[TorchTransitions]) -> TorchTransitions:

@@ -189,7 +189,6 @@ class MierAgent(Agent):
 
     # ------------------------------------------------------------------ acting
 
-    @torch.no_grad()
     def act(
         self,
         obs: torch.Tensor,
@@ -198,9 +197,10 @@ class MierAgent(Agent):
         generator: torch.Generator | None = None,
     ) -> Action:
         """Actions of ``pi(a | s, phi)`` for ``obs`` ``[n, obs_dim]`` and contexts ``z`` ``[n, context_dim]``."""
-        out = self.policy(torch.cat([obs, z], -1), deterministic=deterministic, generator=generator)
-        lp = torch.zeros_like(out.log_prob) if deterministic else out.log_prob
-        return Action(out.action, lp, out.pre_tanh)
+        with torch.no_grad():
+            out = self.policy(torch.cat([obs, z], -1), deterministic=deterministic, generator=generator)
+            lp = torch.zeros_like(out.log_prob) if deterministic else out.log_prob
+            return Action(out.action, lp, out.pre_tanh)
 
     def log_prob(self, obs: torch.Tensor, z: torch.Tensor, pre_tanh: torch.Tensor) -> torch.Tensor:
         return self.policy.log_prob(torch.cat([obs, z], -1), pre_tanh)

@@ -278,7 +278,6 @@ class MQLAgent(Agent):
         s = max(self.cfg.expl_noise, 1e-6)
         return (-0.5 * ((action - mean) / s) ** 2 - math.log(s) - 0.5 * math.log(2 * math.pi)).sum(-1)
 
-    @torch.no_grad()
     def act(
         self,
         obs: torch.Tensor,
@@ -288,16 +287,17 @@ class MQLAgent(Agent):
     ) -> Action:
         """TD3's behaviour: the actor's action plus ``N(0, expl_noise^2)`` clipped to ``[-1, 1]`` (stored as
         ``tanh(pre_tanh)``); ``log_prob`` is the Gaussian density of the stored action around the actor's."""
-        mean = self.policy_mean(obs, z)
-        if deterministic:
-            a = mean
-        else:
-            noise = torch.randn(mean.shape, generator=generator, device=mean.device, dtype=mean.dtype)
-            a = (mean + self.cfg.expl_noise * noise).clamp(-1.0, 1.0)
-        pre = torch.atanh(a.clamp(-_PRE_TANH_BOUND, _PRE_TANH_BOUND))
-        action = torch.tanh(pre)
-        lp = torch.zeros(obs.shape[0], device=obs.device) if deterministic else self._gauss_log_prob(action, mean)
-        return Action(action, lp, pre)
+        with torch.no_grad():
+            mean = self.policy_mean(obs, z)
+            if deterministic:
+                a = mean
+            else:
+                noise = torch.randn(mean.shape, generator=generator, device=mean.device, dtype=mean.dtype)
+                a = (mean + self.cfg.expl_noise * noise).clamp(-1.0, 1.0)
+            pre = torch.atanh(a.clamp(-_PRE_TANH_BOUND, _PRE_TANH_BOUND))
+            action = torch.tanh(pre)
+            lp = torch.zeros(obs.shape[0], device=obs.device) if deterministic else self._gauss_log_prob(action, mean)
+            return Action(action, lp, pre)
 
     def log_prob(self, obs: torch.Tensor, z: torch.Tensor, pre_tanh: torch.Tensor) -> torch.Tensor:
         return self._gauss_log_prob(torch.tanh(pre_tanh), self.policy_mean(obs, z))

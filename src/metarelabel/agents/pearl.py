@@ -99,7 +99,6 @@ class PearlAgent(Agent):
     def online_belief(self, n: int) -> PearlOnlineBelief:
         return PearlOnlineBelief(self, n)
 
-    @torch.no_grad()
     def act(
         self,
         obs: torch.Tensor,
@@ -116,9 +115,10 @@ class PearlAgent(Agent):
         Returns:
             actions in ``[-1, 1]``, log-probabilities (0 when deterministic) and pre-tanh actions.
         """
-        out = self.policy(torch.cat([obs, z], -1), deterministic=deterministic, generator=generator)
-        lp = torch.zeros_like(out.log_prob) if deterministic else out.log_prob
-        return Action(out.action, lp, out.pre_tanh)
+        with torch.no_grad():
+            out = self.policy(torch.cat([obs, z], -1), deterministic=deterministic, generator=generator)
+            lp = torch.zeros_like(out.log_prob) if deterministic else out.log_prob
+            return Action(out.action, lp, out.pre_tanh)
 
     def log_prob(self, obs: torch.Tensor, z: torch.Tensor, pre_tanh: torch.Tensor) -> torch.Tensor:
         """``[...]`` log pi(tanh(pre_tanh) | s, z) (differentiable; wrap in ``torch.no_grad`` to only read)."""
@@ -253,10 +253,10 @@ class PearlOnlineBelief:
         cfg = agent.cfg
         self.post = OnlinePosterior(n, cfg.latent_dim, cfg.use_information_bottleneck, agent.device)
 
-    @torch.no_grad()
     def observe(self, context: TorchTransitions, valid: torch.Tensor) -> None:
-        ctx = context_tensor(context, self.agent.cfg.use_next_obs_in_context)
-        self.post.add(self.agent.encoder(ctx), valid)
+        with torch.no_grad():
+            ctx = context_tensor(context, self.agent.cfg.use_next_obs_in_context)
+            self.post.add(self.agent.encoder(ctx), valid)
 
     def current(self) -> Posterior:
         return self.post.posterior()

@@ -49,22 +49,22 @@ class RunningNorm(nn.Module):
         self.register_buffer("mean", torch.zeros(dim))
         self.register_buffer("var", torch.ones(dim))
 
-    @torch.no_grad()
     def update(self, x: torch.Tensor) -> None:
         """Fold in ``[N, dim]`` samples (Chan et al.'s combination of two sample moments)."""
-        x = x.reshape(-1, x.shape[-1]).float()
-        n = float(x.shape[0])
-        if n == 0:
-            return
-        m, v = x.mean(0), x.var(0, unbiased=False)
-        c = float(self.count)
-        tot = c + n
-        delta = m - self.mean
-        new_mean = self.mean + delta * (n / tot)
-        m2 = self.var * c + v * n + delta.pow(2) * (c * n / tot)
-        self.mean.copy_(new_mean)
-        self.var.copy_(m2 / tot)
-        self.count.fill_(tot)
+        with torch.no_grad():
+            x = x.reshape(-1, x.shape[-1]).float()
+            n = float(x.shape[0])
+            if n == 0:
+                return
+            m, v = x.mean(0), x.var(0, unbiased=False)
+            c = float(self.count)
+            tot = c + n
+            delta = m - self.mean
+            new_mean = self.mean + delta * (n / tot)
+            m2 = self.var * c + v * n + delta.pow(2) * (c * n / tot)
+            self.mean.copy_(new_mean)
+            self.var.copy_(m2 / tot)
+            self.count.fill_(tot)
 
     def normalize(self, x: torch.Tensor) -> torch.Tensor:
         return (x - self.mean) / torch.sqrt(self.var + self.eps)
@@ -200,14 +200,13 @@ class TaskDynamicsModel:
         self.steps += 1
         return float(loss.detach())
 
-    @torch.no_grad()
     def log_prob(
         self, task_ids: torch.Tensor, obs: torch.Tensor, action: torch.Tensor, next_obs: torch.Tensor
     ) -> torch.Tensor:
         """``[T, B]`` ``log p_psi(s' | s, a, task)`` in raw state units."""
-        return self.net.predict(task_ids, obs, action).log_prob(next_obs)
+        with torch.no_grad():
+            return self.net.predict(task_ids, obs, action).log_prob(next_obs)
 
-    @torch.no_grad()
     def per_task_nll(
         self,
         task_ids: torch.Tensor,
@@ -217,11 +216,12 @@ class TaskDynamicsModel:
         mask: torch.Tensor,
     ) -> torch.Tensor:
         """``[T]`` mean ``-log p(s' | s, a)`` (raw units) over each task's masked rows (NaN where none)."""
-        nll = -self.log_prob(task_ids, obs, action, next_obs)
-        m = mask.float()
-        n = m.sum(-1)
-        out = (nll * m).sum(-1) / n.clamp_min(1.0)
-        return torch.where(n > 0, out, torch.full_like(out, float("nan")))
+        with torch.no_grad():
+            nll = -self.log_prob(task_ids, obs, action, next_obs)
+            m = mask.float()
+            n = m.sum(-1)
+            out = (nll * m).sum(-1) / n.clamp_min(1.0)
+            return torch.where(n > 0, out, torch.full_like(out, float("nan")))
 
     def state_dict(self) -> dict[str, Any]:
         return {"net": self.net.state_dict(), "optim": self.optim.state_dict(), "steps": self.steps}

@@ -291,7 +291,6 @@ class MierModel(nn.Module):
             out = out + self.state_model.nll(batch, None)
         return out
 
-    @torch.no_grad()
     def predict(
         self,
         obs: torch.Tensor,
@@ -306,16 +305,18 @@ class MierModel(nn.Module):
         relabeling); otherwise they are its mean.
         """
 
-        def draw(mean: torch.Tensor, logvar: torch.Tensor) -> torch.Tensor:
-            if not sample:
-                return mean
-            eps = torch.randn(mean.shape, generator=generator, device=mean.device, dtype=mean.dtype)
-            return mean + torch.exp(0.5 * logvar) * eps
+        with torch.no_grad():
 
-        out = draw(*self.context_model(obs, action, phi))
-        reward = out[..., 0]
-        if self.state_model is None:
-            delta = out[..., 1:]
-        else:
-            delta = draw(*self.state_model(obs, action, None))
-        return reward, obs + delta
+            def draw(mean: torch.Tensor, logvar: torch.Tensor) -> torch.Tensor:
+                if not sample:
+                    return mean
+                eps = torch.randn(mean.shape, generator=generator, device=mean.device, dtype=mean.dtype)
+                return mean + torch.exp(0.5 * logvar) * eps
+
+            out = draw(*self.context_model(obs, action, phi))
+            reward = out[..., 0]
+            if self.state_model is None:
+                delta = out[..., 1:]
+            else:
+                delta = draw(*self.state_model(obs, action, None))
+            return reward, obs + delta

@@ -43,7 +43,6 @@ TerminationFn = Callable[[np.ndarray, np.ndarray, np.ndarray, np.ndarray], np.nd
 """``terminated(tasks, obs, action, next_obs) -> bool [...]`` (``TaskFamily.terminated``)."""
 
 
-@torch.no_grad()
 def model_relabel(
     model: Predictor,
     phi: torch.Tensor,
@@ -72,34 +71,35 @@ def model_relabel(
         Transitions with the model's rewards (and, in ``model`` mode, the policy's actions, their behaviour
         log-probability and pre-tanh value, the model's next states and the family's termination).
     """
-    t, n = batch.reward.shape
-    if mode == "off_policy":
-        reward, _ = model.predict(batch.obs, batch.action, phi, sample, generator)
+    with torch.no_grad():
+        t, n = batch.reward.shape
+        if mode == "off_policy":
+            reward, _ = model.predict(batch.obs, batch.action, phi, sample, generator)
+            return TorchTransitions(
+                obs=batch.obs,
+                action=batch.action,
+                reward=reward,
+                next_obs=batch.next_obs,
+                terminated=batch.terminated,
+                truncated=torch.zeros_like(batch.reward),
+                log_prob=batch.log_prob,
+                pre_tanh=batch.pre_tanh,
+            )
+        if mode != "model":
+            raise ValueError(f"unknown relabel mode {mode!r}; allowed: model, off_policy")
+        flat_obs = batch.obs.reshape(t * n, -1)
+        flat_phi = phi.unsqueeze(1).expand(t, n, phi.shape[-1]).reshape(t * n, -1)
+        a = act(flat_obs, flat_phi)
+        action = a.action.reshape(t, n, -1)
+        reward, next_obs = model.predict(batch.obs, action, phi, sample, generator)
+        done = terminated(task, batch.obs.cpu().numpy(), action.cpu().numpy(), next_obs.cpu().numpy())
         return TorchTransitions(
             obs=batch.obs,
-            action=batch.action,
+            action=action,
             reward=reward,
-            next_obs=batch.next_obs,
-            terminated=batch.terminated,
-            truncated=torch.zeros_like(batch.reward),
-            log_prob=batch.log_prob,
-            pre_tanh=batch.pre_tanh,
+            next_obs=next_obs,
+            terminated=torch.as_tensor(np.asarray(done, np.float32), device=batch.obs.device),
+            truncated=torch.zeros_like(reward),
+            log_prob=a.log_prob.reshape(t, n),
+            pre_tanh=a.pre_tanh.reshape(t, n, -1),
         )
-    if mode != "model":
-        raise ValueError(f"unknown relabel mode {mode!r}; allowed: model, off_policy")
-    flat_obs = batch.obs.reshape(t * n, -1)
-    flat_phi = phi.unsqueeze(1).expand(t, n, phi.shape[-1]).reshape(t * n, -1)
-    a = act(flat_obs, flat_phi)
-    action = a.action.reshape(t, n, -1)
-    reward, next_obs = model.predict(batch.obs, action, phi, sample, generator)
-    done = terminated(task, batch.obs.cpu().numpy(), action.cpu().numpy(), next_obs.cpu().numpy())
-    return TorchTransitions(
-        obs=batch.obs,
-        action=action,
-        reward=reward,
-        next_obs=next_obs,
-        terminated=torch.as_tensor(np.asarray(done, np.float32), device=batch.obs.device),
-        truncated=torch.zeros_like(reward),
-        log_prob=a.log_prob.reshape(t, n),
-        pre_tanh=a.pre_tanh.reshape(t, n, -1),
-    )

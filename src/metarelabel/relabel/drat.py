@@ -610,89 +610,89 @@ class DoublyRobustTransfer(TrajectoryTransfer):
 
     # ------------------------------------------------------------------ the target
 
-    @torch.no_grad()
     def _bootstrap(
         self, slots: np.ndarray, traj: np.ndarray, task_ids: np.ndarray, context: Transitions
     ) -> tuple[np.ndarray | None, dict[str, float]]:
-        agent = self.ctx.agent
-        vf, qf = getattr(agent, "target_vf", None), getattr(agent, "qf", None)
-        if agent is None or vf is None or qf is None:
-            raise TypeError(f"{self.name} needs an agent with a target V-net and a twin Q (PEARL's target_vf, qf)")
-        cfg, dev, sel = self.cfg, self.ctx.device, self.selection
-        assert sel is not None
-        b = sel.batch
+        with torch.no_grad():
+            agent = self.ctx.agent
+            vf, qf = getattr(agent, "target_vf", None), getattr(agent, "qf", None)
+            if agent is None or vf is None or qf is None:
+                raise TypeError(f"{self.name} needs an agent with a target V-net and a twin Q (PEARL's target_vf, qf)")
+            cfg, dev, sel = self.cfg, self.ctx.device, self.selection
+            assert sel is not None
+            b = sel.batch
 
-        def t(x: np.ndarray) -> torch.Tensor:
-            return torch.as_tensor(np.ascontiguousarray(x, dtype=np.float32), device=dev)
+            def t(x: np.ndarray) -> torch.Tensor:
+                return torch.as_tensor(np.ascontiguousarray(x, dtype=np.float32), device=dev)
 
-        recv = np.unique(slots)
-        z_slot = torch.zeros(len(task_ids), agent.latent_dim, device=dev)
-        c = Transitions(**{k: getattr(context, k)[recv] for k in _SEL_FIELDS})
-        z_slot[torch.as_tensor(recv, device=dev)] = agent.infer(c.to_torch(dev)).sample(self.ctx.torch_rng)
-        p, length = traj.size, b.reward.shape[1]
-        z = z_slot[torch.as_tensor(slots, device=dev)][:, None, :].expand(p, length, -1)
-        obs, act, nxt, pre = t(b.obs[traj]), t(b.action[traj]), t(b.next_obs[traj]), t(b.pre_tanh[traj])
-        valid = torch.as_tensor(sel.valid[traj], device=dev)
-        done = t(b.terminated[traj])
-        reward = self.reward_scale * t(b.reward[traj])
-        # policy ratio, log space
-        logp = agent.log_prob(obs, z, pre)
-        if cfg.behaviour == "stored":
-            mu = t(b.log_prob[traj])
-        else:
-            src = sel.source[traj]
-            sctx = self.ctx.encoder.sample_context(src, self.ctx.context_size, self.rng, self.ctx.context_reward)
-            z_src = agent.infer(sctx.to_torch(dev)).sample(self.ctx.torch_rng)
-            mu = agent.log_prob(obs, z_src[:, None, :].expand(p, length, -1), pre)
-        lr_pi, lo_pi, hi_pi = policy_log_ratio(logp, mu, cfg.log_ratio_min, cfg.log_ratio_max)
-        rho_pi_full = lr_pi.exp()  # the ratio (numerically clamped): the diagnostic of the paper's Fig. 4
-        cut = math.inf if cfg.rho_pi_max is None else cfg.rho_pi_max
-        rho_pi = rho_pi_full.clamp_max(cut)  # the weight the target uses
-        # dynamics ratio under the target task's model head, floored
-        heads = torch.as_tensor(task_ids[slots], device=dev)
-        pred = self.model.net.predict(heads, obs, act)
-        lr_d_raw = dynamics_log_ratio(pred.log_prob(nxt), pred.log_std, nxt, cfg.sigma, cfg.ratio_per_dim)
-        lr_d = lr_d_raw.clamp(cfg.log_ratio_min, cfg.log_ratio_max)
-        rho_d_model = lr_d.exp()
-        rho_d = rho_d_model.clamp_min(self.floor)
-        # target networks under z_j
-        flat_z = z.reshape(p * length, -1)
-        v_s = vf(torch.cat([obs.reshape(p * length, -1), flat_z], -1)).reshape(p, length)
-        v_next = vf(torch.cat([nxt.reshape(p * length, -1), flat_z], -1)).reshape(p, length)
-        q = qf(torch.cat([obs.reshape(p * length, -1), act.reshape(p * length, -1), flat_z], -1))
-        q_sa = q.min(0).values.reshape(p, length)
-        last = (valid.sum(1) - 1).clamp_min(0)
-        rows = torch.arange(p, device=dev)
-        tail = v_next[rows, last]
-        out = backward_targets(
-            self.target_kind, v_s, q_sa, tail, reward, rho_pi, rho_d, done, valid, self.gamma
-        )  # [P, L + 1]
-        # diagnostics and the floor's statistics
-        rv = rho_var(rho_pi, v_s, v_next, out[:, 1:], self.gamma)
-        total, count = floor_statistics(rv, out[:, 1:], valid, done)
-        self.var_sum += total
-        self.var_count += count
-        n_valid = valid.float().sum().clamp_min(1.0)
-        mc = sel.mc[sel.target[traj]]
-        keep = np.isfinite(mc)
-        info = {
-            "relabel/rho_pi_mean": float(rho_pi_full[valid].mean()),
-            "relabel/rho_pi_truncated": float((rho_pi_full > cut)[valid].float().mean()),
-            "relabel/rho_pi_clip_low": float((lo_pi & valid).sum() / n_valid),
-            "relabel/rho_pi_clip_high": float((hi_pi & valid).sum() / n_valid),
-            "relabel/rho_d_mean": float(rho_d[valid].mean()),
-            "relabel/rho_d_floored": float(((rho_d_model < self.floor) & valid).sum() / n_valid),
-            "relabel/rho_d_clip": float(
-                ((lr_d_raw < cfg.log_ratio_min) | (lr_d_raw > cfg.log_ratio_max))[valid].float().mean()
-            ),
-            "relabel/rho_d_floor": self.floor,
-        }
-        if keep.any():
-            k = torch.as_tensor(keep, device=dev)
-            ref = float(mc[keep].mean())
-            info["relabel/value_error_dr"] = abs(float(out[k, 0].mean()) - ref)
-            info["relabel/value_error_v"] = abs(float(v_s[k, 0].mean()) - ref)
-        return out.cpu().numpy(), info
+            recv = np.unique(slots)
+            z_slot = torch.zeros(len(task_ids), agent.latent_dim, device=dev)
+            c = Transitions(**{k: getattr(context, k)[recv] for k in _SEL_FIELDS})
+            z_slot[torch.as_tensor(recv, device=dev)] = agent.infer(c.to_torch(dev)).sample(self.ctx.torch_rng)
+            p, length = traj.size, b.reward.shape[1]
+            z = z_slot[torch.as_tensor(slots, device=dev)][:, None, :].expand(p, length, -1)
+            obs, act, nxt, pre = t(b.obs[traj]), t(b.action[traj]), t(b.next_obs[traj]), t(b.pre_tanh[traj])
+            valid = torch.as_tensor(sel.valid[traj], device=dev)
+            done = t(b.terminated[traj])
+            reward = self.reward_scale * t(b.reward[traj])
+            # policy ratio, log space
+            logp = agent.log_prob(obs, z, pre)
+            if cfg.behaviour == "stored":
+                mu = t(b.log_prob[traj])
+            else:
+                src = sel.source[traj]
+                sctx = self.ctx.encoder.sample_context(src, self.ctx.context_size, self.rng, self.ctx.context_reward)
+                z_src = agent.infer(sctx.to_torch(dev)).sample(self.ctx.torch_rng)
+                mu = agent.log_prob(obs, z_src[:, None, :].expand(p, length, -1), pre)
+            lr_pi, lo_pi, hi_pi = policy_log_ratio(logp, mu, cfg.log_ratio_min, cfg.log_ratio_max)
+            rho_pi_full = lr_pi.exp()  # the ratio (numerically clamped): the diagnostic of the paper's Fig. 4
+            cut = math.inf if cfg.rho_pi_max is None else cfg.rho_pi_max
+            rho_pi = rho_pi_full.clamp_max(cut)  # the weight the target uses
+            # dynamics ratio under the target task's model head, floored
+            heads = torch.as_tensor(task_ids[slots], device=dev)
+            pred = self.model.net.predict(heads, obs, act)
+            lr_d_raw = dynamics_log_ratio(pred.log_prob(nxt), pred.log_std, nxt, cfg.sigma, cfg.ratio_per_dim)
+            lr_d = lr_d_raw.clamp(cfg.log_ratio_min, cfg.log_ratio_max)
+            rho_d_model = lr_d.exp()
+            rho_d = rho_d_model.clamp_min(self.floor)
+            # target networks under z_j
+            flat_z = z.reshape(p * length, -1)
+            v_s = vf(torch.cat([obs.reshape(p * length, -1), flat_z], -1)).reshape(p, length)
+            v_next = vf(torch.cat([nxt.reshape(p * length, -1), flat_z], -1)).reshape(p, length)
+            q = qf(torch.cat([obs.reshape(p * length, -1), act.reshape(p * length, -1), flat_z], -1))
+            q_sa = q.min(0).values.reshape(p, length)
+            last = (valid.sum(1) - 1).clamp_min(0)
+            rows = torch.arange(p, device=dev)
+            tail = v_next[rows, last]
+            out = backward_targets(
+                self.target_kind, v_s, q_sa, tail, reward, rho_pi, rho_d, done, valid, self.gamma
+            )  # [P, L + 1]
+            # diagnostics and the floor's statistics
+            rv = rho_var(rho_pi, v_s, v_next, out[:, 1:], self.gamma)
+            total, count = floor_statistics(rv, out[:, 1:], valid, done)
+            self.var_sum += total
+            self.var_count += count
+            n_valid = valid.float().sum().clamp_min(1.0)
+            mc = sel.mc[sel.target[traj]]
+            keep = np.isfinite(mc)
+            info = {
+                "relabel/rho_pi_mean": float(rho_pi_full[valid].mean()),
+                "relabel/rho_pi_truncated": float((rho_pi_full > cut)[valid].float().mean()),
+                "relabel/rho_pi_clip_low": float((lo_pi & valid).sum() / n_valid),
+                "relabel/rho_pi_clip_high": float((hi_pi & valid).sum() / n_valid),
+                "relabel/rho_d_mean": float(rho_d[valid].mean()),
+                "relabel/rho_d_floored": float(((rho_d_model < self.floor) & valid).sum() / n_valid),
+                "relabel/rho_d_clip": float(
+                    ((lr_d_raw < cfg.log_ratio_min) | (lr_d_raw > cfg.log_ratio_max))[valid].float().mean()
+                ),
+                "relabel/rho_d_floor": self.floor,
+            }
+            if keep.any():
+                k = torch.as_tensor(keep, device=dev)
+                ref = float(mc[keep].mean())
+                info["relabel/value_error_dr"] = abs(float(out[k, 0].mean()) - ref)
+                info["relabel/value_error_v"] = abs(float(v_s[k, 0].mean()) - ref)
+            return out.cpu().numpy(), info
 
     # ------------------------------------------------------------------ state
 

@@ -185,31 +185,31 @@ class HindsightForesightRelabeling(CollectionTimeRelabeler):
 
     # -- the utility of latents z [P, N, latent] in every candidate task (rows `cands` of the train tasks)
 
-    @torch.no_grad()
     def utility(self, z: torch.Tensor, cands: np.ndarray) -> torch.Tensor:
-        v, u = self.ctx, self.cfg.utility_batch_size
-        if self.cfg.utility == "hfr-q":
-            start, _ = v.rl.episode_index(np.repeat(cands, u), self.rng)
-            obs = v.rl.gather_field("obs", np.repeat(cands, u), (start % v.rl.capacity)[:, None])
-            s0 = torch.as_tensor(obs.reshape(len(cands), u, -1), dtype=torch.float32, device=v.device)
-            return start_state_utility(self.agent, s0, z, v.torch_rng)
-        batch = v.rl.sample(cands, u, self.rng, v.rl_reward)
-        return bellman_utility(self.agent, batch, z, v.device)
+        with torch.no_grad():
+            v, u = self.ctx, self.cfg.utility_batch_size
+            if self.cfg.utility == "hfr-q":
+                start, _ = v.rl.episode_index(np.repeat(cands, u), self.rng)
+                obs = v.rl.gather_field("obs", np.repeat(cands, u), (start % v.rl.capacity)[:, None])
+                s0 = torch.as_tensor(obs.reshape(len(cands), u, -1), dtype=torch.float32, device=v.device)
+                return start_state_utility(self.agent, s0, z, v.torch_rng)
+            batch = v.rl.sample(cands, u, self.rng, v.rl_reward)
+            return bellman_utility(self.agent, batch, z, v.device)
 
     def candidates(self) -> np.ndarray:
         """Train tasks that can be scored: an episode stored in the RL buffer (hfr-q needs its start state)."""
         return np.flatnonzero(self.ctx.rl.episode_counts > 0)
 
-    @torch.no_grad()
     def scores(self, episodes: Episodes) -> tuple[np.ndarray, np.ndarray]:
         """``(cands [N'], U [P, N'])``: the foresight utility of every path under every candidate task."""
-        v = self.ctx
-        cands = self.candidates()
-        context, valid = path_context(v, episodes, v.train_tasks[cands])
-        belief = self.agent.online_belief(len(valid))
-        belief.observe(context.to_torch(v.device), torch.as_tensor(valid, device=v.device))
-        z = belief.current().sample(v.torch_rng).reshape(episodes.n, len(cands), -1)
-        return cands, self.utility(z, cands).double().cpu().numpy()
+        with torch.no_grad():
+            v = self.ctx
+            cands = self.candidates()
+            context, valid = path_context(v, episodes, v.train_tasks[cands])
+            belief = self.agent.online_belief(len(valid))
+            belief.observe(context.to_torch(v.device), torch.as_tensor(valid, device=v.device))
+            z = belief.current().sample(v.torch_rng).reshape(episodes.n, len(cands), -1)
+            return cands, self.utility(z, cands).double().cpu().numpy()
 
     def assign(self, task_ids: np.ndarray, episodes: Episodes) -> tuple[np.ndarray, Episodes]:
         cands, u = self.scores(episodes)
@@ -219,19 +219,19 @@ class HindsightForesightRelabeling(CollectionTimeRelabeler):
         self.counts[2] += int((rows == task_ids).sum())
         return rows, relabel_episodes(self.ctx, episodes, self.ctx.train_tasks[rows])
 
-    @torch.no_grad()
     def update_log_z(self) -> None:
         """``log Z_k`` of every task with a sampler buffer and a stored episode (others keep their estimate)."""
-        v, s = self.ctx, self.cfg.log_z_samples
-        have = self.candidates()
-        have = have[self.sampler.sizes[have] > 0]
-        if have.size == 0:
-            return
-        ctx = self.sampler.sample_context(np.repeat(have, s), v.family.horizon, self.rng, v.context_reward)
-        z = self.agent.infer(ctx.to_torch(v.device)).sample(v.torch_rng)  # [N*S, latent]
-        # [S, N, latent]: sample i of task k is scored on task k's own start states (or transitions)
-        zz = z.reshape(len(have), s, -1).transpose(0, 1)
-        self.log_z[have] = log_partition(self.utility(zz, have).double().cpu().numpy().T)
+        with torch.no_grad():
+            v, s = self.ctx, self.cfg.log_z_samples
+            have = self.candidates()
+            have = have[self.sampler.sizes[have] > 0]
+            if have.size == 0:
+                return
+            ctx = self.sampler.sample_context(np.repeat(have, s), v.family.horizon, self.rng, v.context_reward)
+            z = self.agent.infer(ctx.to_torch(v.device)).sample(v.torch_rng)  # [N*S, latent]
+            # [S, N, latent]: sample i of task k is scored on task k's own start states (or transitions)
+            zz = z.reshape(len(have), s, -1).transpose(0, 1)
+            self.log_z[have] = log_partition(self.utility(zz, have).double().cpu().numpy().T)
 
     def sample(
         self, task_ids: np.ndarray, rng: np.random.Generator, iteration: int

@@ -87,22 +87,22 @@ class HIPIRelabeling(CollectionTimeRelabeler):
         super().__init__(cfg, ctx)
         self.agent = value_agent(ctx)
 
-    @torch.no_grad()
     def scores(self, episodes: Episodes) -> tuple[np.ndarray, np.ndarray]:
         """``(cands [N'], Q [P, L, N'])``: ``min_i Q_i(s_t, a_t, z_k)`` of every transition under every candidate."""
-        v = self.ctx
-        cands = np.flatnonzero(self.sampler.sizes > 0)
-        context = self.sampler.sample_context(cands, v.context_size, self.rng, v.context_reward)
-        z = self.agent.infer(context.to_torch(v.device)).sample(v.torch_rng)  # [N', latent]
-        p, length, n = episodes.n, episodes.valid.shape[1], len(cands)
+        with torch.no_grad():
+            v = self.ctx
+            cands = np.flatnonzero(self.sampler.sizes > 0)
+            context = self.sampler.sample_context(cands, v.context_size, self.rng, v.context_reward)
+            z = self.agent.infer(context.to_torch(v.device)).sample(v.torch_rng)  # [N', latent]
+            p, length, n = episodes.n, episodes.valid.shape[1], len(cands)
 
-        def grid(x: np.ndarray) -> torch.Tensor:
-            t = torch.as_tensor(x, dtype=torch.float32, device=v.device)
-            return t[:, :, None, :].expand(p, length, n, x.shape[-1])
+            def grid(x: np.ndarray) -> torch.Tensor:
+                t = torch.as_tensor(x, dtype=torch.float32, device=v.device)
+                return t[:, :, None, :].expand(p, length, n, x.shape[-1])
 
-        zz = z[None, None].expand(p, length, n, z.shape[-1])
-        q = min_q(self.agent, grid(episodes.obs), grid(episodes.action), zz)
-        return cands, q.double().cpu().numpy()
+            zz = z[None, None].expand(p, length, n, z.shape[-1])
+            q = min_q(self.agent, grid(episodes.obs), grid(episodes.action), zz)
+            return cands, q.double().cpu().numpy()
 
     def assign(self, task_ids: np.ndarray, episodes: Episodes) -> tuple[np.ndarray, Episodes]:
         cands, q = self.scores(episodes)
