@@ -3,6 +3,7 @@
 #
 #   scripts/mutation.sh                 # every module below
 #   scripts/mutation.sh losses posterior  # only these (names of the MODULES table)
+#   FUNCTIONS="act observe" scripts/mutation.sh pearl  # only the mutants of these functions of the module(s)
 #
 # Each module runs in a scratch folder .mutation/<name>/ (git-ignored by its own .gitignore) holding a copy of src/,
 # tests/ and pyproject.toml plus a setup.cfg with mutmut's settings for that module, so that the repository itself
@@ -130,10 +131,24 @@ for row in "${MODULES[@]}"; do
   # the guard test runs mutants of its own; mutmut must not collect it
   rm -f "$dir/tests/test_mutants.py"
   write_setup_cfg "$dir" "$file" "$tests"
+  # FUNCTIONS="f g": only the mutants of these functions or methods (mutmut's names: x_f__mutmut_N for a module
+  # function, xǁClassǁf__mutmut_N for a method)
+  patterns=()
+  for f in ${FUNCTIONS:-}; do patterns+=("*.x_${f}__mutmut_*" "*ǁ${f}__mutmut_*"); done
   start=$(date +%s)
-  (cd "$dir" && OMP_NUM_THREADS=1 nice -n 19 "$MUTMUT" run --max-children 1 \
+  (cd "$dir" && OMP_NUM_THREADS=1 nice -n 19 "$MUTMUT" run --max-children 1 "${patterns[@]}" \
       >"$dir/run.log" 2>&1) || true
   (cd "$dir" && "$MUTMUT" results --all true >"$dir/results.txt" 2>&1) || true
+  if ((${#patterns[@]})); then
+    "$PY" - "$dir/results.txt" "${patterns[@]}" <<'PYEOF'
+import fnmatch
+import sys
+from pathlib import Path
+path, patterns = Path(sys.argv[1]), sys.argv[2:]
+keep = [l for l in path.read_text().splitlines() if any(fnmatch.fnmatch(l.strip().rsplit(": ", 1)[0], p) for p in patterns)]
+path.write_text("".join(l + "\n" for l in keep))
+PYEOF
+  fi
   # the diff of every surviving mutant, for docs/testing.md (each must get a test or be argued equivalent)
   (cd "$dir" && for m in $(grep ': survived' results.txt | sed 's/: survived//'); do
      echo "== $m"; "$MUTMUT" show "$m" 2>/dev/null | grep '^[-+][^-+]' || true

@@ -42,8 +42,7 @@ class HistorySampling(Relabeler):
 
     @property
     def history_length(self) -> int:
-        agent = self.ctx.agent
-        return int(getattr(getattr(agent, "cfg", None), "history_length", 0))
+        return int(getattr(getattr(self.ctx.agent, "cfg", None), "history_length", 0))
 
     def draw(self, task_ids: np.ndarray, n: int, rng: np.random.Generator, kind: str) -> Transitions:
         """``n`` RL transitions per task with their windows (one ``rng.integers`` call, as the RL buffer's)."""
