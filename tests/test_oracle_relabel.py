@@ -399,3 +399,25 @@ def test_ec_sample_relabels_only_its_slots_with_both_reward_kinds_and_anneals():
     np.testing.assert_allclose(batch.tasks[~m], TRAIN[ids[~m]])
     np.testing.assert_allclose(batch.rl.next_obs[~m][..., 1], 0.25)  # the real buffers' transitions
     assert not ec.sample(ids, np.random.default_rng(1), 10)[0].relabeled.any(), "K annealed to 0 at iteration 10"
+
+
+def test_no_relabel_batch_is_the_standard_batches_under_the_sampled_tasks_with_no_slot_relabelled():
+    """``none``: the task ids' own train tasks, a bool mask that is False everywhere, and exactly the RL and context
+    batches that ``standard_batches`` draws from the same RNG state."""
+    from metarelabel.relabel import NoRelabel
+    from metarelabel.relabel.base import standard_batches
+
+    rl = TaskReplay(2, 100, 2, 2, FAM.reward_kinds)
+    p = np.array([[0, 0], [0.5, 0], [1.0, 0]], np.float32)
+    rl.add(np.array([0, 1]), episodes([p, p], horizon=2))
+    ctx = ctx_of(rl)
+    ids = np.array([1, 0, 1])
+    batch, info = NoRelabel(NoRelabel.config_class(), ctx).sample(ids, np.random.default_rng(4), iteration=3)
+    assert info == {}
+    np.testing.assert_array_equal(batch.task_ids, ids)
+    np.testing.assert_array_equal(batch.tasks, TRAIN[[1, 0, 1]])
+    assert batch.relabeled.dtype == np.bool_ and batch.relabeled.shape == (3,) and not batch.relabeled.any()
+    want_rl, want_ctx = standard_batches(ctx, ids, np.random.default_rng(4))
+    for f in ("obs", "action", "reward", "next_obs"):
+        np.testing.assert_array_equal(getattr(batch.rl, f), getattr(want_rl, f))
+        np.testing.assert_array_equal(getattr(batch.context, f), getattr(want_ctx, f))
