@@ -484,6 +484,49 @@ def test_off_policy_relabel_keeps_stored_actions_and_next_states_and_samples_the
     assert not torch.allclose(out.reward, mean[..., 0])
 
 
+def test_model_relabel_passes_sample_and_generator_to_the_model_and_every_array_to_the_termination():
+    """A recording stand-in for the model: ``sample`` and the generator reach ``predict`` unchanged (both modes),
+    the termination function gets the task, the stored states, the policy's actions and the model's next states,
+    and ``terminated`` comes back as float32; an unknown mode is refused by name."""
+    _, batch, phi = relabel_setup(joint=True)
+    seen: list[tuple] = []
+
+    class Recorder:
+        def predict(self, obs, action, phi, sample=True, generator=None):
+            seen.append((obs, action, phi, sample, generator))
+            return obs[..., 0] * 2.0, obs + 1.0
+
+    def act(o: torch.Tensor, z: torch.Tensor) -> Action:
+        return Action(torch.tanh(o[:, :2]), torch.full((o.shape[0],), -0.5), o[:, :2])
+
+    args: list[tuple] = []
+
+    def term(task, o, a, o2):
+        args.append((task, o, a, o2))
+        return o2[..., 1] > 1.0
+
+    gen, task = torch.Generator(), np.array([0.3])
+    for sample in (True, False):
+        seen.clear(), args.clear()
+        out = model_relabel(Recorder(), phi, batch, task, "model", act, term, gen, sample=sample)
+        ((obs, action, got_phi, got_sample, got_gen),) = seen
+        assert got_sample is sample and got_gen is gen and got_phi is phi and obs is batch.obs
+        torch.testing.assert_close(action, torch.tanh(batch.obs[..., :2]))
+        ((t_task, o, a, o2),) = args
+        assert t_task is task
+        np.testing.assert_array_equal(o, batch.obs.numpy())
+        np.testing.assert_array_equal(a, torch.tanh(batch.obs[..., :2]).numpy())
+        np.testing.assert_array_equal(o2, (batch.obs + 1.0).numpy())
+        assert out.terminated.dtype == torch.float32
+        torch.testing.assert_close(out.terminated, (batch.obs[..., 1] + 1.0 > 1.0).float())
+        torch.testing.assert_close(out.log_prob, torch.full((2, 5), -0.5))
+        seen.clear()
+        model_relabel(Recorder(), phi, batch, task, "off_policy", act, term, gen, sample=sample)
+        assert seen[0][3] is sample and seen[0][4] is gen
+    with pytest.raises(ValueError, match="unknown relabel mode 'dyna'; allowed: model, off_policy"):
+        model_relabel(Recorder(), phi, batch, task, "dyna", act, term)  # type: ignore[arg-type]
+
+
 # --------------------------------------------------------------------------------------------- agent
 
 
