@@ -27,6 +27,7 @@ from metarelabel.relabel.random_task import (
     RandomRelabeling,
     concat_episodes,
     relabel_episodes,
+    take_episodes,
 )
 from metarelabel.train import Trainer
 from tests.test_config_cli import TINY
@@ -822,3 +823,272 @@ def test_collection_time_state_round_trip():
     got = fresh.sampler.state_dict()
     for k in ("obs", "next_obs", "reward/dense"):
         np.testing.assert_array_equal(got[k], want[k])
+
+
+# --------------------------------------------------------------------------------------------- HFR's networks' inputs
+
+
+class _NoiseBelief:
+    """A posterior whose sample is ``z`` plus standard normal noise drawn from the generator it is sampled with."""
+
+    def __init__(self, z: torch.Tensor) -> None:
+        self.z = z
+
+    def sample(self, generator: torch.Generator | None = None) -> torch.Tensor:
+        return self.z + torch.randn(self.z.shape, generator=generator)
+
+
+class _NoiseOnline(_Online):
+    def current(self) -> _NoiseBelief:
+        assert self.z is not None
+        return _NoiseBelief(self.z)
+
+
+class _NoisyPosteriorAgent(FakeAgent):
+    """FakeAgent (a = 0) whose posteriors (online and inferred) add noise from the sampling generator."""
+
+    def online_belief(self, n: int) -> _NoiseOnline:
+        return _NoiseOnline()
+
+    def infer(self, context) -> _NoiseBelief:
+        return _NoiseBelief(context.reward.mean(1, keepdim=True))
+
+
+def _own_episodes(ctx, starts: np.ndarray, length: int = 1) -> Episodes:
+    """One episode per task, task k's starting at ``starts[k]`` and then staying at (k, 1 - k), its own rewards."""
+    nxt = np.array([[[float(k), 1.0 - k]] * length for k in range(len(starts))])
+    return relabel_episodes(ctx, _episodes(nxt, obs0=starts), ctx.train_tasks[: len(starts)])
+
+
+def _one_episode_per_task(ctx, rl, starts: np.ndarray, length: int = 1) -> Episodes:
+    """:func:`_own_episodes`, stored in ``rl``."""
+    eps = _own_episodes(ctx, starts, length)
+    rl.add(np.arange(len(starts)), eps)
+    return eps
+
+
+def test_hfr_q_utility_draws_its_actions_from_the_strategys_generator():
+    tasks = np.array([[1.0, 0.0], [0.0, 1.0]])
+    ctx, rl = _context(tasks)
+    ctx = dataclasses.replace(ctx, agent=_NoisyAgent(), torch_rng=torch.Generator().manual_seed(11))
+    starts = np.array([[0.5, 0.0], [0.0, 0.2]])
+    _one_episode_per_task(ctx, rl, starts)
+    hfr = HindsightForesightRelabeling(HFRConfig(utility_batch_size=3), ctx)
+    z = torch.tensor([[[0.5], [-1.0]]])
+    torch.manual_seed(123)
+    global_state = torch.get_rng_state()
+    got = hfr.utility(z, np.array([0, 1])).numpy()
+    assert torch.equal(torch.get_rng_state(), global_state)  # the global stream is not drawn from
+    # a ~ N(0, 1) from a generator seeded as the strategy's, rows in (path, task, start) order; one start per task
+    a0 = torch.randn(6, 2, generator=torch.Generator().manual_seed(11))[:, 0].numpy().reshape(1, 2, 3)
+    want = (2 * z.numpy() + starts.sum(-1)[None, :, None] + 3 * a0).mean(-1)  # Q1 = 2 z + sum(s0) + 3 a_0
+    np.testing.assert_allclose(got, want, rtol=1e-5, atol=1e-6)
+
+
+def test_hfr_scores_sample_the_latents_from_the_strategys_generator():
+    tasks = np.array([[1.0, 0.0], [0.0, 1.0]])
+    ctx, rl = _context(tasks)
+    ctx = dataclasses.replace(ctx, agent=_NoisyPosteriorAgent(), torch_rng=torch.Generator().manual_seed(5))
+    starts = np.array([[0.5, 0.0], [0.0, 0.2]])
+    _one_episode_per_task(ctx, rl, starts)
+    hfr = HindsightForesightRelabeling(HFRConfig(utility_batch_size=2), ctx)
+    pts = np.array([[[0.3, 0.0], [0.6, 0.0]], [[0.0, 0.1], [0.2, 0.4]]])  # two paths of two steps
+    torch.manual_seed(0)
+    global_state = torch.get_rng_state()
+    cands, u = hfr.scores(_episodes(pts))
+    assert torch.equal(torch.get_rng_state(), global_state)
+    assert cands.tolist() == [0, 1]
+    noise = torch.randn(4, 1, generator=torch.Generator().manual_seed(5)).numpy()[:, 0].reshape(2, 2)  # (p, k)
+    for p in range(2):
+        for k in range(2):
+            zk = -np.linalg.norm(pts[p] - tasks[k], axis=1).sum() + noise[p, k]  # summed dense rewards + noise
+            np.testing.assert_allclose(u[p, k], 2 * zk + starts[k].sum(), rtol=1e-5)
+
+
+def _hfr_with_sampler_paths(
+    ctx, rl, starts: np.ndarray, cfg: HFRConfig
+) -> tuple[HindsightForesightRelabeling, Episodes]:
+    """Each task's own 3-step path in its RL and sampler buffers (dense reward constant per path)."""
+    own = _one_episode_per_task(ctx, rl, starts, length=3)
+    hfr = HindsightForesightRelabeling(cfg, ctx)
+    hfr.route(np.arange(len(starts)), own, iteration=0, phase="initial")
+    return hfr, own
+
+
+def test_log_z_samples_its_latents_from_the_strategys_generator():
+    tasks = np.array([[1.0, 0.0], [0.0, 1.0]])
+    ctx, rl = _context(tasks)
+    ctx = dataclasses.replace(ctx, agent=_NoisyPosteriorAgent(), torch_rng=torch.Generator().manual_seed(9))
+    starts = np.array([[0.1, 0.0], [0.0, 0.3]])
+    s = 4
+    hfr, own = _hfr_with_sampler_paths(ctx, rl, starts, HFRConfig(utility_batch_size=2, log_z_samples=s))
+    c = own.rewards["dense"][:, 0].astype(np.float64)
+    torch.manual_seed(1)
+    global_state = torch.get_rng_state()
+    hfr.update_log_z()
+    assert torch.equal(torch.get_rng_state(), global_state)
+    # contexts are drawn for tasks [0] * S + [1] * S; sample i of task k: z = c_k + noise[k * S + i]
+    noise = torch.randn(2 * s, 1, generator=torch.Generator().manual_seed(9)).numpy()[:, 0].reshape(2, s)
+    for k in range(2):
+        utilities = 2 * (c[k] + noise[k]) + starts[k].sum()  # Q1 at task k's start state, a = 0
+        np.testing.assert_allclose(hfr.log_z[k], np.log(np.mean(np.exp(utilities))), rtol=1e-5)
+
+
+def test_log_z_reads_the_configured_context_reward_kind():
+    tasks = np.array([[1.0, 0.0], [0.0, 1.0]])
+    ctx, rl = _context(tasks)
+    ctx = dataclasses.replace(ctx, context_reward="sparse")
+    starts = np.array([[0.1, 0.0], [0.0, 0.3]])
+    own = _own_episodes(ctx, starts, length=3)
+    own.rewards["sparse"][:] = np.array([[0.25], [-0.75]])  # stored sparse rewards unlike the dense ones (< -0.5)
+    assert (own.rewards["dense"] < -0.5).all()
+    rl.add(np.arange(2), own)
+    hfr = HindsightForesightRelabeling(HFRConfig(utility_batch_size=2, log_z_samples=3), ctx)
+    hfr.route(np.arange(2), own, iteration=0, phase="initial")
+    hfr.update_log_z()
+    # z = mean sparse context reward d_k; every sample: Q1 = 2 d_k + sum(s0_k)
+    np.testing.assert_allclose(hfr.log_z, 2 * np.array([0.25, -0.75]) + starts.sum(-1), rtol=1e-5)
+
+
+def test_hfr_bellman_utility_reads_the_configured_rl_reward_kind():
+    tasks = np.array([[1.0, 0.0], [0.0, 1.0]])
+    ctx, rl = _context(tasks)
+    ctx = dataclasses.replace(ctx, rl_reward="sparse")
+    starts = np.array([[0.1, 0.0], [0.0, 0.3]])
+    own = _own_episodes(ctx, starts, length=1)  # one transition per task: s0 -> (k, 1 - k)
+    own.rewards["sparse"][:] = np.array([[0.25], [-0.75]])
+    rl.add(np.arange(2), own)
+    hfr = HindsightForesightRelabeling(HFRConfig(utility="hfr-bellman", utility_batch_size=4), ctx)
+    z = torch.tensor([[[0.5], [-1.0]]])
+    got = hfr.utility(z, np.arange(2)).numpy()
+    for k, d in enumerate((0.25, -0.75)):
+        q1 = 2 * z[0, k, 0].item() + starts[k].sum()  # a = 0
+        y = d + 0.9 * float(k)  # V_target(s') = s'_x = k, not terminal
+        np.testing.assert_allclose(got[0, k], -((q1 - y) ** 2 + (q1 + 1 - y) ** 2), rtol=1e-5)
+
+
+def test_log_z_covers_exactly_the_tasks_with_an_episode_and_a_sampler_transition():
+    """Task 0: one stored episode of a single step (in both buffers) and the only task scored; task 1: an RL episode
+    but nothing in the sampler buffer; task 2: nothing. Only task 0's estimate changes; with no task in the sampler
+    buffer nothing does."""
+    tasks = np.array([[1.0, 0.0], [0.0, 1.0], [-1.0, 0.0]])
+    ctx, rl = _context(tasks)
+    starts = np.array([[0.1, 0.0], [0.0, 0.3]])
+    own = _one_episode_per_task(ctx, rl, starts, length=1)
+    hfr = HindsightForesightRelabeling(HFRConfig(utility_batch_size=2, log_z_samples=3), ctx)
+    hfr.log_z[:] = [3.0, 4.0, 5.0]
+    hfr.update_log_z()  # the sampler buffer is empty: nothing to estimate
+    assert hfr.log_z.tolist() == [3.0, 4.0, 5.0]
+    hfr.route(np.array([0]), take_episodes(own, np.array([0])), iteration=0, phase="initial")
+    assert hfr.sampler.sizes.tolist() == [1, 0, 0] and rl.episode_counts.tolist() == [1, 1, 0]
+    hfr.update_log_z()
+    c0 = float(own.rewards["dense"][0, 0])  # z = the single context reward; Q1 = 2 z + sum(s0)
+    np.testing.assert_allclose(hfr.log_z, [2 * c0 + starts[0].sum(), 4.0, 5.0], rtol=1e-5)
+
+
+class _RecordingQ(torch.nn.Module):
+    def __init__(self, inner: torch.nn.Module, log: list, name: str) -> None:
+        super().__init__()
+        self.inner, self.log, self.name = inner, log, name
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        self.log.append((self.name, x.device.type, x.dtype))
+        return self.inner(x)
+
+
+class _RecordingAgent(FakeAgent):
+    """FakeAgent on ``device`` that records the device and dtype of every tensor it is given."""
+
+    def __init__(self, device: str = "cpu") -> None:
+        super().__init__()
+        self.device = torch.device(device)
+        self.log: list = []
+        self.qf = _RecordingQ(self.qf, self.log, "qf")
+        self.target_vf = _RecordingQ(self.target_vf, self.log, "target_vf")
+
+    def act(self, obs, z, deterministic=False, generator=None):
+        self.log += [("act obs", obs.device.type, obs.dtype), ("act z", z.device.type, z.dtype)]
+        return SimpleNamespace(action=torch.zeros(obs.shape[0], 2, device=obs.device))
+
+    def online_belief(self, n: int):
+        log = self.log
+
+        class Belief:
+            def observe(self, context, valid) -> None:
+                log.append(("observe valid", valid.device.type, valid.dtype))
+                for k in ("obs", "reward", "next_obs"):
+                    log.append((f"observe {k}", getattr(context, k).device.type, None))
+
+            def current(self):
+                return _Belief(torch.zeros(n, 1))
+
+        return Belief()
+
+    def infer(self, context) -> _Belief:
+        self.log += [(f"infer {k}", getattr(context, k).device.type, None) for k in ("obs", "reward", "next_obs")]
+        return _Belief(torch.zeros(context.reward.shape[0], 1))
+
+
+def _devices(log: list) -> set[str]:
+    return {d for _, d, _ in log}
+
+
+def test_utilities_run_on_the_agents_device():
+    """On torch's data-less meta device (a stand-in for an accelerator): start states, transitions and latents all
+    reach the networks there, and the utility stays there."""
+    tasks = np.array([[1.0, 0.0], [0.0, 1.0]])
+    ctx, rl = _context(tasks)
+    agent = _RecordingAgent("meta")
+    ctx = dataclasses.replace(ctx, agent=agent, device=torch.device("meta"))
+    _one_episode_per_task(ctx, rl, np.array([[0.1, 0.0], [0.0, 0.3]]))
+    z = torch.zeros(1, 2, 1, device="meta")
+    for utility in ("hfr-q", "hfr-bellman"):
+        agent.log.clear()
+        hfr = HindsightForesightRelabeling(HFRConfig(utility=utility, utility_batch_size=2), ctx)
+        u = hfr.utility(z, np.arange(2))
+        assert u.device.type == "meta" and tuple(u.shape) == (1, 2), utility
+        names = {name for name, _, _ in agent.log}
+        assert names == ({"act obs", "act z", "qf"} if utility == "hfr-q" else {"qf", "target_vf"}), utility
+        assert _devices(agent.log) == {"meta"}, (utility, agent.log)
+
+
+def test_scores_and_log_z_hand_the_context_over_on_the_agents_device():
+    tasks = np.array([[1.0, 0.0], [0.0, 1.0]])
+    ctx, rl = _context(tasks)
+    agent = _RecordingAgent("meta")
+    ctx = dataclasses.replace(ctx, agent=agent, device=torch.device("meta"))
+    hfr, _ = _hfr_with_sampler_paths(ctx, rl, np.array([[0.1, 0.0], [0.0, 0.3]]), HFRConfig(log_z_samples=2))
+    seen = []
+
+    def utility(z, cands):  # the utilities themselves are checked on the meta device above
+        seen.append((tuple(z.shape), cands.tolist()))
+        return torch.zeros(z.shape[0], len(cands))
+
+    hfr.utility = utility
+    cands, u = hfr.scores(_episodes(np.zeros((3, 2, 2))))
+    assert cands.tolist() == [0, 1] and u.shape == (3, 2) and seen == [((3, 2, 1), [0, 1])]
+    assert {name for name, _, _ in agent.log} == {"observe valid", "observe obs", "observe reward", "observe next_obs"}
+    assert _devices(agent.log) == {"meta"} and agent.log[0][2] == torch.bool, agent.log
+    agent.log.clear()
+    hfr.update_log_z()
+    assert seen[1] == ((2, 2, 1), [0, 1])  # [S, N, latent]
+    assert {name for name, _, _ in agent.log} == {"infer obs", "infer reward", "infer next_obs"}
+    assert _devices(agent.log) == {"meta"}, agent.log
+
+
+def test_start_states_reach_the_networks_as_float32_from_a_float64_buffer():
+    """The replay stores float32; a buffer handing back float64 observations still gives the networks float32."""
+    tasks = np.array([[1.0, 0.0], [0.0, 1.0]])
+    ctx, rl = _context(tasks)
+    agent = _RecordingAgent()
+    starts = np.array([[0.1, 0.0], [0.0, 0.3]])
+    _one_episode_per_task(ctx, rl, starts)
+    plain = rl.gather_field
+    rl.gather_field = lambda *a: plain(*a).astype(np.float64)
+    assert rl.gather_field("obs", np.array([0]), np.array([[0]])).dtype == np.float64
+    hfr = HindsightForesightRelabeling(HFRConfig(utility_batch_size=2), dataclasses.replace(ctx, agent=agent))
+    z = torch.tensor([[[0.5], [-1.0]]])
+    u = hfr.utility(z, np.arange(2))
+    assert u.dtype == torch.float32
+    assert {dt for _, _, dt in agent.log} == {torch.float32}, agent.log
+    np.testing.assert_allclose(u.numpy(), 2 * z.numpy()[..., 0] + starts.sum(-1), rtol=1e-6)
