@@ -1092,3 +1092,110 @@ def test_start_states_reach_the_networks_as_float32_from_a_float64_buffer():
     assert u.dtype == torch.float32
     assert {dt for _, _, dt in agent.log} == {torch.float32}, agent.log
     np.testing.assert_allclose(u.numpy(), 2 * z.numpy()[..., 0] + starts.sum(-1), rtol=1e-6)
+
+
+# ------------------------------------------------------------------------------------ HIPI's scores, its edges
+
+
+def _hipi_with_sampler(ctx, paths: dict[int, np.ndarray]) -> HIPIRelabeling:
+    """HIPI whose sampler holds, for each task k of ``paths``, one own path through ``paths[k]`` ``[L_k, 2]``
+    (next states; a start at the origin), rewards recomputed under task k."""
+    hipi = HIPIRelabeling(HIPIConfig(), ctx)
+    for k, nxt in paths.items():
+        own = relabel_episodes(ctx, _episodes(np.asarray(nxt, float)[None]), ctx.train_tasks[[k]])
+        hipi.route(np.array([k]), own, iteration=0, phase="initial")
+    return hipi
+
+
+def test_hipi_scores_cover_exactly_the_tasks_with_a_sampler_transition():
+    """Task 0: a single stored transition (dense reward -0.5); task 1: three (-0.8 each); task 2: none. The
+    candidates are tasks 0 and 1; z_k = the mean context reward, Q1 = 2 z + sum(obs) + 3 a_0."""
+    tasks = np.array([[1.0, 0.0], [0.0, 1.0], [-1.0, 0.0]])
+    ctx, _ = _context(tasks)
+    hipi = _hipi_with_sampler(ctx, {0: [[0.5, 0.0]], 1: [[0.0, 0.2]] * 3})
+    assert hipi.sampler.sizes.tolist() == [1, 3, 0]
+    path = _episodes(np.array([[[0.1, 0.2], [0.3, 0.0]]]))  # obs: (0, 0), (0.1, 0.2)
+    cands, q = hipi.scores(path)
+    assert cands.tolist() == [0, 1] and q.shape == (1, 2, 2) and q.dtype == np.float64
+    sum_obs = np.array([0.0, 0.3])
+    np.testing.assert_allclose(q[0], 2 * np.array([-0.5, -0.8])[None, :] + sum_obs[:, None], rtol=1e-6)
+
+
+def test_hipi_scores_read_the_configured_context_reward_kind():
+    tasks = np.array([[1.0, 0.0], [0.0, 1.0]])
+    ctx, _ = _context(tasks)
+    ctx = dataclasses.replace(ctx, context_reward="sparse")
+    hipi = HIPIRelabeling(HIPIConfig(), ctx)
+    own = _own_episodes(ctx, np.array([[0.1, 0.0], [0.0, 0.3]]), length=3)
+    own.rewards["sparse"][:] = np.array([[0.25], [-0.75]])  # stored sparse rewards unlike the dense ones (< -0.5)
+    assert (own.rewards["dense"] < -0.5).all()
+    hipi.route(np.arange(2), own, iteration=0, phase="initial")
+    path = _episodes(np.array([[[0.2, 0.0]]]), obs0=np.array([[0.4, 0.5]]))
+    cands, q = hipi.scores(path)
+    assert cands.tolist() == [0, 1]
+    np.testing.assert_allclose(q[0, 0], 2 * np.array([0.25, -0.75]) + 0.9, rtol=1e-6)  # Q1 = 2 d_k + sum(obs)
+
+
+def test_hipi_scores_sample_the_latents_from_the_strategys_generator():
+    tasks = np.array([[1.0, 0.0], [0.0, 1.0]])
+    ctx, _ = _context(tasks)
+    ctx = dataclasses.replace(ctx, agent=_NoisyPosteriorAgent(), torch_rng=torch.Generator().manual_seed(5))
+    hipi = _hipi_with_sampler(ctx, {0: [[0.5, 0.0]] * 2, 1: [[0.0, 0.2]] * 2})  # dense rewards -0.5, -0.8
+    path = _episodes(np.array([[[0.3, 0.0], [0.6, 0.1]], [[0.0, 0.1], [0.2, 0.4]]]))
+    torch.manual_seed(0)
+    global_state = torch.get_rng_state()
+    cands, q = hipi.scores(path)
+    assert torch.equal(torch.get_rng_state(), global_state)  # the global stream is not drawn from
+    assert cands.tolist() == [0, 1]
+    noise = torch.randn(2, 1, generator=torch.Generator().manual_seed(5)).numpy()[:, 0]  # one sample per task
+    z = np.array([-0.5, -0.8]) + noise
+    sum_obs = np.array([[0.0, 0.3], [0.0, 0.1]])  # obs: the origin, then the first next state
+    np.testing.assert_allclose(q, 2 * z[None, None, :] + sum_obs[:, :, None], rtol=1e-5, atol=1e-6)
+
+
+class _HostQ(torch.nn.Module):
+    """Twin Q of zeros on the CPU whatever its input's device (a data-less meta input has nothing to compute on)."""
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        return torch.zeros(2, x.shape[0], 1)
+
+
+class _DeviceAgent(_RecordingAgent):
+    """:class:`_RecordingAgent` whose posterior sample lives on its context's device and whose Q is :class:`_HostQ`."""
+
+    def __init__(self, device: str) -> None:
+        super().__init__(device)
+        self.qf = _RecordingQ(_HostQ(), self.log, "qf")
+
+    def infer(self, context) -> _Belief:
+        super().infer(context)
+        return _Belief(torch.zeros(context.reward.shape[0], 1, device=context.reward.device))
+
+
+def test_hipi_scores_run_on_the_agents_device():
+    """On the meta device: the context reaches the encoder there and the transitions and latents reach Q there."""
+    tasks = np.array([[1.0, 0.0], [0.0, 1.0]])
+    ctx, _ = _context(tasks)
+    agent = _DeviceAgent("meta")
+    ctx = dataclasses.replace(ctx, agent=agent, device=torch.device("meta"))
+    hipi = _hipi_with_sampler(ctx, {0: [[0.5, 0.0]], 1: [[0.0, 0.2]]})
+    cands, q = hipi.scores(_episodes(np.zeros((3, 2, 2))))
+    assert cands.tolist() == [0, 1] and q.shape == (3, 2, 2)
+    assert [name for name, _, _ in agent.log] == ["infer obs", "infer reward", "infer next_obs", "qf"]
+    assert _devices(agent.log) == {"meta"} and agent.log[-1][2] == torch.float32, agent.log
+
+
+def test_hipi_scores_hand_float32_transitions_to_q_from_float64_episodes():
+    tasks = np.array([[1.0, 0.0], [0.0, 1.0]])
+    ctx, _ = _context(tasks)
+    agent = _RecordingAgent()
+    ctx = dataclasses.replace(ctx, agent=agent)
+    hipi = _hipi_with_sampler(ctx, {0: [[0.5, 0.0]], 1: [[0.0, 0.2]]})
+    path = _episodes(np.array([[[0.3, 0.0], [0.6, 0.1]]]))  # obs: (0, 0), (0.3, 0)
+    action = np.array([[[0.5, 0.0], [-0.25, 1.0]]])
+    path = dataclasses.replace(path, obs=path.obs.astype(np.float64), action=action)
+    assert path.obs.dtype == path.action.dtype == np.float64
+    _, q = hipi.scores(path)
+    assert {dt for name, _, dt in agent.log if name == "qf"} == {torch.float32}, agent.log
+    want = np.array([0.0, 0.3]) + 3 * action[0, :, 0]  # the recording agent's posterior gives z = 0 for each task
+    np.testing.assert_allclose(q[0], np.stack([want, want], -1), rtol=1e-6)
