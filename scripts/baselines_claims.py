@@ -27,7 +27,8 @@ def read(part: str) -> dict[str, dict[str, str]]:
 
 def stats(row: dict[str, str], key: str) -> tuple[float, float, float, int]:
     """``(mean, ci_low, ci_high, n_seeds)`` of one metric of one group."""
-    return float(row[f"{key}_mean"]), float(row[f"{key}_ci_low"]), float(row[f"{key}_ci_high"]), int(row["n_seeds"])
+    mean, lo, hi = (float(row[f"{key}_mean{end}"]) for end in ("", "_ci_low", "_ci_high"))
+    return mean, lo, hi, int(row["n_seeds"])
 
 
 def claims(part: str) -> list[str]:

@@ -100,10 +100,19 @@ def test_baselines_claims_read_the_report_table(tmp_path, monkeypatch):
     mod = _script("baselines_claims")
     monkeypatch.setattr(mod, "OUT", tmp_path)
     (tmp_path / "cheetah").mkdir()
-    cols = "group,algo,n_seeds,return_mean,return_ci_low,return_ci_high,success_mean,success_ci_low,success_ci_high"
-    (tmp_path / "cheetah" / "report.csv").write_text(
-        f"{cols}\nalgo=mql,mql,2,-80,-90,-70,0.1,0.0,0.2\nalgo=pearl,pearl,2,-60,-65,-55,0.1,0.0,0.2\n"
-    )
+    from metarelabel.experiments.report import _csv
+
+    cols = _csv([], ["algo"]).strip().split(",")  # the columns `metarelabel report` writes
+    values = {
+        "mql": {"return_mean": -80, "return_mean_ci_low": -90, "return_mean_ci_high": -70},
+        "pearl": {"return_mean": -60, "return_mean_ci_low": -65, "return_mean_ci_high": -55},
+    }
+    success = {"success_mean": 0.1, "success_mean_ci_low": 0.0, "success_mean_ci_high": 0.2}
+    rows = [
+        ",".join(str({"group": f"algo={a}", "algo": a, "n_seeds": 2, **v, **success}.get(c, "")) for c in cols)
+        for a, v in values.items()
+    ]
+    (tmp_path / "cheetah" / "report.csv").write_text("\n".join([",".join(cols), *rows]) + "\n")
     ret, succ = mod.claims("cheetah")
     assert ret.startswith("- mql ≥ pearl, test return: not competitive (does not hold") and "-80 vs pearl -60" in ret
     assert succ.startswith("- mql ≥ pearl, last-trajectory test success: competitive (equal means")
