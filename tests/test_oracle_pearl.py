@@ -121,3 +121,39 @@ def test_native_bf16_on_cuda_excludes_emulation_and_other_devices_are_false(monk
     monkeypatch.setattr(torch.cpu, "_is_avx512_bf16_supported", lambda: True)
     assert native_bf16(torch.device("cuda")) == "answer" and seen == [False]
     assert native_bf16(torch.device("meta")) is False
+
+
+def test_online_belief_with_next_obs_encodes_the_next_states_too():
+    """With ``use_next_obs_in_context`` the running belief encodes (s, a, r, s'), like batch inference."""
+    agent = PearlAgent(2, 1, _cfg(use_next_obs_in_context=True), CPU, torch.Generator().manual_seed(0))
+    meta = _meta(3, 5, 0)
+    belief = agent.online_belief(3)
+    belief.observe(meta.context, torch.ones(3, 5, dtype=torch.bool))
+    with torch.no_grad():
+        ctx = torch.cat(
+            [meta.context.obs, meta.context.action, meta.context.reward[..., None], meta.context.next_obs], -1
+        )
+        direct = agent.infer_posterior(ctx)
+    torch.testing.assert_close(belief.current().mean, direct.mean, rtol=1e-5, atol=1e-6)
+    torch.testing.assert_close(belief.current().var, direct.var, rtol=1e-5, atol=1e-7)
+
+
+def test_act_samples_from_the_given_generator_and_keeps_leading_axes():
+    """The sampled action comes from the caller's generator (the global RNG neither used nor consumed), and
+    ``[T, N, ...]`` inputs give the same actions as their ``[T * N, ...]`` rows."""
+    agent = PearlAgent(2, 1, _cfg(), CPU, torch.Generator().manual_seed(0))
+    g = torch.Generator().manual_seed(7)
+    obs, z = torch.randn(3, 4, 2, generator=g), torch.randn(3, 4, 2, generator=g)
+    torch.manual_seed(1)
+    state = torch.get_rng_state()
+    a = agent.act(obs, z, generator=torch.Generator().manual_seed(3))
+    assert torch.equal(torch.get_rng_state(), state)
+    torch.manual_seed(2)
+    b = agent.act(obs, z, generator=torch.Generator().manual_seed(3))
+    torch.testing.assert_close(a.action, b.action)
+    flat = agent.act(obs.reshape(12, 2), z.reshape(12, 2), generator=torch.Generator().manual_seed(3))
+    assert a.action.shape == (3, 4, 1) and a.log_prob.shape == (3, 4)
+    torch.testing.assert_close(a.action.reshape(12, 1), flat.action)
+    torch.testing.assert_close(a.log_prob.reshape(12), flat.log_prob)
+    other = agent.act(obs, z, generator=torch.Generator().manual_seed(4))
+    assert not torch.allclose(a.action, other.action)
