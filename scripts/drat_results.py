@@ -26,9 +26,9 @@ PARTS = {
     "reacher3d": ("runs/drat/reacher3d", "3-D reacher, goals and parameters, sparse (Fig. 2)"),
 }
 CLAIMS = {
-    "point-robot-dense": [("drat", "pearl"), ("drat", "ist")],
+    "point-robot-dense": [("drat", "pearl"), ("drat", "ist"), ("drat", "mql")],
     "hopper": [("drat", "pearl"), ("drat", "ist")],
-    "reacher3d": [("drat", "pearl"), ("pearl", "air"), ("drat", "air")],
+    "reacher3d": [("drat", "pearl"), ("pearl", "air"), ("drat", "air"), ("drat", "hfr"), ("drat", "mql")],
 }
 
 

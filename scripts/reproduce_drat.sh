@@ -1,7 +1,7 @@
 #!/usr/bin/env bash
-# Regenerates docs/results/drat.md: DRaT, IST, AIR and PEARL on DRaT's dense family (point-robot-params in the
-# paper's setting, hopper-params) and sparse family (the 3-D reacher), plus the rho_pi (Fig. 4) and value-error
-# (Fig. 5) curves of one DRaT run.
+# Regenerates docs/results/drat.md: DRaT, IST, AIR and PEARL (and the baselines HFR, MQL) on DRaT's dense family
+# (point-robot-params in the paper's setting, hopper-params) and sparse family (the 3-D reacher), plus the rho_pi
+# (Fig. 4) and value-error (Fig. 5) curves of one DRaT run.
 #
 #   DRAT_ITERS=N      meta-training iterations of every run (default: the presets' own, 40 / 60 / 60)
 #   DRAT_PARTS="..."  which sweeps to run (default "point-robot-dense hopper reacher3d")

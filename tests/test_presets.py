@@ -252,3 +252,16 @@ def test_oracle_sweep_is_htrs_oracle():
         kinds[name] = {(p.config.reward.rl, p.config.reward.context, p.config.reward.eval) for p in points}
     assert kinds["htr_point_robot_oracle"] == {("dense", "sparse", "sparse")}
     assert kinds["htr_point_robot_oracle_dense_context"] == {("dense", "dense", "sparse")}
+
+
+def test_every_example_sweep_expands_and_validates():
+    """Each committed sweep spec (the reproduction scripts run them) builds and validates every point."""
+    from metarelabel.experiments.sweep import expand, load_spec
+
+    specs = sorted((ROOT / "examples" / "sweeps").glob("*.toml"))
+    assert len(specs) >= 10
+    for path in specs:
+        points = expand(load_spec(path))
+        assert points, path.name
+    reacher = {p.config.algo for p in expand(load_spec(ROOT / "examples" / "sweeps" / "drat_reacher3d.toml"))}
+    assert {"hfr", "mql", "drat", "pearl", "air"} <= reacher
