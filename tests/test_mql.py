@@ -661,3 +661,104 @@ def test_fit_logistic_reaches_the_optimum_of_an_ill_conditioned_problem():
     f = x @ w.numpy() + float(b)
     s = -y / (1 + np.exp(np.minimum(y * f, 700)))
     assert np.abs(np.r_[10.0 * x.T @ s + w.numpy(), 10.0 * s.sum()]).max() < 1e-4
+
+
+# ---------------------------------------------------------------------- act: TD3's behaviour policy
+
+
+def _small_agent(expl_noise: float, device: str = "cpu"):
+    from metarelabel.agents.mql import MQLAgent, MQLConfig
+
+    cfg = MQLConfig(net_size=8, n_layers=1, context_hidden=3, history_length=2, expl_noise=expl_noise)
+    return MQLAgent(2, 3, cfg, torch.device(device), torch.Generator().manual_seed(5))
+
+
+def _inputs(agent, n: int, seed: int = 0, dtype=torch.float32):
+    g = torch.Generator().manual_seed(seed)
+    return (torch.randn(n, 2, generator=g, dtype=dtype), torch.randn(n, agent.latent_dim, generator=g, dtype=dtype))
+
+
+def _gauss_lp(a: np.ndarray, mean: np.ndarray, s: float) -> np.ndarray:
+    return (-0.5 * ((a - mean) / s) ** 2 - np.log(s) - 0.5 * np.log(2 * np.pi)).sum(-1)
+
+
+def test_act_adds_clipped_noise_from_the_given_generator_and_stores_clipped_actions_inside_the_bound():
+    """Stochastic act: ``clip(mean + s * N(0, 1), -1, 1)`` with the noise drawn from the caller's generator (the
+    global RNG untouched), stored as ``tanh(pre_tanh)`` with a clipped action sitting at ``+-(1 - 1e-6)`` (a finite
+    ``pre_tanh = atanh(1 - 1e-6)``); ``log_prob`` is the N(mean, s^2) density of the stored action."""
+    s, n = 0.7, 64
+    agent = _small_agent(s)
+    obs, z = _inputs(agent, n)
+    with torch.no_grad():
+        mean = agent.policy_mean(obs, z).numpy()
+    noise = torch.randn(n, 3, generator=torch.Generator().manual_seed(11)).numpy()
+    raw = mean + np.float32(s) * noise
+    bound = np.float32(1.0 - 1e-6)
+    assert (raw < -1).any() and (raw > 1).any() and (np.abs(raw) < 1).any()  # both clips and the interior are hit
+    stored = np.clip(raw, -bound, bound)
+    torch.manual_seed(123)
+    global_state = torch.get_rng_state()
+    out = agent.act(obs, z, generator=torch.Generator().manual_seed(11))
+    assert torch.equal(torch.get_rng_state(), global_state)
+    assert out.action.shape == (n, 3) and out.pre_tanh.shape == (n, 3) and out.log_prob.shape == (n,)
+    assert torch.isfinite(out.pre_tanh).all()
+    np.testing.assert_allclose(out.pre_tanh.numpy(), np.arctanh(stored.astype(np.float64)), rtol=1e-5, atol=1e-6)
+    np.testing.assert_allclose(out.action.numpy(), stored, rtol=0, atol=2e-7)
+    clipped = np.abs(raw) >= 1
+    np.testing.assert_allclose(np.abs(out.action.numpy()[clipped]), 1.0 - 1e-6, rtol=0, atol=2e-7)
+    np.testing.assert_allclose(np.abs(out.pre_tanh.numpy()[clipped]), np.arctanh(float(bound)), rtol=1e-5)
+    np.testing.assert_allclose(out.log_prob.numpy(), _gauss_lp(out.action.numpy(), mean, s), rtol=1e-5)
+    again = agent.act(obs, z, generator=torch.Generator().manual_seed(11))
+    assert torch.equal(again.action, out.action) and torch.equal(again.pre_tanh, out.pre_tanh)
+    other = agent.act(obs, z, generator=torch.Generator().manual_seed(12))
+    assert not torch.allclose(other.action, out.action)
+
+
+def test_deterministic_act_is_the_actors_action_with_zero_log_prob_and_no_draw():
+    """Deterministic act: the actor's action itself (a huge expl_noise would show any noise), ``pre_tanh`` its
+    atanh, ``log_prob`` exactly ``0`` per row, and neither the generator nor the global RNG advances."""
+    agent = _small_agent(50.0)
+    obs, z = _inputs(agent, 5, seed=1)
+    with torch.no_grad():
+        mean = agent.policy_mean(obs, z).numpy()
+    g = torch.Generator().manual_seed(3)
+    gen_state, global_state = g.get_state(), torch.get_rng_state()
+    out = agent.act(obs, z, deterministic=True, generator=g)
+    assert torch.equal(g.get_state(), gen_state) and torch.equal(torch.get_rng_state(), global_state)
+    np.testing.assert_allclose(out.action.numpy(), mean, rtol=0, atol=1e-6)
+    np.testing.assert_allclose(out.pre_tanh.numpy(), np.arctanh(mean.astype(np.float64)), rtol=1e-4, atol=1e-5)
+    assert out.log_prob.shape == (5,) and torch.equal(out.log_prob, torch.zeros(5))
+
+
+def test_act_draws_the_noise_in_the_actors_dtype_whatever_the_default_dtype():
+    """The actor's action is float32 (the MLP's output); with torch's default dtype set to float64 the noise is
+    still a float32 draw of the generator, so the action, pre_tanh and log_prob stay float32 (a default-dtype draw
+    would make them float64) and equal the float32 recomputation."""
+    s = 0.1
+    agent = _small_agent(s)
+    obs, z = _inputs(agent, 6, seed=2)
+    with torch.no_grad():
+        mean = agent.policy_mean(obs, z).numpy()
+    noise = torch.randn(6, 3, generator=torch.Generator().manual_seed(4)).numpy()
+    want = mean + np.float32(s) * noise  # float32 arithmetic, |want| < 1: no clip
+    assert want.dtype == np.float32 and np.abs(want).max() < 0.9
+    old = torch.get_default_dtype()
+    torch.set_default_dtype(torch.float64)
+    try:
+        out = agent.act(obs, z, generator=torch.Generator().manual_seed(4))
+    finally:
+        torch.set_default_dtype(old)
+    assert out.action.dtype == out.pre_tanh.dtype == out.log_prob.dtype == torch.float32
+    np.testing.assert_allclose(out.action.numpy(), want, rtol=0, atol=3e-8)
+    np.testing.assert_allclose(out.log_prob.numpy(), _gauss_lp(want.astype(np.float64), mean, s), rtol=1e-5)
+
+
+@pytest.mark.parametrize("deterministic", [False, True])
+def test_act_runs_on_the_agents_device(deterministic):
+    """On torch's data-less meta device (a stand-in for an accelerator): the noise, the action, pre_tanh and
+    log_prob (the zeros of a deterministic act too) all stay on the agent's device."""
+    agent = _small_agent(0.2, "meta")
+    obs, z = torch.zeros(4, 2, device="meta"), torch.zeros(4, agent.latent_dim, device="meta")
+    out = agent.act(obs, z, deterministic=deterministic, generator=torch.Generator().manual_seed(0))
+    for t, shape in ((out.action, (4, 3)), (out.pre_tanh, (4, 3)), (out.log_prob, (4,))):
+        assert t.device.type == "meta" and tuple(t.shape) == shape
