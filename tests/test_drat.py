@@ -676,6 +676,46 @@ def test_running_norm_folds_batches_into_the_moments_of_their_union():
     np.testing.assert_allclose(norm.var.numpy(), both.var(0), rtol=1e-5)
 
 
+def test_running_norm_folds_in_a_single_row_and_skips_an_empty_batch():
+    """Chan's update with one-row batches: {1, 3} and {3, -1} per dimension, mean (2, 1), population variance
+    (1, 4); an empty batch changes nothing."""
+    from metarelabel.models.dynamics import RunningNorm
+
+    norm = RunningNorm(2)
+    norm.update(torch.tensor([[1.0, 3.0]]))
+    assert float(norm.count) == 1.0
+    torch.testing.assert_close(norm.mean, torch.tensor([1.0, 3.0]))
+    torch.testing.assert_close(norm.var, torch.tensor([0.0, 0.0]))
+    norm.update(torch.zeros(0, 2))
+    assert float(norm.count) == 1.0
+    torch.testing.assert_close(norm.mean, torch.tensor([1.0, 3.0]))
+    norm.update(torch.tensor([[3.0, -1.0]]))
+    assert float(norm.count) == 2.0
+    torch.testing.assert_close(norm.mean, torch.tensor([2.0, 1.0]))
+    torch.testing.assert_close(norm.var, torch.tensor([1.0, 4.0]))
+
+
+def test_per_task_nll_is_each_tasks_mean_over_its_kept_rows_and_nan_without_any():
+    """Heads [2, 0, 1, 2]: one kept row (its own -log p, not halved), no kept row (NaN), two and four kept rows;
+    -log p by hand from the prediction's mean and log-std (a diagonal Gaussian summed over the state dims)."""
+    d = 2
+    m = TaskDynamicsModel(3, d, 1, (8,), 1e-2, torch.device("cpu"), torch.Generator().manual_seed(0))
+    g = torch.Generator().manual_seed(3)
+    obs, act, nxt = (torch.randn(4, 4, k, generator=g) for k in (d, 1, d))
+    with torch.no_grad():
+        m.net.out_norm.update(nxt - obs)
+    ids = torch.tensor([2, 0, 1, 2])
+    mask = torch.tensor([[0.0, 0.0, 1.0, 0.0], [0.0, 0.0, 0.0, 0.0], [1.0, 0.0, 0.0, 1.0], [1.0, 1.0, 1.0, 1.0]])
+    with torch.no_grad():
+        pred = m.net.predict(ids, obs, act)
+    mu, ls, x = (t.double().numpy() for t in (pred.mean, pred.log_std, nxt))
+    nll = (0.5 * ((x - mu) / np.exp(ls)) ** 2 + ls + 0.5 * np.log(2 * np.pi)).sum(-1)  # [T, B]
+    want = [nll[0, 2], np.nan, (nll[2, 0] + nll[2, 3]) / 2, nll[3].mean()]
+    got = m.per_task_nll(ids, obs, act, nxt, mask)
+    assert got.shape == (4,)
+    np.testing.assert_allclose(got.numpy(), want, rtol=1e-5)
+
+
 def test_dynamics_losses_ignore_masked_rows():
     """Masked rows (here huge garbage) change neither the training NLL nor the per-task held-out NLL."""
     d = 2

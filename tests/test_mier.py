@@ -527,6 +527,50 @@ def test_model_relabel_passes_sample_and_generator_to_the_model_and_every_array_
         model_relabel(Recorder(), phi, batch, task, "dyna", act, term)  # type: ignore[arg-type]
 
 
+@pytest.mark.parametrize("joint", [True, False])
+def test_predict_samples_by_default_from_the_callers_generator_in_the_models_dtype(joint):
+    """By default ``predict`` draws ``mean + exp(logvar / 2) * eps`` with float64 noise for a float64 model, from the
+    caller's generator only (the context model's noise first, then the state model's); ``sample=False`` gives the
+    mean. (Float32 noise differs from float64 noise of the same seed in value, not just in rounding.)"""
+    model = MierModel(3, 2, 2, (8,), joint=joint, generator=torch.Generator().manual_seed(0)).double()
+    g = torch.Generator().manual_seed(1)
+    obs, act, phi = (torch.randn(*s, generator=g, dtype=torch.float64) for s in ((2, 8, 3), (2, 8, 2), (2, 2)))
+    with torch.no_grad():
+        mean, lv = model.context_model(obs, act, phi)
+        if not joint:
+            s_mean, s_lv = model.state_model(obs, act, None)
+    noise = torch.Generator().manual_seed(5)
+    out = mean + torch.exp(0.5 * lv) * torch.randn(mean.shape, generator=noise, dtype=torch.float64)
+    if joint:
+        want_r, want_s = out[..., 0], obs + out[..., 1:]
+    else:
+        eps = torch.randn(s_mean.shape, generator=noise, dtype=torch.float64)
+        want_r, want_s = out[..., 0], obs + s_mean + torch.exp(0.5 * s_lv) * eps
+    torch.manual_seed(0)
+    state = torch.get_rng_state()
+    r, s = model.predict(obs, act, phi, generator=torch.Generator().manual_seed(5))
+    assert torch.equal(torch.get_rng_state(), state)
+    assert r.dtype == s.dtype == torch.float64 and r.shape == (2, 8) and s.shape == (2, 8, 3)
+    torch.testing.assert_close(r, want_r, rtol=1e-12, atol=0.0)
+    torch.testing.assert_close(s, want_s, rtol=1e-12, atol=0.0)
+    r2, s2 = model.predict(obs, act, phi, generator=torch.Generator().manual_seed(6))
+    assert not torch.allclose(r2, r) and not torch.allclose(s2, s)
+    r0, s0 = model.predict(obs, act, phi, sample=False, generator=torch.Generator().manual_seed(5))
+    torch.testing.assert_close(r0, mean[..., 0])
+    torch.testing.assert_close(s0, obs + (mean[..., 1:] if joint else s_mean))
+
+
+@pytest.mark.parametrize("joint", [True, False])
+def test_predict_draws_its_noise_on_the_models_device(joint):
+    """On torch's data-less meta device (a stand-in for an accelerator) the sampled outputs stay there, with the
+    caller's (CPU) generator or without one."""
+    model = MierModel(3, 2, 2, (8,), joint=joint, generator=torch.Generator().manual_seed(0)).to("meta")
+    obs, act, phi = (torch.zeros(*s, device="meta") for s in ((2, 5, 3), (2, 5, 2), (2, 2)))
+    for gen in (None, torch.Generator().manual_seed(1)):
+        r, s = model.predict(obs, act, phi, generator=gen)
+        assert r.device.type == s.device.type == "meta" and r.shape == (2, 5) and s.shape == (2, 5, 3)
+
+
 # --------------------------------------------------------------------------------------------- agent
 
 
@@ -742,6 +786,29 @@ def test_log_prob_is_the_density_of_the_acted_action_for_batched_inputs():
     act = agent.act(obs.reshape(12, 3), z.reshape(12, 2), generator=g)
     lp = agent.log_prob(obs, z, act.pre_tanh.reshape(4, 3, 2))
     torch.testing.assert_close(lp, act.log_prob.reshape(4, 3))
+
+
+def test_act_deterministic_is_the_tanh_of_the_policy_mean_with_log_prob_zero_and_keeps_leading_axes():
+    """``deterministic=True``: ``pre_tanh`` is the policy's mean for ``[s, z]``, whatever the generator, and the
+    log-prob is 0; sampled actions of ``[T, N, ...]`` inputs are those of their ``[T * N, ...]`` rows and differ
+    from the mean."""
+    agent = tiny_agent()
+    g = torch.Generator().manual_seed(2)
+    obs, z = torch.randn(4, 3, 3, generator=g), torch.randn(4, 3, 2, generator=g)
+    with torch.no_grad():
+        mean, _ = agent.policy.distribution(torch.cat([obs, z], -1))
+    a = agent.act(obs, z, deterministic=True, generator=torch.Generator().manual_seed(3))
+    b = agent.act(obs, z, deterministic=True, generator=torch.Generator().manual_seed(4))
+    torch.testing.assert_close(a.pre_tanh, mean)
+    torch.testing.assert_close(a.action, torch.tanh(mean))
+    torch.testing.assert_close(b.action, a.action)
+    torch.testing.assert_close(a.log_prob, torch.zeros(4, 3))
+    sampled = agent.act(obs, z, generator=torch.Generator().manual_seed(3))
+    flat = agent.act(obs.reshape(12, 3), z.reshape(12, 2), generator=torch.Generator().manual_seed(3))
+    assert sampled.action.shape == (4, 3, 2) and sampled.log_prob.shape == (4, 3)
+    torch.testing.assert_close(sampled.action.reshape(12, 2), flat.action)
+    torch.testing.assert_close(sampled.log_prob.reshape(12), flat.log_prob)
+    assert not torch.allclose(sampled.pre_tanh, mean)
 
 
 # --------------------------------------------------------------------------------------------- learning
