@@ -1128,3 +1128,324 @@ def test_value_error_reference_is_a_receiving_tasks_own_scaled_return():
     disc = 0.9 ** np.arange(valid.shape[1])
     want[recv] = 3.0 * (rewards["sparse"].astype(np.float64) * valid * disc).sum(1)[recv]
     np.testing.assert_allclose(sel.mc, want, rtol=1e-6)
+
+
+# ------------------------------------------------- the strategy's DR/IS targets on a hand-made selection
+#
+# A selection of 3 trajectories (valid lengths 4, 2, 1; the second ends at a true terminal, the others at a time
+# limit) and three slots, the first two receiving. The agent and the dynamics model are tiny closed forms:
+#   z_slot          = sum of the slot's context rewards,
+#   log pi(a|s,z)   = pre_tanh[0] + z,
+#   Vbar(s, z)      = s0 + 2 s1 + z / 2,
+#   Q_k(s, a, z)    = (s0 + a + z, s1 - a + z), Qbar their min,
+#   log p_j(s'|s,a) = s'_1 - j, predicted log std -log(2 pi) / 2 per dimension,
+# so that log rho_pi and log rho_d are exact binary fractions chosen below (some exactly at the clamp bounds).
+# The expected values re-implement docs/drat.md's formulas (Eq. 5, the ratios, the floor's statistics, the
+# diagnostics) in float64 NumPy.
+
+LOG_SD = -0.5 * math.log(2 * math.pi)
+LO, HI = -4.0, 1.0  # log_ratio_min, log_ratio_max of these tests
+HAND_TASK_IDS = np.array([2, 0, 1])  # the slots' tasks
+HAND_SLOTS, HAND_TRAJ = np.array([0, 1, 1]), np.array([1, 0, 2])  # pairs: (slot, trajectory)
+HAND_CONTEXT_REWARD = np.array([[0.5, 0.5], [-1.0, 0.5], [1.0, 2.0]])  # z = 1, -0.5, (3: not receiving)
+
+
+def _hand_selection(dtype=np.float64):
+    """The selection (rows: trajectories 0, 1, 2) and the latent of each pair, chosen log-ratios in the comments."""
+    n_valid = np.array([4, 2, 1])
+    valid = np.arange(4)[None, :] < n_valid[:, None]
+    target, source = np.array([0, 2, 0]), np.array([1, 0, 2])
+    z_of_traj = np.array([-0.5, 1.0, -0.5])  # the latent of the slot receiving each trajectory (pairs above)
+    head = target.astype(float)
+    # log rho_pi (raw): t0 of traj 0 exactly at LO, t1 exactly at HI (neither clipped), t2 above HI; traj 1: t0
+    # below LO; traj 2: exactly 0 (rho_pi = 1, the truncation bound of drat-trunc); padding clipped both ways
+    lr_pi = np.array([[-4.0, 1.0, 2.0, -1.0], [-5.0, 0.5, 3.0, -9.0], [0.0, 5.0, -7.0, 0.0]])
+    # log rho_d (raw, per dimension): traj 0 at LO, at HI, 0 (rho_d = 1), above HI; traj 1 below LO at t1
+    lr_d = np.array([[-4.0, 1.0, 0.0, 2.0], [-0.5, -6.0, 3.0, 3.0], [-1.0, -9.0, 9.0, -9.0]])
+    pre = np.zeros((3, 4, 1))
+    pre[..., 0] = np.array([[0.25, -0.5, 1.0, 0.75], [0.5, 0.25, -1.0, 0.0], [1.5, 0.0, 0.0, 0.0]])
+    log_prob = pre[..., 0] + z_of_traj[:, None] - lr_pi
+    nxt = np.zeros((3, 4, 2))
+    nxt[..., 0] = np.array([[0.5, -0.25, 1.0, 0.75], [1.25, -0.5, 0.0, 0.0], [-1.0, 0.0, 0.0, 0.0]])
+    nxt[..., 1] = 2.0 * lr_d + head[:, None]  # log p_j = s'_1 - j, / d = 2
+    obs = np.zeros((3, 4, 2))
+    obs[:, 0] = [[0.0, 0.5], [1.0, -1.0], [0.25, 0.25]]
+    obs[:, 1:] = nxt[:, :-1]  # s_{t+1} of one step is s_t of the next
+    action = np.array([[0.5, -1.0, 0.25, 1.0], [-0.5, 0.75, 0.0, 0.0], [1.0, 0.0, 0.0, 0.0]])[..., None]
+    reward = np.array([[0.5, -1.0, 2.0, 0.25], [1.5, 3.0, 0.0, 0.0], [-2.0, 0.0, 0.0, 0.0]])
+    terminated = np.zeros((3, 4))
+    terminated[1, 1] = 1.0
+    truncated = np.zeros((3, 4))
+    truncated[0, 3] = truncated[2, 0] = 1.0
+    batch = drat_mod.Transitions(
+        **{
+            k: np.asarray(v, dtype)
+            for k, v in dict(
+                obs=obs, action=action, reward=reward, next_obs=nxt, terminated=terminated, truncated=truncated,
+                log_prob=log_prob, pre_tanh=pre,
+            ).items()
+        }
+    )  # fmt: skip
+    mc = np.array([1.5, np.nan, np.nan])  # only task 0 has a Monte-Carlo reference
+    return drat_mod.Selection(batch, valid, source, target, mc)
+
+
+def _hand_context(dtype=np.float64, reward=HAND_CONTEXT_REWARD):
+    n, b = reward.shape
+    return drat_mod.Transitions(
+        obs=np.zeros((n, b, 2), dtype), action=np.zeros((n, b, 1), dtype), reward=np.asarray(reward, dtype),
+        next_obs=np.zeros((n, b, 2), dtype), terminated=np.zeros((n, b), dtype), truncated=np.zeros((n, b), dtype),
+        log_prob=np.zeros((n, b), dtype), pre_tanh=np.zeros((n, b, 1), dtype),
+    )  # fmt: skip
+
+
+class _HandBelief:
+    def __init__(self, z, log):
+        self.z, self.log = z, log
+
+    def sample(self, generator):
+        self.log.append(("sample", generator))
+        return self.z
+
+
+class _HandAgent:
+    """The closed-form agent above; every call records (name, device, dtype) of its tensor input."""
+
+    latent_dim = 1
+
+    def __init__(self, vf=True, qf=True):
+        self.log = []
+        if vf:
+            self.target_vf = self._vf
+        if qf:
+            self.qf = self._qf
+
+    def _rec(self, name, *xs):
+        self.log.append((name, *[(x.device.type, x.dtype) for x in xs]))
+
+    def infer(self, context):
+        self._rec("infer", context.obs, context.reward)
+        return _HandBelief(context.reward.sum(1, keepdim=True), self.log)
+
+    def log_prob(self, obs, z, pre):
+        self._rec("log_prob", obs, z, pre)
+        return pre[..., 0] + z[..., 0]
+
+    def _vf(self, x):
+        self._rec("vf", x)
+        return x[:, :1] + 2 * x[:, 1:2] + 0.5 * x[:, 2:3]
+
+    def _qf(self, x):
+        self._rec("qf", x)
+        s0, s1, a, z = x[:, :1], x[:, 1:2], x[:, 2:3], x[:, 3:4]
+        return torch.stack([s0 + a + z, s1 - a + z])
+
+
+class _HandPrediction:
+    def __init__(self, heads, obs):
+        self.heads = heads
+        self.log_std = torch.full((*obs.shape[:-1], 2), LOG_SD, dtype=obs.dtype, device=obs.device)
+
+    def log_prob(self, nxt):
+        return nxt[..., 1] - self.heads[:, None].to(nxt.dtype)
+
+
+class _HandModelNet:
+    def __init__(self):
+        self.log = []
+
+    def predict(self, heads, obs, act):
+        self.log.append(("predict", *[(x.device.type, x.dtype) for x in (heads, obs, act)]))
+        return _HandPrediction(heads, obs)
+
+
+class _HandEncoder:
+    """A source-task context whose rewards say which task and reward kind were asked for (z_src = their sum)."""
+
+    def __init__(self):
+        self.log = []
+
+    def sample_context(self, task_ids, size, rng, reward_kind="dense"):
+        self.log.append((np.asarray(task_ids).tolist(), size, rng, reward_kind))
+        kind = {"dense": 0.0, "sparse": 0.25}[reward_kind]
+        reward = (np.asarray(task_ids, float)[:, None] - 1.0 + kind) * np.full((1, size), 0.5)
+        return _hand_context(np.float32, reward)
+
+
+def _hand_strategy(cls=drat_mod.DoublyRobustTransfer, device="cpu", agent=None, floor=0.3, **cfg):
+    """The strategy around the hand-made parts (no trainer): reward scale 2, discount 0.9."""
+    s = object.__new__(cls)
+    s.cfg = drat_mod.DRaTConfig(log_ratio_min=LO, log_ratio_max=HI, **cfg)
+    s.ctx = SimpleNamespace(
+        agent=_HandAgent() if agent is None else agent, device=torch.device(device),
+        torch_rng=torch.Generator().manual_seed(0), encoder=_HandEncoder(), context_size=2,
+        context_reward="sparse",
+    )  # fmt: skip
+    s.rng = np.random.default_rng(0)
+    s.model = SimpleNamespace(net=_HandModelNet())
+    s.selection = _hand_selection()
+    s.floor, s.var_sum, s.var_count = floor, 0.25, 3
+    s.gamma, s.reward_scale = 0.9, 2.0
+    return s
+
+
+def _dr_by_hand(kind, sel, slots, traj, task_ids, z_pair, mu, floor, gamma, c, cfg):
+    """docs/drat.md's target and diagnostics in float64 NumPy, step by step (no tensor code)."""
+    b = sel.batch
+    obs, act, nxt, pre = b.obs[traj], b.action[traj, :, 0], b.next_obs[traj], b.pre_tanh[traj, :, 0]
+    valid, done, rew = sel.valid[traj], b.terminated[traj], c * b.reward[traj]
+    p, length = rew.shape
+    head = task_ids[slots]
+    zz = z_pair[:, None]
+    raw_pi = pre + zz - mu
+    rho_full = np.exp(np.clip(raw_pi, cfg.log_ratio_min, cfg.log_ratio_max))
+    cut = np.inf if cfg.rho_pi_max is None else cfg.rho_pi_max
+    rho_pi = np.minimum(rho_full, cut)
+    log_p = nxt[..., 1] - head[:, None]
+    if cfg.sigma is None:  # N(s'; s', sigma_j) at its mean, the model's std per dimension
+        log_n = 2 * (-LOG_SD - 0.5 * math.log(2 * math.pi))
+    else:
+        log_n = -2 * (math.log(cfg.sigma) + 0.5 * math.log(2 * math.pi))
+    raw_d = (log_p - log_n) / (2 if cfg.ratio_per_dim else 1)
+    rho_model = np.exp(np.clip(raw_d, cfg.log_ratio_min, cfg.log_ratio_max))
+    rho_d = np.maximum(rho_model, floor)
+    v = obs[..., 0] + 2 * obs[..., 1] + 0.5 * zz
+    v_next = nxt[..., 0] + 2 * nxt[..., 1] + 0.5 * zz
+    q = np.minimum(obs[..., 0] + act + zz, obs[..., 1] - act + zz)
+    out = np.zeros((p, length + 1))
+    for i in range(p):
+        n = int(valid[i].sum())
+        vt = v_next[i, n - 1]  # Vbar(s_T) after the last valid step
+        out[i, n:] = vt
+        for t in range(n - 1, -1, -1):
+            ahead = gamma * rho_d[i, t] * (1 - done[i, t]) * vt
+            if kind == "dr":
+                vt = v[i, t] + rho_pi[i, t] * (rew[i, t] + ahead - q[i, t])
+            else:
+                vt = rho_pi[i, t] * (rew[i, t] + ahead)
+            out[i, t] = vt
+    with np.errstate(divide="ignore", invalid="ignore"):
+        rv = (rho_pi * gamma * v_next - v) / (gamma * rho_pi * out[:, 1:])
+    use = valid & (done < 0.5) & np.isfinite(rv) & (np.abs(out[:, 1:]) > 1e-6)
+    nv = valid.sum()
+    mc = sel.mc[sel.target[traj]]
+    keep = np.isfinite(mc)
+    info = {
+        "relabel/rho_pi_mean": rho_full[valid].mean(),
+        "relabel/rho_pi_truncated": (rho_full > cut)[valid].mean(),
+        "relabel/rho_pi_clip_low": (raw_pi < cfg.log_ratio_min)[valid].sum() / nv,
+        "relabel/rho_pi_clip_high": (raw_pi > cfg.log_ratio_max)[valid].sum() / nv,
+        "relabel/rho_d_mean": rho_d[valid].mean(),
+        "relabel/rho_d_floored": (rho_model < floor)[valid].sum() / nv,
+        "relabel/rho_d_clip": ((raw_d < cfg.log_ratio_min) | (raw_d > cfg.log_ratio_max))[valid].mean(),
+        "relabel/rho_d_floor": floor,
+    }
+    if keep.any():
+        info["relabel/value_error_dr"] = abs(out[keep, 0].mean() - mc[keep].mean())
+        info["relabel/value_error_v"] = abs(v[keep, 0].mean() - mc[keep].mean())
+    return out, info, float(np.clip(rv[use], 0, 1).sum()), int(use.sum())
+
+
+def _check_against_hand(s, slots=HAND_SLOTS, traj=HAND_TRAJ, mu=None, z_pair=None):
+    sel = s.selection
+    z_slot = HAND_CONTEXT_REWARD.sum(1)
+    z_pair = z_slot[slots] if z_pair is None else z_pair
+    mu = sel.batch.log_prob[traj] if mu is None else mu
+    kind = s.target_kind
+    want, want_info, total, count = _dr_by_hand(
+        kind, sel, slots, traj, HAND_TASK_IDS, z_pair, mu, s.floor, 0.9, 2.0, s.cfg
+    )
+    got, info = s._bootstrap(slots, traj, HAND_TASK_IDS, _hand_context())
+    assert got.dtype == np.float32 and got.shape == want.shape
+    np.testing.assert_allclose(got, want, rtol=2e-5, atol=1e-5)
+    assert info.keys() == want_info.keys()
+    for k, w in want_info.items():
+        assert isinstance(info[k], float) and info[k] == pytest.approx(w, rel=2e-5, abs=1e-6), k
+    assert (s.var_sum, s.var_count) == (pytest.approx(0.25 + total, rel=1e-5), 3 + count)
+    return want_info, count
+
+
+@pytest.mark.parametrize(
+    "cls, over",
+    [
+        (drat_mod.DoublyRobustTransfer, {}),
+        (drat_mod.ImportanceSampledTransfer, {}),
+        (drat_mod.DoublyRobustTransfer, {"rho_pi_max": 1.0, "floor": 1.0}),
+        (drat_mod.DoublyRobustTransfer, {"sigma": 1.0, "ratio_per_dim": False, "floor": 0.0}),
+    ],
+    ids=["dr", "is", "dr-truncated-floor-1", "dr-fixed-sigma-raw-product"],
+)
+def test_bootstrap_targets_and_diagnostics_by_hand(cls, over):
+    """_bootstrap end to end on the hand-made selection: the target of every pair and step (untouched tail after a
+    time-limit cut, nothing through the terminal, padding carries the tail), every diagnostic as a share of the
+    valid steps only (values exactly at a clamp bound or at the floor are not counted as clipped / floored), the
+    floor's statistics added to the running sums. The agent sees float32 tensors though the stored arrays are
+    float64."""
+    s = _hand_strategy(cls, **over)
+    want_info, count = _check_against_hand(s)
+    assert count > 0
+    agent = s.ctx.agent
+    assert {dt for name, *xs in agent.log if name != "sample" for _, dt in xs} == {torch.float32}, agent.log
+    assert [e[1] for e in agent.log if e[0] == "sample"] == [s.ctx.torch_rng]
+    assert [e[0] for e in agent.log if e[0] != "sample"] == ["infer", "log_prob", "vf", "vf", "qf"]
+    if not over:  # the premises of the shares: 7 valid steps, one clipped low, one high, two floored
+        assert want_info["relabel/rho_pi_clip_low"] == want_info["relabel/rho_pi_clip_high"] == 1 / 7
+        assert want_info["relabel/rho_d_floored"] == want_info["relabel/rho_d_clip"] == 2 / 7
+    if "rho_pi_max" in over:  # rho_pi = 1 exactly is not truncated; the floor 1 is not "floored" at rho_d = 1
+        assert want_info["relabel/rho_pi_truncated"] == 3 / 7 and want_info["relabel/rho_d_floored"] == 4 / 7
+
+
+def test_bootstrap_diagnostics_of_a_single_valid_step():
+    """One pair whose trajectory has one valid step (clipped low): the clip rate is 1 (the count is not padded),
+    the tail is Vbar(s_1) of that step."""
+    s = _hand_strategy()
+    s.selection.valid[1, 1:] = False
+    want_info, _ = _check_against_hand(s, slots=np.array([0]), traj=np.array([1]))
+    assert want_info["relabel/rho_pi_clip_low"] == 1.0 and "relabel/value_error_dr" not in want_info
+
+
+def test_bootstrap_with_the_current_behaviour_policy_by_hand():
+    """behaviour = current: mu is the current policy's log-probability under a latent of each trajectory's
+    source-task context, drawn from the strategy's streams with the RL reward kind."""
+    s = _hand_strategy(behaviour="current")
+    sel = s.selection
+    src = sel.source[HAND_TRAJ]
+    z_src = 2 * 0.5 * (src - 1.0 + 0.25)  # the hand encoder's sparse context rewards, summed
+    mu = sel.batch.pre_tanh[HAND_TRAJ, :, 0] + z_src[:, None]
+    _check_against_hand(s, mu=mu)
+    assert s.ctx.encoder.log == [(src.tolist(), 2, s.rng, "sparse")]
+    assert [e[1] for e in s.ctx.agent.log if e[0] == "sample"] == [s.ctx.torch_rng] * 2
+
+
+def test_bootstrap_runs_on_the_agents_device(monkeypatch):
+    """On torch's data-less meta device (a stand-in for an accelerator) every tensor reaching the agent, the
+    dynamics model and the floor's statistics lives there (the statistics are read out on the host, which a
+    meta tensor cannot do: the stub stops there)."""
+
+    class Reached(Exception):
+        pass
+
+    seen = []
+
+    def stop(rv, v_tilde_next, valid, done, eps=1e-6):
+        seen.extend(x.device.type for x in (rv, v_tilde_next, valid, done))
+        raise Reached
+
+    monkeypatch.setattr(drat_mod, "floor_statistics", stop)
+    for behaviour in ("stored", "current"):
+        s = _hand_strategy(device="meta", behaviour=behaviour)
+        seen.clear()
+        with pytest.raises(Reached):
+            s._bootstrap(HAND_SLOTS, HAND_TRAJ, HAND_TASK_IDS, _hand_context())
+        log = s.ctx.agent.log + s.model.net.log
+        devices = {d for e in log if e[0] != "sample" for d, _ in e[1:]}
+        assert devices == {"meta"} and seen == ["meta"] * 4, (log, seen)
+        assert len(s.model.net.log) == 1 and sum(e[0] == "infer" for e in log) == (1 if behaviour == "stored" else 2)
+
+
+@pytest.mark.parametrize("agent", [None, _HandAgent(vf=False), _HandAgent(qf=False), _HandAgent(False, False)])
+def test_bootstrap_needs_a_target_v_net_and_a_twin_q(agent):
+    s = _hand_strategy()
+    s.ctx.agent = agent
+    with pytest.raises(TypeError, match=r"drat needs an agent with a target V-net and a twin Q"):
+        s._bootstrap(HAND_SLOTS, HAND_TRAJ, HAND_TASK_IDS, _hand_context())
