@@ -9,10 +9,11 @@ from dataclasses import replace
 import pytest
 import torch
 
+from metarelabel.agents.networks import LOG_STD_MAX, LOG_STD_MIN
 from metarelabel.agents.pearl import PearlAgent
 from metarelabel.config import AgentConfig
 from metarelabel.config.schema import ConfigError
-from metarelabel.data.types import TorchMetaBatch
+from metarelabel.data.types import TorchMetaBatch, TorchTransitions
 from tests.test_oracle_losses import _meta
 
 CPU = torch.device("cpu")
@@ -36,10 +37,10 @@ def _count_fused_steps(monkeypatch):
     monkeypatch.setattr(fused_mod, "fused_update", counted)
 
 
-def _pair(**kw) -> tuple[PearlAgent, PearlAgent]:
+def _pair(act_dim: int = 1, **kw) -> tuple[PearlAgent, PearlAgent]:
     cfg = AgentConfig(**{"latent_dim": 3, "net_size": 16, "n_layers": 2, "encoder_hidden": (16, 16), **kw})
-    plain = PearlAgent(2, 1, cfg, CPU, torch.Generator().manual_seed(0))
-    fused = PearlAgent(2, 1, replace(cfg, fused=True), CPU, torch.Generator().manual_seed(0))
+    plain = PearlAgent(2, act_dim, cfg, CPU, torch.Generator().manual_seed(0))
+    fused = PearlAgent(2, act_dim, replace(cfg, fused=True), CPU, torch.Generator().manual_seed(0))
     return plain, fused
 
 
@@ -57,8 +58,15 @@ def _batch(seed: int) -> TorchMetaBatch:
 
 
 def _check(
-    plain: PearlAgent, fused: PearlAgent, batch: TorchMetaBatch, steps: int = 1, expect_fused: bool = True
+    plain: PearlAgent,
+    fused: PearlAgent,
+    batch: TorchMetaBatch,
+    steps: int = 1,
+    expect_fused: bool = True,
+    moment_atol: float = 0.0,
 ) -> None:
+    """``moment_atol``: an absolute tolerance of the Adam moments relative to each moment tensor's largest entry
+    (order-one gradients leave rounding differences of ~1e-6 of that in entries that nearly cancel)."""
     for step in range(steps):
         info_p = plain.update(batch, torch.Generator().manual_seed(step))
         info_f = fused.update(batch, torch.Generator().manual_seed(step))
@@ -72,7 +80,8 @@ def _check(
         sp, sf = getattr(plain, name).state_dict()["state"], getattr(fused, name).state_dict()["state"]
         for i in sp:
             for k in ("exp_avg", "exp_avg_sq"):
-                torch.testing.assert_close(sf[i][k], sp[i][k], rtol=1e-4, atol=1e-9, msg=f"{name} {i} {k}")
+                atol = max(1e-9, moment_atol * sp[i][k].abs().max().item())
+                torch.testing.assert_close(sf[i][k], sp[i][k], rtol=1e-4, atol=atol, msg=f"{name} {i} {k}")
 
 
 @pytest.mark.parametrize(
@@ -142,3 +151,132 @@ def test_a_tiny_run_with_fused_steps_logs_the_plain_runs_losses(tmp_path):
         assert len(CALLS) == (0 if fused == "false" else cfg.collect.num_train_steps_per_itr)
     for k in ("train/qf_loss", "train/vf_loss", "train/policy_loss", "train/kl_div", "train/z_var"):
         assert float(rows["true"][k]) == pytest.approx(float(rows["false"][k]), rel=1e-4, abs=1e-6), k
+
+
+def _batch2(seed: int, t: int = 3, b: int = 12, nc: int = 7, act_dim: int = 2) -> TorchMetaBatch:
+    """A meta-batch with ``act_dim`` action dimensions (``_meta`` has one), ``b`` RL rows and ``nc`` context rows per
+    task, actions over the whole tanh range and about a third of the transitions terminal."""
+    g = torch.Generator().manual_seed(seed)
+
+    def tr(n: int) -> TorchTransitions:
+        return TorchTransitions(
+            obs=torch.randn(t, n, 2, generator=g),
+            action=torch.rand(t, n, act_dim, generator=g) * 2 - 1,
+            reward=torch.randn(t, n, generator=g),
+            next_obs=torch.randn(t, n, 2, generator=g),
+            terminated=(torch.rand(t, n, generator=g) < 0.3).float(),
+            truncated=torch.zeros(t, n),
+            log_prob=torch.zeros(t, n),
+            pre_tanh=torch.zeros(t, n, act_dim),
+        )
+
+    return TorchMetaBatch(torch.arange(t), torch.zeros(t, 2), torch.zeros(t, dtype=torch.bool), tr(b), tr(nc))
+
+
+def _perturb(plain: PearlAgent, fused: PearlAgent, seed: int = 7, scale: float = 0.5) -> None:
+    """Adds the same N(0, scale^2) noise to every parameter of both agents: the output layers leave their
+    U(-1e-3, 1e-3) initialisation, so that the policy mean, its log-std and the posterior mean are of order one and
+    every term of the losses that is quadratic in them counts (at init they are ~1e-6)."""
+    g = torch.Generator().manual_seed(seed)
+    noise = [torch.randn(p.shape, generator=g) * scale for p in plain.parameters()]
+    with torch.no_grad():
+        for a in (plain, fused):
+            for p, e in zip(a.parameters(), noise, strict=True):
+                p.add_(e)
+
+
+def test_fused_updates_equal_the_plain_ones_with_order_one_outputs_and_two_action_dims():
+    """Every regulariser, a non-default KL weight and reward scale, two action dimensions (the regularisers' means
+    run over N * act_dim entries) and outputs of order one: three steps, every diagnostic, parameter and moment."""
+    kw = {
+        "policy_pre_activation_reg": 0.3,
+        "policy_mean_reg": 0.2,
+        "policy_std_reg": 0.4,
+        "kl_lambda": 0.5,
+        "reward_scale": 3.0,
+        "discount": 0.9,
+    }
+    plain, fused = _pair(act_dim=2, **kw)
+    _perturb(plain, fused)
+    with torch.no_grad():  # a posterior mean far from 0 (the KL's mean term)
+        for a in (plain, fused):
+            a.encoder.out.bias[: a.cfg.latent_dim] += torch.tensor([1.5, -1.0, 0.7])
+    _check(plain, fused, _batch2(4), steps=3, moment_atol=1e-5)
+
+
+def _raw_log_std(agent: PearlAgent, batch: TorchMetaBatch) -> torch.Tensor:
+    """The policy's unclamped log-std on the batch's observations with z = 0 (a rough picture of the step's)."""
+    x = torch.cat([batch.rl.obs.reshape(-1, 2), torch.zeros(batch.rl.reward.numel(), agent.cfg.latent_dim)], -1)
+    return agent.policy.log_std_head(agent.policy.net.trunk(x)).detach()
+
+
+def _spread_log_std(plain: PearlAgent, fused: PearlAgent, scale: float, bias: float) -> None:
+    w = torch.randn(2, 16, generator=torch.Generator().manual_seed(9)) * scale
+    with torch.no_grad():
+        for a in (plain, fused):
+            a.policy.log_std_head.weight.copy_(w)
+            a.policy.log_std_head.bias.fill_(bias)
+
+
+def test_fused_update_with_log_stds_above_the_upper_clamp_bound():
+    """The policy's raw log-std lies above LOG_STD_MAX on some rows and inside the bounds on others: the clamped
+    rows take the bound's value forward and pass no gradient to the log-std head, as autograd's clamp; two steps."""
+    plain, fused = _pair(act_dim=2, policy_std_reg=0.3, use_next_obs_in_context=True)
+    _perturb(plain, fused, seed=8, scale=0.3)
+    _spread_log_std(plain, fused, 3.0, 1.0)
+    batch = _batch2(5)
+    raw = _raw_log_std(plain, batch)
+    assert (raw > LOG_STD_MAX + 1).any() and (raw < LOG_STD_MAX - 1).any() and (raw > LOG_STD_MIN + 5).all()
+    _check(plain, fused, batch, steps=2, moment_atol=1e-5)
+
+
+def test_fused_update_with_log_stds_below_the_lower_clamp_bound():
+    """Raw log-stds far below LOG_STD_MIN on some rows: the forward pass (log-density, losses) uses the bound.
+    Only the step's diagnostics are compared: at std = exp(-20) the log-density's gradient is the difference of
+    two terms of order 1 / (N std) ~ 1e7, whose float32 rounding differs between any two implementations."""
+    plain, fused = _pair(act_dim=2, policy_std_reg=0.3)
+    _perturb(plain, fused, seed=8, scale=0.3)
+    _spread_log_std(plain, fused, 25.0, -9.0)
+    batch = _batch2(5)
+    raw = _raw_log_std(plain, batch)
+    assert (raw < LOG_STD_MIN - 5).any() and ((raw > LOG_STD_MIN + 1) & (raw < LOG_STD_MAX - 1)).any()
+    info_p = plain.update(batch, torch.Generator().manual_seed(0))
+    info_f = fused.update(batch, torch.Generator().manual_seed(0))
+    assert list(info_f) == list(info_p) and len(CALLS) == 1
+    for k, v in info_p.items():
+        torch.testing.assert_close(info_f[k], v, rtol=1e-5, atol=1e-6, msg=k)
+
+
+def test_fused_update_with_log_stds_exactly_at_the_clamp_bounds():
+    """A raw log-std exactly at LOG_STD_MAX (first action dimension) and at LOG_STD_MIN (second) on every row:
+    autograd's clamp passes the gradient at its bounds (inclusive), so the head still learns."""
+    plain, fused = _pair(act_dim=2, policy_std_reg=0.3)
+    with torch.no_grad():
+        for a in (plain, fused):
+            a.policy.log_std_head.weight.zero_()
+            a.policy.log_std_head.bias.copy_(torch.tensor([LOG_STD_MAX, LOG_STD_MIN]))
+    before = plain.policy.log_std_head.weight.detach().clone()
+    _check(plain, fused, _batch2(6), moment_atol=1e-5)
+    assert (plain.policy.log_std_head.weight != before).all(), "the bounds pass gradient to every head weight"
+
+
+def test_fused_update_draws_its_noise_in_the_agents_dtype_and_on_its_device():
+    """Under other torch defaults (float64, the data-less meta device) the fused step still equals the plain step
+    run under the usual ones: its two noise draws take the posterior's and the policy's dtype and device."""
+    plain, fused = _pair()
+    batch = _batch2(7, act_dim=1)
+    _check(plain, fused, batch)  # creates the optimizer state under the usual defaults
+    info_p = plain.update(batch, torch.Generator().manual_seed(11))
+    old_dtype = torch.get_default_dtype()
+    try:
+        torch.set_default_dtype(torch.float64)
+        torch.set_default_device("meta")
+        info_f = fused.update(batch, torch.Generator().manual_seed(11))
+    finally:
+        torch.set_default_device(None)
+        torch.set_default_dtype(old_dtype)
+    for k, v in info_p.items():
+        assert info_f[k].dtype == torch.float32 and info_f[k].device == CPU, k
+        torch.testing.assert_close(info_f[k], v, rtol=1e-5, atol=1e-6, msg=k)
+    for (name, p), q in zip(plain.named_parameters(), fused.parameters(), strict=True):
+        torch.testing.assert_close(q, p, rtol=1e-5, atol=1e-6, msg=name)
