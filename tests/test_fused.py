@@ -247,17 +247,20 @@ def test_fused_update_with_log_stds_below_the_lower_clamp_bound():
         torch.testing.assert_close(info_f[k], v, rtol=1e-5, atol=1e-6, msg=k)
 
 
-def test_fused_update_with_log_stds_exactly_at_the_clamp_bounds():
-    """A raw log-std exactly at LOG_STD_MAX (first action dimension) and at LOG_STD_MIN (second) on every row:
-    autograd's clamp passes the gradient at its bounds (inclusive), so the head still learns."""
+@pytest.mark.parametrize("bound", [LOG_STD_MAX, LOG_STD_MIN])
+def test_fused_update_with_log_stds_exactly_at_a_clamp_bound(bound):
+    """A raw log-std exactly at a clamp bound on every row (first action dimension; the second inside): autograd's
+    clamp passes the gradient at its bounds (inclusive), so the head's first row still learns. The first mean is
+    near 1, so that at LOG_STD_MIN (std = exp(-20)) ``mean + std * eps`` rounds to ``mean``: the standardised
+    pre-activation is exactly 0 and the log-density's 1 / std terms vanish instead of cancelling in float32."""
     plain, fused = _pair(act_dim=2, policy_std_reg=0.3)
     with torch.no_grad():
         for a in (plain, fused):
             a.policy.log_std_head.weight.zero_()
-            a.policy.log_std_head.bias.copy_(torch.tensor([LOG_STD_MAX, LOG_STD_MIN]))
-    before = plain.policy.log_std_head.weight.detach().clone()
+            a.policy.log_std_head.bias.copy_(torch.tensor([bound, -1.0]))
+            a.policy.net.out.bias[0] = 1.0
     _check(plain, fused, _batch2(6), moment_atol=1e-5)
-    assert (plain.policy.log_std_head.weight != before).all(), "the bounds pass gradient to every head weight"
+    assert (plain.policy.log_std_head.weight[0] != 0).all(), "the bound passes gradient to the head's first row"
 
 
 def test_fused_update_draws_its_noise_in_the_agents_dtype_and_on_its_device():
