@@ -867,13 +867,19 @@ def _one_episode_per_task(ctx, rl, starts: np.ndarray, length: int = 1) -> Episo
     return eps
 
 
-def test_hfr_q_utility_draws_its_actions_from_the_strategys_generator():
+def _seeded_hfr(agent, seed: int, batch: int) -> tuple[HindsightForesightRelabeling, np.ndarray, np.ndarray]:
+    """HFR with ``agent`` and a strategy generator seeded ``seed`` over two tasks, each with a one-step own episode
+    from its start state; returns ``(strategy, tasks, starts)``."""
     tasks = np.array([[1.0, 0.0], [0.0, 1.0]])
     ctx, rl = _context(tasks)
-    ctx = dataclasses.replace(ctx, agent=_NoisyAgent(), torch_rng=torch.Generator().manual_seed(11))
+    ctx = dataclasses.replace(ctx, agent=agent, torch_rng=torch.Generator().manual_seed(seed))
     starts = np.array([[0.5, 0.0], [0.0, 0.2]])
     _one_episode_per_task(ctx, rl, starts)
-    hfr = HindsightForesightRelabeling(HFRConfig(utility_batch_size=3), ctx)
+    return HindsightForesightRelabeling(HFRConfig(utility_batch_size=batch), ctx), tasks, starts
+
+
+def test_hfr_q_utility_draws_its_actions_from_the_strategys_generator():
+    hfr, _, starts = _seeded_hfr(_NoisyAgent(), seed=11, batch=3)
     z = torch.tensor([[[0.5], [-1.0]]])
     torch.manual_seed(123)
     global_state = torch.get_rng_state()
@@ -886,12 +892,7 @@ def test_hfr_q_utility_draws_its_actions_from_the_strategys_generator():
 
 
 def test_hfr_scores_sample_the_latents_from_the_strategys_generator():
-    tasks = np.array([[1.0, 0.0], [0.0, 1.0]])
-    ctx, rl = _context(tasks)
-    ctx = dataclasses.replace(ctx, agent=_NoisyPosteriorAgent(), torch_rng=torch.Generator().manual_seed(5))
-    starts = np.array([[0.5, 0.0], [0.0, 0.2]])
-    _one_episode_per_task(ctx, rl, starts)
-    hfr = HindsightForesightRelabeling(HFRConfig(utility_batch_size=2), ctx)
+    hfr, tasks, starts = _seeded_hfr(_NoisyPosteriorAgent(), seed=5, batch=2)
     pts = np.array([[[0.3, 0.0], [0.6, 0.0]], [[0.0, 0.1], [0.2, 0.4]]])  # two paths of two steps
     torch.manual_seed(0)
     global_state = torch.get_rng_state()
