@@ -6,6 +6,7 @@
 #   DRAT_ITERS=N      meta-training iterations of every run (default: the presets' own, 40 / 60 / 60)
 #   DRAT_PARTS="..."  which sweeps to run (default "point-robot-dense hopper reacher3d")
 #   DRAT_WORKERS=N    parallel runs (default 2)
+#   DRAT_THREADS=N    torch threads of each run (default: the sweep's choice; 1 when other work shares the cores)
 #
 # The results page states which parts ran at which budget. Rerunning resumes: finished runs are skipped and
 # interrupted ones continue from their checkpoints (a changed DRAT_ITERS starts new run directories).
@@ -25,8 +26,9 @@ for part in $PARTS; do
     *) echo "unknown part $part (point-robot-dense, hopper, reacher3d)" >&2; exit 2 ;;
   esac
   src=examples/sweeps/$spec.toml
-  if [[ -n "${DRAT_ITERS:-}" ]]; then  # the same spec with fewer iterations, under its own root
-    sed -e "s|^root = \"\(.*\)\"|root = \"\1-it$DRAT_ITERS\"|" -e "s|^\[overrides\]|[overrides]\n\"collect.num_iterations\" = $DRAT_ITERS|" \
+  if [[ -n "${DRAT_ITERS:-}${DRAT_THREADS:-}" ]]; then  # the same spec with fewer iterations (own root) or threads
+    sed -e "${DRAT_ITERS:+s|^root = \"\(.*\)\"|root = \"\1-it$DRAT_ITERS\"|}" \
+      -e "s|^\[overrides\]|[overrides]${DRAT_ITERS:+\n\"collect.num_iterations\" = $DRAT_ITERS}${DRAT_THREADS:+\n\"num_threads\" = $DRAT_THREADS}|" \
       "$src" > "$SPECS/$spec.toml"
     src=$SPECS/$spec.toml
   fi
