@@ -19,16 +19,17 @@ def test_the_mutant_list_is_current():
 
 @pytest.fixture(scope="module")
 def outcomes(request: pytest.FixtureRequest) -> dict[str, guard.Outcome]:
-    """Run the selected mutants once, in one forking worker (see ``guard.run_forked``)."""
+    """Run the selected mutants once, on one forking worker per core (see ``guard.run_parallel``)."""
     selected = {
         item.callspec.params["mutant"].id
         for item in request.session.items
         if hasattr(item, "callspec") and "mutant" in item.callspec.params
     }
     todo = [m for m in MUTANTS if m.id in selected and not guard.problems([m])]
-    with guard.source_copy() as src:
-        assert guard.imported_from(src).startswith(str(src)), "the copy must be what the subprocess imports"
-        return {o.mutant.id: o for o in guard.run_forked(todo, src)}
+    with guard.source_copies(min(guard.default_workers(), max(1, len(todo)))) as srcs:
+        for src in srcs:
+            assert guard.imported_from(src).startswith(str(src)), "the copy must be what the subprocess imports"
+        return {o.mutant.id: o for o in guard.run_parallel(todo, srcs)}
 
 
 @pytest.mark.parametrize("mutant", MUTANTS, ids=[m.id for m in MUTANTS])

@@ -1,8 +1,9 @@
 """The mutant guard: apply each curated mutant of ``core.toml`` to a copy of ``src/`` and require its tests to fail.
 
-The real source files are never edited: the package is copied once into a temporary folder, one file of the copy
-is rewritten per mutant (and restored afterwards), and pytest runs in a subprocess with the copy first on
-``PYTHONPATH``. Each mutant runs only the test files listed for it, with ``-x -q -m "not slow"``.
+The real source files are never edited: the package is copied into a temporary folder, one file of the copy is
+rewritten per mutant (and restored afterwards), and pytest runs in a subprocess with the copy first on
+``PYTHONPATH``. Each mutant runs only the test files listed for it, with ``-x -q -m "not slow"``. Mutants run on
+one forking worker per core, each with its own copy (``MUTANT_GUARD_WORKERS=N`` sets how many).
 
 Usage (from the repository root)::
 
@@ -22,7 +23,7 @@ import tempfile
 import time
 import tomllib
 from collections.abc import Iterator
-from contextlib import contextmanager
+from contextlib import ExitStack, contextmanager
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -91,6 +92,13 @@ def source_copy() -> Iterator[Path]:
         yield dst
 
 
+@contextmanager
+def source_copies(n: int) -> Iterator[list[Path]]:
+    """``n`` independent copies of the package (see :func:`source_copy`), one per parallel worker."""
+    with ExitStack() as stack:
+        yield [stack.enter_context(source_copy()) for _ in range(n)]
+
+
 def _env(src: Path) -> dict[str, str]:
     env = dict(os.environ)
     env["PYTHONPATH"] = os.pathsep.join([str(src), str(ROOT)])
@@ -143,32 +151,82 @@ PRELOAD = ("numpy", "torch", "pytest", "hypothesis", "gymnasium", "mujoco", "mat
 """Heavy third-party modules the forking runner imports once; ``metarelabel`` itself is never imported there."""
 
 
-def run_forked(mutants: list[Mutant], src: Path, timeout: float = 300.0) -> list[Outcome]:
-    """:func:`run` for many mutants in one process: import the heavy libraries once, then fork one child per mutant
-    that puts the copy first on ``sys.path`` and runs pytest in-process (about 2 s less per mutant than a fresh
-    interpreter). Falls back to :func:`run` where ``os.fork`` is missing."""
+def default_workers() -> int:
+    """How many mutants run at once: ``MUTANT_GUARD_WORKERS`` if set, else the cores this process may use."""
+    env = os.environ.get("MUTANT_GUARD_WORKERS")
+    if env:
+        return max(1, int(env))
+    return max(1, len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else (os.cpu_count() or 1))
+
+
+def run_parallel(mutants: list[Mutant], srcs: list[Path], timeout: float = 300.0) -> list[Outcome]:
+    """Run the mutants on ``len(srcs)`` forking workers at once, one per source copy (a worker rewrites files of its
+    own copy only). A worker imports the heavy libraries once, then forks one child per mutant that puts its copy
+    first on ``sys.path`` and runs pytest in-process (about 2 s less per mutant than a fresh interpreter). It reads
+    mutant ids from its stdin one at a time and is handed the next one when it reports, so a slow mutant does not
+    hold the others back. Outcomes come back in the order of ``mutants``."""
     if not hasattr(os, "fork"):
-        return [run(m, src, timeout) for m in mutants]
-    proc = subprocess.run(
-        [sys.executable, "-m", "tests.mutants.guard", "--forked-worker", str(src), *[m.id for m in mutants]],
-        cwd=ROOT,
-        env=_env(src),
-        capture_output=True,
-        text=True,
-        timeout=timeout * len(mutants),
-    )
+        return [run(m, srcs[0], timeout) for m in mutants]
+    import selectors
+
     by_id = {m.id: m for m in mutants}
-    out = []
-    for line in proc.stdout.splitlines():
-        if line.startswith("@@ "):
-            _, mid, rc, secs, log = line.split(" ", 4)
-            out.append(Outcome(by_id[mid], int(rc), float(secs), Path(log).read_text() if Path(log).exists() else ""))
-    if len(out) != len(mutants):
-        raise RuntimeError(f"forked worker failed:\n{proc.stdout[-2000:]}\n{proc.stderr[-2000:]}")
-    return out
+    todo = [m.id for m in mutants]
+    procs = [
+        subprocess.Popen(
+            [sys.executable, "-m", "tests.mutants.guard", "--forked-worker", str(src)],
+            cwd=ROOT,
+            env=_env(src),
+            stdin=subprocess.PIPE,
+            stdout=subprocess.PIPE,
+            stderr=subprocess.DEVNULL,
+            text=True,
+            bufsize=1,
+        )
+        for src in srcs[: max(1, min(len(srcs), len(todo)))]
+    ]
+    sel = selectors.DefaultSelector()
+    results: dict[str, Outcome] = {}
+    tails: list[str] = []
+
+    def hand_out(p: subprocess.Popen) -> None:
+        assert p.stdin is not None
+        if todo:
+            p.stdin.write(todo.pop(0) + "\n")
+            p.stdin.flush()
+        else:
+            p.stdin.close()
+
+    try:
+        for p in procs:
+            sel.register(p.stdout, selectors.EVENT_READ, p)
+            hand_out(p)
+        deadline = time.monotonic() + timeout * max(1, len(mutants))
+        while sel.get_map() and time.monotonic() < deadline:
+            for key, _ in sel.select(timeout=5.0):
+                p = key.data
+                line = p.stdout.readline()
+                if not line:  # the worker ended
+                    sel.unregister(p.stdout)
+                    continue
+                if line.startswith("@@ "):
+                    _, mid, rc, secs, log = line.rstrip("\n").split(" ", 4)
+                    text = Path(log).read_text() if Path(log).exists() else ""
+                    results[mid] = Outcome(by_id[mid], int(rc), float(secs), text)
+                    hand_out(p)
+                else:
+                    tails.append(line)
+    finally:
+        for p in procs:
+            if p.poll() is None:
+                p.kill()
+            p.wait()
+    if len(results) != len(mutants):
+        missing = [m.id for m in mutants if m.id not in results]
+        raise RuntimeError(f"forked workers failed on {missing}:\n{''.join(tails)[-2000:]}")
+    return [results[m.id] for m in mutants]
 
 
-def _forked_worker(src: Path, ids: list[str], timeout: float = 300.0) -> None:
+def _forked_worker(src: Path, timeout: float = 300.0) -> None:
     import importlib
     import signal
 
@@ -180,7 +238,10 @@ def _forked_worker(src: Path, ids: list[str], timeout: float = 300.0) -> None:
     assert "metarelabel" not in sys.modules
     by_id = {m.id: m for m in load()}
     logs = Path(tempfile.mkdtemp(prefix="mutant-logs-"))
-    for mid in ids:
+    for line in sys.stdin:
+        mid = line.strip()
+        if not mid:
+            continue
         m = by_id[mid]
         target = src / "metarelabel" / m.file
         text = target.read_text()
@@ -209,7 +270,7 @@ def _forked_worker(src: Path, ids: list[str], timeout: float = 300.0) -> None:
 
 def main(argv: list[str]) -> int:
     if argv[:1] == ["--forked-worker"]:
-        _forked_worker(Path(argv[1]), argv[2:])
+        _forked_worker(Path(argv[1]))
         return 0
     mutants = load()
     bad = problems(mutants)
@@ -220,12 +281,13 @@ def main(argv: list[str]) -> int:
         mutants = [m for m in mutants if m.id in argv]
     survived = 0
     t_all = time.perf_counter()
-    with source_copy() as src:
-        where = imported_from(src)
-        if not where.startswith(str(src)):
-            print(f"the copy is not what gets imported ({where})")
-            return 2
-        for o in run_forked(mutants, src):
+    with source_copies(min(default_workers(), max(1, len(mutants)))) as srcs:
+        for src in srcs:
+            where = imported_from(src)
+            if not where.startswith(str(src)):
+                print(f"the copy is not what gets imported ({where})")
+                return 2
+        for o in run_parallel(mutants, srcs):
             m = o.mutant
             status = "killed" if o.killed else ("SURVIVED" if o.returncode == 0 else f"ERROR rc={o.returncode}")
             survived += not o.killed
