@@ -12,9 +12,13 @@ no better than untrained; that is why the ``fast`` presets keep ``fan_in`` (``co
 
 from __future__ import annotations
 
+import os
+
 import pytest
+import torch
 
 from metarelabel import apply_overrides, make_config, train
+from metarelabel.agents.precision import native_bf16
 
 THRESHOLD = -13.0
 ITERS_FAR = 16
@@ -28,9 +32,29 @@ ITERS_FAR = 16
 HTR_CASES = [("htr-ser", {}, 0.025), ("htr-ec", {"relabel.k": "0.3"}, 0.10)]
 
 
+# Where the CPU has no native bf16 (no AMX or AVX-512-BF16), torch emulates bf16 matmuls and the `fast` step is about
+# 5x slower than fp32 (`metarelabel bench --presets fast --compare agent.precision=bf16`): the bf16 learning run took
+# 17 of the suite's 34 minutes on such a machine. There `precision=auto` never chooses bf16, the arithmetic is the
+# same as on a native CPU, and tests/test_precision.py checks on every CPU that a bf16 step follows the fp32 step,
+# so the learning run in bf16 is made only where bf16 is native, or with METARELABEL_TEST_EMULATED_BF16=1.
+_BF16_LEARNING = native_bf16(torch.device("cpu")) or os.environ.get("METARELABEL_TEST_EMULATED_BF16") == "1"
+
+
 @pytest.mark.slow
 @pytest.mark.filterwarnings("ignore:agent.precision=bf16")  # emulated (slower) where the CPU has no native bf16
-@pytest.mark.parametrize("precision", ["fp32", "bf16"])
+@pytest.mark.parametrize(
+    "precision",
+    [
+        "fp32",
+        pytest.param(
+            "bf16",
+            marks=pytest.mark.skipif(
+                not _BF16_LEARNING,
+                reason="bf16 is emulated on this CPU (5x slower); set METARELABEL_TEST_EMULATED_BF16=1 to run it",
+            ),
+        ),
+    ],
+)
 def test_pearl_dense_point_robot_learns(tmp_path, precision):
     """fp32, and the bf16 autocast mode against the same threshold (docs/performance.md)."""
     cfg = make_config("point-robot", preset="fast", seed=0)

@@ -486,3 +486,33 @@ def test_probe_on_cuda_moves_net_and_batch_there_and_synchronises_before_each_cl
     assert log == [("sync", CUDA), "clock", ("sync", CUDA), "clock"] * 8
     assert rec["moved"] == [CUDA]
     assert len(rec["calls"]) == 8 and all(any(x is t for t in on_cuda) for x, _, _ in rec["calls"])
+
+
+def test_a_bf16_step_follows_the_fp32_step_to_bf16_rounding():
+    """``precision=bf16`` changes the arithmetic, not the step: from identical agents, batch and generator state,
+    one bf16 step gives the fp32 step's diagnostics to bf16 rounding (measured: relative differences of 1e-7 to
+    3e-3) and moves the parameters the same way (the updates' cosine 0.998), yet not bit for bit (autocast ran).
+    It runs on every CPU (emulated bf16 is slower, not different), also where the bf16 learning test does not."""
+    cfg = {"latent_dim": 2, "net_size": 32, "n_layers": 2, "encoder_hidden": (32, 32)}
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")  # the emulated-bf16 warning where the CPU has no native bf16
+        agents = {
+            p: PearlAgent(2, 1, AgentConfig(precision=p, **cfg), CPU, torch.Generator().manual_seed(0))
+            for p in ("fp32", "bf16")
+        }
+        before = {k: [p.detach().clone() for p in a.parameters()] for k, a in agents.items()}
+        out = {k: a.update(_meta(4, 32, 0), torch.Generator().manual_seed(1)) for k, a in agents.items()}
+    assert agents["bf16"].precision == "bf16" and agents["fp32"].precision == "fp32"
+    for b, f in zip(before["bf16"], before["fp32"], strict=True):
+        assert torch.equal(b, f)
+    keys = sorted(out["fp32"])
+    assert keys == sorted(out["bf16"]) and keys
+    for k in keys:
+        assert float(out["bf16"][k]) == pytest.approx(float(out["fp32"][k]), rel=1e-2, abs=1e-4), k
+    assert any(float(out["bf16"][k]) != float(out["fp32"][k]) for k in keys), "the bf16 step ran in fp32"
+    deltas = {
+        k: torch.cat([(p.detach() - p0).flatten() for p, p0 in zip(a.parameters(), before[k], strict=True)])
+        for k, a in agents.items()
+    }
+    assert deltas["fp32"].abs().max() > 0
+    assert torch.nn.functional.cosine_similarity(deltas["fp32"], deltas["bf16"], dim=0) > 0.99
