@@ -375,12 +375,12 @@ def test_sac_losses_match_numpy_on_real_networks():
     with torch.no_grad():
         qa = qf(torch.cat([fb.obs, fb.z, out.action], -1)).squeeze(-1).numpy()
     lp = out.log_prob.detach().numpy()
-    assert float(pl) == pytest.approx(np.mean(0.2 * lp - qa.min(0)), rel=1e-5)
+    assert float(pl.detach()) == pytest.approx(np.mean(0.2 * lp - qa.min(0)), rel=1e-5)
     pl.backward()
     assert all(p.grad is None for p in qf.parameters()), "the policy loss must not train Q"
     log_alpha = torch.tensor(-0.4, requires_grad=True)
     al, _ = temperature_loss(log_alpha, out.log_prob, -1.0)
-    assert float(al) == pytest.approx(-np.mean(-0.4 * (lp - 1.0)), rel=1e-6)
+    assert float(al.detach()) == pytest.approx(-np.mean(-0.4 * (lp - 1.0)), rel=1e-6)
     al.backward()
     assert float(log_alpha.grad) == pytest.approx(-np.mean(lp - 1.0), rel=1e-5)
 
