@@ -34,9 +34,10 @@ HTR_CASES = [("htr-ser", {}, 0.025), ("htr-ec", {"relabel.k": "0.3"}, 0.10)]
 
 # Where the CPU has no native bf16 (no AMX or AVX-512-BF16), torch emulates bf16 matmuls and the `fast` step is about
 # 5x slower than fp32 (`metarelabel bench --presets fast --compare agent.precision=bf16`): the bf16 learning run took
-# 17 of the suite's 34 minutes on such a machine. There `precision=auto` never chooses bf16, the arithmetic is the
-# same as on a native CPU, and tests/test_precision.py checks on every CPU that a bf16 step follows the fp32 step,
-# so the learning run in bf16 is made only where bf16 is native, or with METARELABEL_TEST_EMULATED_BF16=1.
+# 17 of the suite's 34 minutes on such a machine. There `precision=auto` never chooses bf16, the rounding is bf16's
+# as on a native CPU (only the kernels differ), and tests/test_precision.py checks on every CPU that a bf16 step
+# follows the fp32 step, so the bf16 learning run is made only where bf16 is native, or with
+# METARELABEL_TEST_EMULATED_BF16=1.
 _BF16_LEARNING = native_bf16(torch.device("cpu")) or os.environ.get("METARELABEL_TEST_EMULATED_BF16") == "1"
 
 
