@@ -254,6 +254,29 @@ def test_oracle_sweep_is_htrs_oracle():
     assert kinds["htr_point_robot_oracle_dense_context"] == {("dense", "dense", "sparse")}
 
 
+@pytest.mark.parametrize(("part", "family"), [("wheeled", "wheeled-goal"), ("ant", "ant-goal-semicircle")])
+def test_htr_mujoco_sweeps_are_the_papers_three_methods(part, family):
+    """scripts/reproduce_htr_mujoco.sh's specs: PEARL-sparse (sparse reward everywhere), HTR's oracle (dense critic,
+    sparse context and evaluation) and HTR-SER / HTR-EC at K = 0.3 on the sparse reward, seeds 0 and 1, 5 train
+    tasks evaluated, each in its own directory under runs/htr-mujoco/<family>/ (the script's root rewrite needs it)."""
+    from metarelabel.experiments.sweep import expand, load_spec
+
+    sweeps = ROOT / "examples" / "sweeps"
+    want = {
+        f"htr_{part}_pearl_sparse": ("main", {("pearl", "sparse", "sparse", "sparse")}),
+        f"htr_{part}_oracle": ("oracle", {("pearl", "dense", "sparse", "sparse")}),
+        f"htr_{part}": ("k03", {(a, "sparse", "sparse", "sparse") for a in ("htr-ser", "htr-ec")}),
+    }
+    for name, (leaf, methods) in want.items():
+        spec = load_spec(sweeps / f"{name}.toml")
+        assert spec.root == Path("runs/htr-mujoco") / family / leaf, name
+        points = expand(spec)
+        assert {(p.algo, p.config.reward.rl, p.config.reward.context, p.config.reward.eval) for p in points} == methods
+        assert sorted(p.seed for p in points) == sorted([0, 1] * len(methods))
+        assert {(p.config.env.family, p.config.eval.n_train_tasks) for p in points} == {(family, 5)}
+        assert all(p.config.relabel.k == 0.3 for p in points if p.algo.startswith("htr"))
+
+
 def test_every_example_sweep_expands_and_validates():
     """Each committed sweep spec (the reproduction scripts run them) builds and validates every point."""
     from metarelabel.experiments.sweep import expand, load_spec
