@@ -135,3 +135,89 @@ def test_drat_results_table_reads_each_algorithms_runs(tiny_runs, tmp_path):
     assert n == 2 and mean == pytest.approx(sum(ret) / 2) and lo <= mean <= hi
     assert "drat" not in stats and any("Unfinished" in line and "drat" in line for line in lines)
     assert (out / "dense_test_return.png").is_file()
+
+
+def _fake_run(run: Path, iters: int, last: float, any_: float, ret: float) -> None:
+    """A finished run as the HTR MuJoCo page reads it: its budget (``config.json``) and final summary."""
+    run.mkdir(parents=True)
+    (run / "config.json").write_text(json.dumps({"collect": {"num_iterations": iters}}))
+    summary = {"eval_test/success_last": last, "eval_test/success_any": any_, "AverageReturn_all_test_tasks": ret}
+    (run / "eval.json").write_text(json.dumps({"summary": summary}))
+
+
+def test_htr_mujoco_results_table_and_verdicts_from_fabricated_runs(tmp_path):
+    """Two seeds per group: the mean is their average and the 95% percentile-bootstrap CI of the mean is [min, max]
+    (a quarter of the resamples draw the smaller seed twice, a quarter the larger one twice). Hand values:
+    PEARL-sparse last [0, 0], any [0, 0], return -2 [-3, -1]; oracle last 30% [20%, 40%], any 60% [50%, 70%],
+    return 6 [5, 7]; HTR-SER last 15% [5%, 25%]; HTR-EC last 35% [25%, 45%], any 20% [10%, 30%], return 3 [2, 4].
+    HTR-EC is the better variant (35% > 15%). Against PEARL-sparse its lower bounds (25%, 10%, 2) lie above
+    PEARL's upper bounds (0, 0, -1): holds, three times. Against the oracle: last 35% in [20%, 40%] holds; its
+    upper bounds of any 30% < 50% and of return 4 < 5: below. HTR-SER: 5% > 0 holds; 15% outside [20%, 40%], 25% > 20%:
+    overlapping, not resolved. The ant part has no runs: "Not run"."""
+    mod = _script("htr_mujoco_results")
+    runs = tmp_path / "runs"
+    root = runs / "wheeled-goal-it3"
+    values = {  # group dir -> per seed (last-trajectory success, any-trajectory success, return)
+        "main/pearl": [(0.0, 0.0, -1.0), (0.0, 0.0, -3.0)],
+        "oracle/pearl": [(0.2, 0.5, 5.0), (0.4, 0.7, 7.0)],
+        "k03/htr-ser": [(0.05, 0.2, 1.0), (0.25, 0.4, 3.0)],
+        "k03/htr-ec": [(0.25, 0.1, 2.0), (0.45, 0.3, 4.0)],
+    }
+    for sub, seeds in values.items():
+        for seed, v in enumerate(seeds):
+            _fake_run(root / sub / f"s{seed}", 3, *v)
+    (root / "k03" / "htr-ec" / "s2").mkdir()  # unfinished: no eval.json
+    out = tmp_path / "out" / "htr-mujoco.md"
+    assert mod.main(["--runs", str(runs), "--wheeled-iters", "3", "--ant-iters", "3", "-o", str(out)]) == 0
+    text = out.read_text()
+    wheeled, ant = text.split("## Sparse wheeled robot")[1].split("## Sparse ant")
+    assert "Budget: 3 iterations per run" in wheeled
+    rows = {r.split("|")[1].strip(): [c.strip() for c in r.strip("|").split("|")] for r in wheeled.splitlines()
+            if r.startswith("| ") and not r.startswith("| method")}  # fmt: skip
+    assert rows["PEARL-sparse"][1:8] == ["2", "-2", "[-3, -1]", "0.0%", "[0.0%, 0.0%]", "0.0%",
+                                         "[0.0%, 0.0%]"]  # fmt: skip
+    assert rows["oracle"][1:8] == ["2", "6", "[5, 7]", "30.0%", "[20.0%, 40.0%]", "60.0%",
+                                   "[50.0%, 70.0%]"]  # fmt: skip
+    assert rows["HTR-SER"][3:6] == ["[1, 3]", "15.0%", "[5.0%, 25.0%]"]
+    assert rows["HTR-EC"][1:8] == ["2", "3", "[2, 4]", "35.0%", "[25.0%, 45.0%]", "20.0%",
+                                   "[10.0%, 30.0%]"]  # fmt: skip
+    assert str(root / "k03" / "htr-ec" / "s1") in rows["HTR-EC"][8]
+    assert "Unfinished" in wheeled and str(root / "k03" / "htr-ec" / "s2") in wheeled
+    assert "Better HTR variant at this budget: **HTR-EC**" in wheeled
+    claims = wheeled.split("### The paper's claims at this budget")[1]
+    vs_pearl, vs_oracle = claims.split("close to the oracle** (")
+    assert vs_pearl.count("holds (CIs disjoint)") == 3
+    assert "last-trajectory success: holds (HTR's mean inside the oracle's CI); HTR-EC 35.0% vs oracle 30.0%" in claims
+    assert "any-trajectory success: does not hold (HTR below the oracle" in vs_oracle
+    assert "sparse test return (also counts the control cost: not a verdict on reaching the goal): does not hold (HTR" \
+           " below the oracle" in vs_oracle  # fmt: skip
+    assert "HTR-SER (the other variant), last-trajectory success: > PEARL-sparse: holds (CIs disjoint); close to the" \
+           " oracle: not resolved (CIs overlap, HTR's mean outside the oracle's CI)." in claims  # fmt: skip
+    assert "Not run" in ant and "| method" not in ant
+    assert "Not run" not in wheeled
+
+
+def test_htr_mujoco_close_to_the_oracle_and_nothing_learned():
+    """The branches the fabricated page does not reach: HTR's interval wholly above the oracle's; a single seed;
+    success 0 on every seed of both groups (no claim is tested); a return of 0 is an ordinary value."""
+    mod = _script("htr_mujoco_results")
+    assert mod.close_to((0.6, 0.5, 0.7, 2), (0.3, 0.2, 0.4, 2), "success_last").startswith("exceeded")
+    assert mod.close_to((0.3, float("nan"), float("nan"), 1), (0.3, 0.2, 0.4, 2), "success_last").startswith(
+        "not resolved (a single seed"
+    )
+    zero = (0.0, 0.0, 0.0, 2)
+    assert mod.close_to(zero, zero, "success_any").startswith("not tested")
+    assert mod.above(zero, zero, "success_last").startswith("not tested")
+    assert mod.above(zero, zero, "return").startswith("equal means")
+    assert mod.above((0.1, 0.05, 0.15, 2), zero, "success_last") == "holds (CIs disjoint)"
+
+
+def test_htr_mujoco_results_falls_back_to_the_largest_budget_run(tmp_path):
+    """A budget not run falls back to the family's largest one by number (12 > 5, though "it5" sorts after "it12"),
+    a budget that was run is taken as asked, and a family without runs keeps the asked path (which is "Not run")."""
+    mod = _script("htr_mujoco_results")
+    for name in ("wheeled-goal-it5", "wheeled-goal-it12", "wheeled-goal-itx"):
+        (tmp_path / name).mkdir()
+    assert mod.part_root(tmp_path, "wheeled", 20) == tmp_path / "wheeled-goal-it12"
+    assert mod.part_root(tmp_path, "wheeled", 5) == tmp_path / "wheeled-goal-it5"
+    assert mod.part_root(tmp_path, "ant", 20) == tmp_path / "ant-goal-semicircle-it20"
