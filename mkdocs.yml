@@ -39,6 +39,7 @@ nav:
   - Libraries we use and do not use: libraries.md
   - Results:
       - HTR on the point robot: results/htr-point-robot.md
+      - HTR on the MuJoCo goal families: results/htr-mujoco.md
       - PEARL on HalfCheetah-Vel: results/cheetah-vel-pearl.md
       - DRaT at a reduced budget: results/drat.md
       - MIER at a reduced budget: results/mier.md
