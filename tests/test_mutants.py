@@ -17,6 +17,12 @@ def test_the_mutant_list_is_current():
     assert len(MUTANTS) >= 30
 
 
+def test_a_worker_that_dies_is_reported_with_its_error(tmp_path):
+    """A worker that cannot apply its mutant (here: no package copy) ends the run with its traceback, not silently."""
+    with pytest.raises(RuntimeError, match=r"forked workers failed on \['" + MUTANTS[0].id + r"'\][\s\S]*No such file"):
+        guard.run_parallel(MUTANTS[:1], [tmp_path / "missing"])
+
+
 @pytest.fixture(scope="module")
 def outcomes(request: pytest.FixtureRequest) -> dict[str, guard.Outcome]:
     """Run the selected mutants once, on one forking worker per core (see ``guard.run_parallel``)."""

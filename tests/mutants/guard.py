@@ -171,6 +171,7 @@ def run_parallel(mutants: list[Mutant], srcs: list[Path], timeout: float = 300.0
 
     by_id = {m.id: m for m in mutants}
     todo = [m.id for m in mutants]
+    errs = [tempfile.TemporaryFile(mode="w+") for _ in srcs]  # each worker's stderr, shown if it fails
     procs = [
         subprocess.Popen(
             [sys.executable, "-m", "tests.mutants.guard", "--forked-worker", str(src)],
@@ -178,11 +179,11 @@ def run_parallel(mutants: list[Mutant], srcs: list[Path], timeout: float = 300.0
             env=_env(src),
             stdin=subprocess.PIPE,
             stdout=subprocess.PIPE,
-            stderr=subprocess.DEVNULL,
+            stderr=err,
             text=True,
             bufsize=1,
         )
-        for src in srcs[: max(1, min(len(srcs), len(todo)))]
+        for src, err in list(zip(srcs, errs, strict=True))[: max(1, min(len(srcs), len(todo)))]
     ]
     sel = selectors.DefaultSelector()
     results: dict[str, Outcome] = {}
@@ -220,9 +221,13 @@ def run_parallel(mutants: list[Mutant], srcs: list[Path], timeout: float = 300.0
             if p.poll() is None:
                 p.kill()
             p.wait()
+        for err in errs:
+            err.seek(0)
+            tails.append(err.read()[-2000:])
+            err.close()
     if len(results) != len(mutants):
         missing = [m.id for m in mutants if m.id not in results]
-        raise RuntimeError(f"forked workers failed on {missing}:\n{''.join(tails)[-2000:]}")
+        raise RuntimeError(f"forked workers failed on {missing}:\n{''.join(tails)[-4000:]}")
     return [results[m.id] for m in mutants]
 
 
