@@ -13,7 +13,7 @@ from metarelabel.agents.networks import LOG_STD_MAX, LOG_STD_MIN
 from metarelabel.agents.pearl import PearlAgent
 from metarelabel.config import AgentConfig
 from metarelabel.config.schema import ConfigError
-from metarelabel.data.types import TorchMetaBatch, TorchTransitions
+from metarelabel.data.types import TorchMetaBatch
 from tests.test_oracle_losses import _meta
 
 CPU = torch.device("cpu")
@@ -153,24 +153,9 @@ def test_a_tiny_run_with_fused_steps_logs_the_plain_runs_losses(tmp_path):
         assert float(rows["true"][k]) == pytest.approx(float(rows["false"][k]), rel=1e-4, abs=1e-6), k
 
 
-def _batch2(seed: int, t: int = 3, b: int = 12, nc: int = 7, act_dim: int = 2) -> TorchMetaBatch:
-    """A meta-batch with ``act_dim`` action dimensions (``_meta`` has one), ``b`` RL rows and ``nc`` context rows per
-    task, actions over the whole tanh range and about a third of the transitions terminal."""
-    g = torch.Generator().manual_seed(seed)
-
-    def tr(n: int) -> TorchTransitions:
-        return TorchTransitions(
-            obs=torch.randn(t, n, 2, generator=g),
-            action=torch.rand(t, n, act_dim, generator=g) * 2 - 1,
-            reward=torch.randn(t, n, generator=g),
-            next_obs=torch.randn(t, n, 2, generator=g),
-            terminated=(torch.rand(t, n, generator=g) < 0.3).float(),
-            truncated=torch.zeros(t, n),
-            log_prob=torch.zeros(t, n),
-            pre_tanh=torch.zeros(t, n, act_dim),
-        )
-
-    return TorchMetaBatch(torch.arange(t), torch.zeros(t, 2), torch.zeros(t, dtype=torch.bool), tr(b), tr(nc))
+def _batch2(seed: int, act_dim: int = 2) -> TorchMetaBatch:
+    """``_meta`` with 3 tasks, 12 RL and 7 context rows and ``act_dim`` action dimensions."""
+    return _meta(3, 12, seed, act_dim=act_dim, nc=7)
 
 
 def _perturb(plain: PearlAgent, fused: PearlAgent, seed: int = 7, scale: float = 0.5) -> None:

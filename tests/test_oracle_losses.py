@@ -208,22 +208,26 @@ def _tiny_agent(**kw) -> PearlAgent:
     return PearlAgent(2, 1, cfg, torch.device("cpu"), torch.Generator().manual_seed(0))
 
 
-def _meta(t: int, b: int, seed: int) -> TorchMetaBatch:
+def _meta(t: int, b: int, seed: int, act_dim: int = 1, nc: int | None = None) -> TorchMetaBatch:
+    """``t`` tasks of ``b`` RL rows and ``nc`` (default ``b``) context rows, ``act_dim`` action dimensions over the
+    whole tanh range, about a third of the transitions terminal."""
     g = torch.Generator().manual_seed(seed)
 
     def tr(n: int) -> TorchTransitions:
         return TorchTransitions(
             obs=torch.randn(t, n, 2, generator=g),
-            action=torch.rand(t, n, 1, generator=g) * 2 - 1,
+            action=torch.rand(t, n, act_dim, generator=g) * 2 - 1,
             reward=torch.randn(t, n, generator=g),
             next_obs=torch.randn(t, n, 2, generator=g),
             terminated=(torch.rand(t, n, generator=g) < 0.3).float(),
             truncated=torch.zeros(t, n),
             log_prob=torch.zeros(t, n),
-            pre_tanh=torch.zeros(t, n, 1),
+            pre_tanh=torch.zeros(t, n, act_dim),
         )
 
-    return TorchMetaBatch(torch.arange(t), torch.zeros(t, 2), torch.zeros(t, dtype=torch.bool), tr(b), tr(b))
+    return TorchMetaBatch(
+        torch.arange(t), torch.zeros(t, 2), torch.zeros(t, dtype=torch.bool), tr(b), tr(b if nc is None else nc)
+    )
 
 
 def test_polyak_target_update_moves_by_tau_towards_the_new_value_network():
