@@ -224,6 +224,14 @@ def test_dynamics_log_ratio_closed_form():
     fixed = float(dynamics_log_ratio(log_p, log_std, s1_t, 0.3, per_dim=False))
     assert fixed == pytest.approx(logn + 3 * (np.log(0.3) + 0.5 * np.log(2 * np.pi)))
     assert float(dynamics_log_ratio(log_p, log_std, s1_t, 0.3, per_dim=True)) == pytest.approx(fixed / 3)
+    # the heads ratio: the source head's density replaces N(s'; s', sigma), whatever sigma says
+    mu_i, sd_i = np.array([0.2, 0.0, -0.1]), np.array([0.4, 0.3, 0.8])
+    logn_i = (-0.5 * ((s1 - mu_i) / sd_i) ** 2 - np.log(sd_i) - 0.5 * np.log(2 * np.pi)).sum()
+    for sigma in (None, 0.3):
+        heads = float(dynamics_log_ratio(log_p, log_std, s1_t, sigma, per_dim=False, log_p_source=torch.tensor(logn_i)))
+        assert heads == pytest.approx(logn - logn_i)
+    per_dim = dynamics_log_ratio(log_p, log_std, s1_t, None, per_dim=True, log_p_source=torch.tensor(logn_i))
+    assert float(per_dim) == pytest.approx((logn - logn_i) / 3)
 
 
 # ----------------------------------------------------------------------------------------- selection
@@ -551,6 +559,9 @@ def test_bad_settings_are_config_errors(key, value):
         ({"relabel.log_ratio_max": "-0.5"}, "log_ratio_min, log_ratio_max: need log_ratio_min < 0 <= "
                                             "log_ratio_max, got -20.0, -0.5"),
         ({"relabel.rho_pi_max": "0"}, "rho_pi_max: must be > 0, got 0.0"),
+        ({"relabel.rho_d_max": "0"}, "rho_d_max: must be > 0, got 0.0"),
+        ({"relabel.dynamics_ratio": "heads", "relabel.sigma": "0.1"},
+         "sigma: only the paper dynamics ratio has a sigma; dynamics_ratio is 'heads', so set sigma = None (got 0.1)"),
         ({"relabel.rho_d_floor_init": "2"}, "rho_d_floor_init: must be in [0, 1], got 2.0"),
         ({"relabel.model_hidden": "(5, 0)"}, "model_hidden[1]: must be > 0, got 0"),
         ({"relabel.model_lr": "0"}, "model_lr: must be > 0, got 0.0"),
@@ -574,6 +585,10 @@ def test_the_configs_own_checks_of_choices():
         drat_mod.DRaTConfig(selection="best").check()  # type: ignore[arg-type]
     with pytest.raises(ConfigError, match=r"^behaviour: must be stored or current, got 'x'$"):
         drat_mod.DRaTConfig(behaviour="x").check()  # type: ignore[arg-type]
+    for ratio in ("paper", "heads"):
+        drat_mod.DRaTConfig(dynamics_ratio=ratio).check()
+    with pytest.raises(ConfigError, match=r"^dynamics_ratio: must be paper or heads, got 'x'$"):
+        drat_mod.DRaTConfig(dynamics_ratio="x").check()  # type: ignore[arg-type]
     with pytest.raises(ConfigError, match=r"^top_k: must be an integer >= 1, got True$"):
         drat_mod.DRaTConfig(top_k=True).check()
 
@@ -1342,13 +1357,16 @@ def _dr_by_hand(kind, sel, slots, traj, task_ids, z_pair, mu, floor, gamma, c, c
     cut = np.inf if cfg.rho_pi_max is None else cfg.rho_pi_max
     rho_pi = np.minimum(rho_full, cut)
     log_p = nxt[..., 1] - head[:, None]
-    if cfg.sigma is None:  # N(s'; s', sigma_j) at its mean, the model's std per dimension
+    if cfg.dynamics_ratio == "heads":  # the source task's head: log p_i = s'_1 - i
+        log_n = nxt[..., 1] - sel.source[traj][:, None]
+    elif cfg.sigma is None:  # N(s'; s', sigma_j) at its mean, the model's std per dimension
         log_n = 2 * (-LOG_SD - 0.5 * math.log(2 * math.pi))
     else:
         log_n = -2 * (math.log(cfg.sigma) + 0.5 * math.log(2 * math.pi))
     raw_d = (log_p - log_n) / (2 if cfg.ratio_per_dim else 1)
     rho_model = np.exp(np.clip(raw_d, cfg.log_ratio_min, cfg.log_ratio_max))
-    rho_d = np.maximum(rho_model, floor)
+    cap = np.inf if cfg.rho_d_max is None else cfg.rho_d_max
+    rho_d = np.minimum(np.maximum(rho_model, floor), cap)
     v = obs[..., 0] + 2 * obs[..., 1] + 0.5 * zz
     v_next = nxt[..., 0] + 2 * nxt[..., 1] + 0.5 * zz
     q = np.minimum(obs[..., 0] + act + zz, obs[..., 1] - act + zz)
@@ -1377,6 +1395,7 @@ def _dr_by_hand(kind, sel, slots, traj, task_ids, z_pair, mu, floor, gamma, c, c
         "relabel/rho_pi_clip_high": (raw_pi > cfg.log_ratio_max)[valid].sum() / nv,
         "relabel/rho_d_mean": rho_d[valid].mean(),
         "relabel/rho_d_floored": (rho_model < floor)[valid].sum() / nv,
+        "relabel/rho_d_capped": (np.maximum(rho_model, floor) > cap)[valid].sum() / nv,
         "relabel/rho_d_clip": ((raw_d < cfg.log_ratio_min) | (raw_d > cfg.log_ratio_max))[valid].mean(),
         "relabel/rho_d_floor": floor,
     }
@@ -1412,8 +1431,14 @@ def _check_against_hand(s, slots=HAND_SLOTS, traj=HAND_TRAJ, mu=None, z_pair=Non
         (drat_mod.ImportanceSampledTransfer, {}),
         (drat_mod.DoublyRobustTransfer, {"rho_pi_max": 1.0, "floor": 1.0}),
         (drat_mod.DoublyRobustTransfer, {"sigma": 1.0, "ratio_per_dim": False, "floor": 0.0}),
+        (drat_mod.DoublyRobustTransfer, {"dynamics_ratio": "heads", "rho_d_max": 1.0}),
+        (drat_mod.ImportanceSampledTransfer, {"dynamics_ratio": "heads", "ratio_per_dim": False, "rho_d_max": 2.0}),
+        (drat_mod.DoublyRobustTransfer, {"dynamics_ratio": "heads", "rho_d_max": 0.5, "floor": 0.5}),
     ],
-    ids=["dr", "is", "dr-truncated-floor-1", "dr-fixed-sigma-raw-product"],
+    ids=[
+        "dr", "is", "dr-truncated-floor-1", "dr-fixed-sigma-raw-product", "dr-heads-cap-1", "is-heads-raw-cap-2",
+        "dr-heads-floor-at-the-cap",
+    ],  # fmt: skip
 )
 def test_bootstrap_targets_and_diagnostics_by_hand(cls, over):
     """_bootstrap end to end on the hand-made selection: the target of every pair and step (untouched tail after a
@@ -1431,6 +1456,9 @@ def test_bootstrap_targets_and_diagnostics_by_hand(cls, over):
     if not over:  # the premises of the shares: 7 valid steps, one clipped low, one high, two floored
         assert want_info["relabel/rho_pi_clip_low"] == want_info["relabel/rho_pi_clip_high"] == 1 / 7
         assert want_info["relabel/rho_d_floored"] == want_info["relabel/rho_d_clip"] == 2 / 7
+    if over.get("dynamics_ratio") == "heads":  # the premise of the cap's share: it binds on some valid steps
+        assert 0 < want_info["relabel/rho_d_capped"] < 1  # (a weight floored up to the cap is not capped)
+        assert len(s.model.net.log) == 2  # the target tasks' heads, then the source tasks'
     if "rho_pi_max" in over:  # rho_pi = 1 exactly is not truncated; the floor 1 is not "floored" at rho_d = 1
         assert want_info["relabel/rho_pi_truncated"] == 3 / 7 and want_info["relabel/rho_d_floored"] == 4 / 7
 

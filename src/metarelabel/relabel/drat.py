@@ -89,9 +89,17 @@ class TransferConfig(StrategyConfig):
 class DRaTConfig(TransferConfig):
     """DRaT's and IST's settings: the importance weights, the dynamics model."""
 
+    dynamics_ratio: Literal["paper", "heads"] = "paper"
+    """The dynamics ratio's denominator: ``paper``, the constant ``N(s'; s', sigma)`` of Alg. 1 (the source task
+    "rates its own transition highly"); ``heads``, the source task's own model head ``p_psi^i(s' | s, a)``, the
+    ratio ``p_psi^j / p_psi^i`` that the paper calls the straightforward estimate (about 1 where the two tasks'
+    dynamics agree; pair it with ``rho_d_max``, since it is unbounded where ``p_psi^i`` is poor)."""
     sigma: float | None = None
-    """Std of the Gaussian ``N(s'; s', sigma)`` in the dynamics ratio's denominator; None: the model's own predicted
-    std per state dimension (the ratio is then at most 1)."""
+    """Std of the Gaussian ``N(s'; s', sigma)`` in the ``paper`` ratio's denominator; None: the model's own predicted
+    std per state dimension (the ratio is then at most 1). Only with ``dynamics_ratio = paper``."""
+    rho_d_max: float | None = None
+    """Upper bound of the floored dynamics weight, ``rho_d <- min(max(rho_d, rho_d^l), rho_d_max)``; None: only the
+    numerical clamp. The paper's interval ``[rho_var, rho_d]`` puts the best weight at or below the true ratio."""
     ratio_per_dim: bool = True
     """Divide the dynamics log-ratio by the state size (a per-dimension geometric mean; False: the raw product)."""
     log_ratio_min: float = -20.0
@@ -118,7 +126,15 @@ class DRaTConfig(TransferConfig):
 
     def check(self) -> None:
         super().check()
+        if self.dynamics_ratio not in ("paper", "heads"):
+            raise ConfigError(f"dynamics_ratio: must be paper or heads, got {self.dynamics_ratio!r}")
         positive("sigma", self.sigma)
+        if self.sigma is not None and self.dynamics_ratio != "paper":
+            raise ConfigError(
+                f"sigma: only the paper dynamics ratio has a sigma; dynamics_ratio is {self.dynamics_ratio!r}, "
+                f"so set sigma = None (got {self.sigma!r})"
+            )
+        positive("rho_d_max", self.rho_d_max)
         if not self.log_ratio_min < 0.0 <= self.log_ratio_max:
             raise ConfigError(
                 f"log_ratio_min, log_ratio_max: need log_ratio_min < 0 <= log_ratio_max, got "
@@ -199,16 +215,24 @@ def policy_log_ratio(
 
 
 def dynamics_log_ratio(
-    log_p: torch.Tensor, model_log_std: torch.Tensor, next_obs: torch.Tensor, sigma: float | None, per_dim: bool
+    log_p: torch.Tensor,
+    model_log_std: torch.Tensor,
+    next_obs: torch.Tensor,
+    sigma: float | None,
+    per_dim: bool,
+    log_p_source: torch.Tensor | None = None,
 ) -> torch.Tensor:
     """``log p_psi^j(s' | s, a) - log N(s'; s', sigma)`` ``[...]`` (``/ d`` with ``per_dim``).
 
     ``N(s'; s', sigma)`` evaluated at its own mean is the constant ``(2 pi sigma^2)^(-d/2)``; with ``sigma=None``
     it takes the model's predicted std per dimension ``model_log_std`` ``[..., d]``, so that the ratio is
-    ``exp(-0.5 ||(s' - mu) / sigma_psi||^2)``.
+    ``exp(-0.5 ||(s' - mu) / sigma_psi||^2)``. Given ``log_p_source`` (``log p_psi^i(s' | s, a)`` of the source
+    task's head), the denominator is that instead: ``log p_psi^j - log p_psi^i``.
     """
     d = next_obs.shape[-1]
-    if sigma is None:
+    if log_p_source is not None:
+        denom = log_p_source
+    elif sigma is None:
         denom = (-model_log_std - 0.5 * math.log(2 * math.pi)).sum(-1)
     else:
         denom = torch.full_like(log_p, -d * (math.log(sigma) + 0.5 * math.log(2 * math.pi)))
@@ -538,6 +562,7 @@ class DoublyRobustTransfer(TrajectoryTransfer):
         "relabel/rho_d_mean",
         "relabel/rho_d_floored",
         "relabel/rho_d_clip",
+        "relabel/rho_d_capped",
         "relabel/rho_d_floor",
         "relabel/value_error_dr",
         "relabel/value_error_v",
@@ -651,10 +676,18 @@ class DoublyRobustTransfer(TrajectoryTransfer):
             # dynamics ratio under the target task's model head, floored
             heads = torch.as_tensor(task_ids[slots], device=dev)
             pred = self.model.net.predict(heads, obs, act)
-            lr_d_raw = dynamics_log_ratio(pred.log_prob(nxt), pred.log_std, nxt, cfg.sigma, cfg.ratio_per_dim)
+            log_p_src = None
+            if cfg.dynamics_ratio == "heads":
+                src_heads = torch.as_tensor(sel.source[traj], device=dev)
+                log_p_src = self.model.net.predict(src_heads, obs, act).log_prob(nxt)
+            lr_d_raw = dynamics_log_ratio(
+                pred.log_prob(nxt), pred.log_std, nxt, cfg.sigma, cfg.ratio_per_dim, log_p_source=log_p_src
+            )
             lr_d = lr_d_raw.clamp(cfg.log_ratio_min, cfg.log_ratio_max)
             rho_d_model = lr_d.exp()
             rho_d = rho_d_model.clamp_min(self.floor)
+            cap = math.inf if cfg.rho_d_max is None else cfg.rho_d_max
+            rho_d = rho_d.clamp_max(cap)
             # target networks under z_j
             flat_z = z.reshape(p * length, -1)
             v_s = vf(torch.cat([obs.reshape(p * length, -1), flat_z], -1)).reshape(p, length)
@@ -682,6 +715,7 @@ class DoublyRobustTransfer(TrajectoryTransfer):
                 "relabel/rho_pi_clip_high": float((hi_pi & valid).sum() / n_valid),
                 "relabel/rho_d_mean": float(rho_d[valid].mean()),
                 "relabel/rho_d_floored": float(((rho_d_model < self.floor) & valid).sum() / n_valid),
+                "relabel/rho_d_capped": float(((rho_d_model.clamp_min(self.floor) > cap) & valid).sum() / n_valid),
                 "relabel/rho_d_clip": float(
                     ((lr_d_raw < cfg.log_ratio_min) | (lr_d_raw > cfg.log_ratio_max))[valid].float().mean()
                 ),
