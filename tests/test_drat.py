@@ -1436,7 +1436,12 @@ def _check_against_hand(s, slots=HAND_SLOTS, traj=HAND_TRAJ, mu=None, z_pair=Non
         (drat_mod.DoublyRobustTransfer, {"dynamics_ratio": "heads", "rho_d_max": 0.5, "floor": 0.5}),
     ],
     ids=[
-        "dr", "is", "dr-truncated-floor-1", "dr-fixed-sigma-raw-product", "dr-heads-cap-1", "is-heads-raw-cap-2",
+        "dr",
+        "is",
+        "dr-truncated-floor-1",
+        "dr-fixed-sigma-raw-product",
+        "dr-heads-cap-1",
+        "is-heads-raw-cap-2",
         "dr-heads-floor-at-the-cap",
     ],  # fmt: skip
 )
