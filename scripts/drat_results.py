@@ -17,6 +17,7 @@ from pathlib import Path
 
 import numpy as np
 
+from metarelabel.experiments.naming import budget_root
 from metarelabel.experiments.plot import plot_runs
 from metarelabel.experiments.stats import aggregate_estimates, compare_claim
 
@@ -30,16 +31,6 @@ CLAIMS = {
     "hopper": [("drat", "pearl"), ("drat", "ist")],
     "reacher3d": [("drat", "pearl"), ("pearl", "air"), ("drat", "air"), ("drat", "hfr"), ("drat", "mql")],
 }
-
-
-def _root(part: str, iters: str) -> Path:
-    """The part's sweep root for ``iters``; if that was not run, the root of another budget that was."""
-    base = PARTS[part][0]
-    want = Path(base if iters == "preset" else f"{base}-it{iters}")
-    if want.exists():
-        return want
-    others = sorted(p for p in [Path(base), *Path(base).parent.glob(Path(base).name + "-it*")] if p.exists())
-    return others[-1] if others else want
 
 
 def _iterations(root: Path) -> str:
@@ -151,7 +142,7 @@ def main() -> None:
         "",
     ]
     for part in PARTS:
-        root = _root(part, args.iters)
+        root = budget_root(Path(PARTS[part][0]), None if args.iters == "preset" else int(args.iters))
         title = PARTS[part][1]
         lines += [f"## {title}", ""]
         if not root.exists():

@@ -17,12 +17,12 @@ import argparse
 import csv
 import json
 import math
-import re
 from collections.abc import Sequence
 from pathlib import Path
 
 import numpy as np
 
+from metarelabel.experiments.naming import budget_root
 from metarelabel.experiments.stats import aggregate_estimates, compare_claim
 
 PARTS: dict[str, tuple[str, str]] = {
@@ -53,21 +53,6 @@ FIGURES: tuple[tuple[str, str], ...] = (
 
 Stats = tuple[float, float, float, int]
 """``(mean, ci_low, ci_high, n_seeds)`` of one metric of one group; the CI is ``nan`` with a single seed."""
-
-
-def part_root(runs: Path, part: str, iters: int) -> Path:
-    """``runs/<family>-it<iters>``; if that was not run, the largest budget of the family that was (else the wanted
-    path, which does not exist)."""
-    family = PARTS[part][0]
-    want = runs / f"{family}-it{iters}"
-    if want.is_dir():
-        return want
-    found = []
-    for p in runs.glob(f"{family}-it*"):
-        m = re.fullmatch(rf"{re.escape(family)}-it(\d+)", p.name)
-        if m and p.is_dir():
-            found.append((int(m.group(1)), p))
-    return max(found)[1] if found else want
 
 
 def collect(root: Path) -> tuple[dict[str, list[Path]], list[Path]]:
@@ -280,7 +265,7 @@ def page(runs: Path, iters: dict[str, int], out: Path) -> str:
     ]
     for part in PARTS:
         link = f"{fig_base.name}/{part}"
-        lines += section(part, part_root(runs, part, iters[part]), fig_base / part, link)
+        lines += section(part, budget_root(runs / PARTS[part][0], iters[part]), fig_base / part, link)
     return "\n".join(lines).rstrip("\n") + "\n"
 
 

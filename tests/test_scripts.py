@@ -212,12 +212,22 @@ def test_htr_mujoco_close_to_the_oracle_and_nothing_learned():
     assert mod.above((0.1, 0.05, 0.15, 2), zero, "success_last") == "holds (CIs disjoint)"
 
 
-def test_htr_mujoco_results_falls_back_to_the_largest_budget_run(tmp_path):
-    """A budget not run falls back to the family's largest one by number (12 > 5, though "it5" sorts after "it12"),
-    a budget that was run is taken as asked, and a family without runs keeps the asked path (which is "Not run")."""
-    mod = _script("htr_mujoco_results")
-    for name in ("wheeled-goal-it5", "wheeled-goal-it12", "wheeled-goal-itx"):
+def test_budget_root_falls_back_to_the_largest_budget_run(tmp_path):
+    """A budget not run falls back to the largest one by number (12 > 5, though "it5" sorts after "it12"; a
+    non-numeric suffix is no budget), the preset's own root ranks above every reduced one, a budget that was run is
+    taken as asked, and a base without runs keeps the asked path (which is "Not run")."""
+    from metarelabel.experiments.naming import budget_root
+
+    for name in ("wheeled-goal-it5", "wheeled-goal-it12", "wheeled-goal-itx", "hopper-it3", "hopper-it10"):
         (tmp_path / name).mkdir()
-    assert mod.part_root(tmp_path, "wheeled", 20) == tmp_path / "wheeled-goal-it12"
-    assert mod.part_root(tmp_path, "wheeled", 5) == tmp_path / "wheeled-goal-it5"
-    assert mod.part_root(tmp_path, "ant", 20) == tmp_path / "ant-goal-semicircle-it20"
+    assert budget_root(tmp_path / "wheeled-goal", 20) == tmp_path / "wheeled-goal-it12"
+    assert budget_root(tmp_path / "wheeled-goal", 5) == tmp_path / "wheeled-goal-it5"
+    assert budget_root(tmp_path / "wheeled-goal", None) == tmp_path / "wheeled-goal-it12"
+    assert budget_root(tmp_path / "ant", 20) == tmp_path / "ant-it20"
+    assert budget_root(tmp_path / "ant", None) == tmp_path / "ant"
+    assert budget_root(tmp_path / "hopper", 7) == tmp_path / "hopper-it10"
+    (tmp_path / "hopper").mkdir()
+    assert budget_root(tmp_path / "hopper", 7) == tmp_path / "hopper"
+    assert budget_root(tmp_path / "hopper", 3) == tmp_path / "hopper-it3"
+    (tmp_path / "odd[1]-it4").mkdir()
+    assert budget_root(tmp_path / "odd[1]", 9) == tmp_path / "odd[1]-it4"

@@ -7,9 +7,11 @@ Shared by :mod:`metarelabel.experiments.sweep` (point directories and labels, th
 
 from __future__ import annotations
 
+import glob
 import json
 import re
 from collections.abc import Iterable, Mapping, Sequence
+from pathlib import Path
 from typing import Any
 
 from metarelabel.config import flatten_dict
@@ -17,6 +19,7 @@ from metarelabel.config import flatten_dict
 __all__ = [
     "MISSING",
     "NON_EXPERIMENT_KEYS",
+    "budget_root",
     "canon",
     "config_differences",
     "dir_token",
@@ -77,3 +80,24 @@ def format_value(v: Any) -> str:
 def dir_token(v: Any) -> str:
     """:func:`format_value` made safe as (part of) a directory name."""
     return re.sub(r"[^A-Za-z0-9._+\-]", "_", format_value(v))
+
+
+def budget_root(base: Path, iters: int | None) -> Path:
+    """The sweep root of ``base`` run at ``iters`` iterations, ``base-it<iters>`` (``base`` itself for the preset's
+    own budget, ``iters=None``), as the reproduction scripts name them.
+
+    If that root was not run, the largest budget of ``base`` that was: ``base`` (the preset's budget, of which the
+    others are reductions) before every ``base-it<N>``, and those by the number ``N``, not by the name (``-it12``
+    after ``-it5``); if none was, the asked path, which does not exist.
+    """
+    want = base if iters is None else base.with_name(f"{base.name}-it{iters}")
+    if want.is_dir():
+        return want
+    if base.is_dir():
+        return base
+    found = []
+    for p in base.parent.glob(f"{glob.escape(base.name)}-it*"):
+        m = re.fullmatch(rf"{re.escape(base.name)}-it(\d+)", p.name)
+        if m and p.is_dir():
+            found.append((int(m.group(1)), p))
+    return max(found)[1] if found else want
