@@ -23,19 +23,24 @@ def test_a_worker_that_dies_is_reported_with_its_error(tmp_path):
         guard.run_parallel(MUTANTS[:1], [tmp_path / "missing"])
 
 
+def test_a_copy_that_is_not_imported_stops_the_run(monkeypatch):
+    """If the subprocess would import another package than the mutated copy, no mutant is run (none could fail)."""
+    monkeypatch.setattr(guard, "imported_from", lambda src: "/elsewhere/metarelabel/__init__.py")
+    monkeypatch.setattr(guard, "run_parallel", lambda *a: pytest.fail("mutants ran on a copy that is not imported"))
+    with pytest.raises(guard.CopyNotImported, match="is not what gets imported"):
+        guard.run_all(MUTANTS[:1])
+
+
 @pytest.fixture(scope="module")
 def outcomes(request: pytest.FixtureRequest) -> dict[str, guard.Outcome]:
-    """Run the selected mutants once, on one forking worker per core (see ``guard.run_parallel``)."""
+    """Run the selected mutants once, on one forking worker per core (see ``guard.run_all``)."""
     selected = {
         item.callspec.params["mutant"].id
         for item in request.session.items
         if hasattr(item, "callspec") and "mutant" in item.callspec.params
     }
     todo = [m for m in MUTANTS if m.id in selected and not guard.problems([m])]
-    with guard.source_copies(min(guard.default_workers(), max(1, len(todo)))) as srcs:
-        for src in srcs:
-            assert guard.imported_from(src).startswith(str(src)), "the copy must be what the subprocess imports"
-        return {o.mutant.id: o for o in guard.run_parallel(todo, srcs)}
+    return {o.mutant.id: o for o in guard.run_all(todo)}
 
 
 @pytest.mark.parametrize("mutant", MUTANTS, ids=[m.id for m in MUTANTS])

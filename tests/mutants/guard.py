@@ -273,6 +273,21 @@ def _forked_worker(src: Path, timeout: float = 300.0) -> None:
         print(f"@@ {mid} {rc} {time.perf_counter() - t0:.2f} {log}", flush=True)
 
 
+class CopyNotImported(RuntimeError):
+    """A package copy is not what a subprocess with its environment imports (so a mutant would not be tested)."""
+
+
+def run_all(mutants: list[Mutant], timeout: float = 300.0) -> list[Outcome]:
+    """Run ``mutants`` on one forking worker per core (at most one per mutant), each on its own package copy that is
+    first checked to be what its subprocess imports; raises :class:`CopyNotImported` otherwise."""
+    with source_copies(min(default_workers(), max(1, len(mutants)))) as srcs:
+        for src in srcs:
+            where = imported_from(src)
+            if not where.startswith(str(src)):
+                raise CopyNotImported(f"the copy {src} is not what gets imported ({where})")
+        return run_parallel(mutants, srcs, timeout)
+
+
 def main(argv: list[str]) -> int:
     if argv[:1] == ["--forked-worker"]:
         _forked_worker(Path(argv[1]))
@@ -286,19 +301,18 @@ def main(argv: list[str]) -> int:
         mutants = [m for m in mutants if m.id in argv]
     survived = 0
     t_all = time.perf_counter()
-    with source_copies(min(default_workers(), max(1, len(mutants)))) as srcs:
-        for src in srcs:
-            where = imported_from(src)
-            if not where.startswith(str(src)):
-                print(f"the copy is not what gets imported ({where})")
-                return 2
-        for o in run_parallel(mutants, srcs):
-            m = o.mutant
-            status = "killed" if o.killed else ("SURVIVED" if o.returncode == 0 else f"ERROR rc={o.returncode}")
-            survived += not o.killed
-            print(f"{status:10s} {o.seconds:6.1f}s  {m.id}  ({m.file})", flush=True)
-            if not o.killed:
-                print(o.output[-2000:])
+    try:
+        outcomes = run_all(mutants)
+    except CopyNotImported as err:
+        print(err)
+        return 2
+    for o in outcomes:
+        m = o.mutant
+        status = "killed" if o.killed else ("SURVIVED" if o.returncode == 0 else f"ERROR rc={o.returncode}")
+        survived += not o.killed
+        print(f"{status:10s} {o.seconds:6.1f}s  {m.id}  ({m.file})", flush=True)
+        if not o.killed:
+            print(o.output[-2000:])
     print(f"{len(mutants) - survived}/{len(mutants)} killed in {time.perf_counter() - t_all:.0f} s")
     return 1 if survived else 0
 
