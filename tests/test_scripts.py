@@ -6,6 +6,7 @@ import importlib.util
 import json
 import sys
 from pathlib import Path
+from types import SimpleNamespace
 
 import pytest
 
@@ -231,3 +232,36 @@ def test_budget_root_falls_back_to_the_largest_budget_run(tmp_path):
     assert budget_root(tmp_path / "hopper", 3) == tmp_path / "hopper-it3"
     (tmp_path / "odd[1]-it4").mkdir()
     assert budget_root(tmp_path / "odd[1]", 9) == tmp_path / "odd[1]-it4"
+
+
+def _fake_probe_run(run: Path, returns: list[float], q: list[float], rho_d: list[float], final: float) -> None:
+    """A finished hopper probe run: its progress.csv (test return on some iterations only) and eval.json."""
+    run.mkdir(parents=True)
+    rows = ["Iteration,AverageReturn_all_test_tasks,train/q_mean,relabel/rho_d_mean,relabel/rho_pi_mean"]
+    rows += [f"{i},{r},{qq},{d},{0.5 + i}" for i, (r, qq, d) in enumerate(zip(returns, q, rho_d, strict=True))]
+    (run / "progress.csv").write_text("\n".join(rows) + "\n")
+    (run / "eval.json").write_text(json.dumps({"summary": {"AverageReturn_all_test_tasks": final}}))
+
+
+def test_probe_drat_hopper_table_by_hand(tmp_path, monkeypatch):
+    """Per variant: the mean over the finished seeds of the final return (from eval.json), the peak (over the
+    evaluated iterations and the final one), the last q_mean, and the run means of rho_d and rho_pi (blank cells
+    skipped); a variant without runs says "not run"; finished runs are not trained again, and a failed one fails."""
+    mod = _script("probe_drat_hopper")
+    _fake_probe_run(tmp_path / "drat-s0", [10.0, "", 30.0], [1.0, 2.0, 4.0], [0.5, 0.25, ""], 20.0)
+    _fake_probe_run(tmp_path / "drat-s1", [50.0, "", 5.0], [3.0, 3.0, 6.0], [1.0, 1.0, 1.0], 60.0)
+    (tmp_path / "drat-s2").mkdir()  # unfinished
+    _, _, drat, ist = mod.table(tmp_path, ["drat", "ist"], [0, 1, 2])
+    cells = [c.strip() for c in drat.strip("|").split("|")]
+    # peaks 30 and 60; q 4 and 6; rho_d means 0.375 and 1; rho_pi means 1.5 and 1.5
+    assert cells[1:] == ["2", "40.0 (20.0 / 60.0)", "45.0", "5.0", "0.69", "1.50"]
+    assert "not run" in ist
+    calls = []
+    monkeypatch.setattr(mod.subprocess, "run", lambda cmd, **kw: calls.append(cmd) or SimpleNamespace(returncode=3))
+    assert mod.main(["--variants", "drat", "drat-heads", "--seeds", "0", "--runs", str(tmp_path)]) == 1
+    (cmd,) = calls  # drat-s0 is finished
+    assert cmd[cmd.index("--algo") + 1] == "drat" and cmd[-2:] == [
+        "relabel.dynamics_ratio=heads",
+        "relabel.rho_d_max=1",
+    ]
+    assert cmd[cmd.index("--run-dir") + 1] == str(tmp_path / "drat-heads-s0")
