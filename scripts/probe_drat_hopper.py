@@ -48,9 +48,13 @@ VARIANTS: dict[str, tuple[str, tuple[str, ...], str]] = {
     "drat-rho1": (
         "drat",
         ("relabel.sigma=1000", "relabel.rho_d_max=1"),
-        "DRaT, rho_d = 1 (a huge sigma, capped at 1: no dynamics correction)",
+        "DRaT, sigma 1000 and rho_d <= 1 (rho_d = 1 unless p_j finds s' implausible)",
     ),
-    "drat-trunc-rho1": ("drat-trunc", ("relabel.sigma=1000", "relabel.rho_d_max=1"), "DRaT-trunc, rho_d = 1"),
+    "drat-trunc-rho1": (
+        "drat-trunc",
+        ("relabel.sigma=1000", "relabel.rho_d_max=1"),
+        "DRaT-trunc, sigma 1000 and rho_d <= 1",
+    ),
 }
 
 
