@@ -30,9 +30,10 @@ All three share one pipeline (``docs/drat.md``; REFERENCE Part B §2 and §4):
    ``rho_d(t) = max(p_psi^j(s_{t+1} | s_t, a_t) / N(s_{t+1}; s_{t+1}, sigma), rho_d^l)`` from the learned
    dynamics model (``models/dynamics.py``), whose ``sigma`` is by default the model's own predicted standard
    deviation, so that ``rho_d = exp(-0.5 ||(s' - mu_j) / sigma_j||^2 / d)`` (the log divided by the state size
-   ``d`` with ``relabel.ratio_per_dim``). The floor ``rho_d^l`` is re-estimated once
-   per iteration (epoch) as the mean of Eq. 10's ``rho_var`` over the previous epoch's transferred transitions,
-   each clipped to ``[0, 1]``.
+   ``d`` with ``relabel.ratio_per_dim``). ``relabel.dynamics_ratio=heads`` puts the source task's own head
+   ``p_psi^i(s_{t+1} | s_t, a_t)`` in the denominator instead, and ``relabel.rho_d_max`` caps the floored weight.
+   The floor ``rho_d^l`` is re-estimated once per iteration (epoch) as the mean of Eq. 10's ``rho_var`` over the
+   previous epoch's transferred transitions, each clipped to ``[0, 1]``.
 
 The dynamics model is trained in :meth:`TrajectoryTransfer.fit`, one NLL step per gradient step on the meta-batch
 tasks' own transitions, with every ``model_holdout_every``-th stored episode held out for its NLL diagnostic.
