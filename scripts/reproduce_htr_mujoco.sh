@@ -4,7 +4,8 @@
 # critic, sparse context and evaluation), HTR-SER and HTR-EC at K = 0.3; fast presets, seeds 0 and 1, every test
 # task and 5 train tasks evaluated (examples/sweeps/htr_{wheeled,ant}{_pearl_sparse,_oracle,}.toml).
 #   scripts/reproduce_htr_mujoco.sh [WHEELED_ITERS=20] [ANT_ITERS=20] [PARTS="wheeled ant"]
-# The three may also be given in the environment (an argument wins). WORKERS (default 2) runs are trained at once,
+# The three may also be given in the environment (an argument wins). HTR_ALGOS (default "htr-ser htr-ec") picks the
+# HTR variants of the htr_<part>.toml spec (the baselines always run). WORKERS (default 2) runs are trained at once,
 # THREADS (default: the sweep's choice) torch threads each. RUNS (default runs/htr-mujoco) is where the runs go,
 # RUNS/<family>-it<iters>/{main,oracle,k03}/<algo>/s<seed>, with the budgeted copies of the specs in RUNS/specs;
 # OUT (default docs/results) is where the page (OUT/htr-mujoco.md) and each part's report table and curves
@@ -38,8 +39,14 @@ for part in $PARTS; do
   esac
   root=$RUNS/$family-it$iters
   for spec in "htr_${part}_pearl_sparse" "htr_${part}_oracle" "htr_${part}"; do
-    # the committed spec with the budget (own root), and THREADS if given
+    # the committed spec with the budget (own root), THREADS if given, and HTR_ALGOS for the HTR spec
+    algos=""
+    if [[ $spec == "htr_$part" && -n ${HTR_ALGOS:-} ]]; then
+      algos=$(printf '"%s", ' $HTR_ALGOS)
+      algos="[${algos%, }]"
+    fi
     sed -e "s|^root = \"runs/htr-mujoco/$family/\(.*\)\"|root = \"$root/\1\"|" \
+      -e "${algos:+s|^algos = .*|algos = $algos|}" \
       -e "s|^\[overrides\]|[overrides]\n\"collect.num_iterations\" = $iters${THREADS:+\n\"num_threads\" = $THREADS}|" \
       "examples/sweeps/$spec.toml" > "$SPECS/$spec.toml"
     grep -q "^root = \"$root/" "$SPECS/$spec.toml" || { echo "$spec.toml: its root was not rewritten" >&2; exit 1; }
