@@ -15,7 +15,7 @@ import pytest
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
-from metarelabel import make_config, validate
+from metarelabel import apply_overrides, make_config, validate
 from metarelabel.agents.pearl import PearlAgent
 from metarelabel.algorithms import ALGORITHMS
 from metarelabel.checkpoint import encode_checkpoint, read_checkpoint
@@ -64,6 +64,39 @@ def test_interrupt_mid_training_then_resume_is_exact(tmp_path, reference_run, mo
     assert (state["iteration"], state["phase"], state["train_done"]) == (3, "train", 5)
     train(None, run_dir=run, resume=True, quiet=True)
     assert rows(run) == rows(reference_run)
+
+
+def test_an_htr_ec_run_resumes_exactly(tmp_path, monkeypatch):
+    """Episode Clustering's pooled cell buffers go through the checkpoint: interrupted mid-iteration and resumed,
+    an htr-ec run writes the rows of the uninterrupted one (relabelling at K = 0.5 from iteration 0)."""
+    over = {**TINY, **LONGER, "relabel.k": "0.5"}
+    cfg = apply_overrides(make_config("point-robot-far", preset="fast", algo="htr-ec"), over)
+    ref = tmp_path / "ref"
+    train(cfg, run_dir=ref, quiet=True)
+    run = tmp_path / "run"
+    real_step = train_mod.Trainer.train_step
+    calls = {"n": 0}
+
+    def step_then_signal(self):
+        real_step(self)
+        calls["n"] += 1
+        if calls["n"] == 25:  # iteration 2, step 5 of 10
+            os.kill(os.getpid(), signal.SIGINT)
+
+    monkeypatch.setattr(train_mod.Trainer, "train_step", step_then_signal)
+    with pytest.raises(TrainingInterrupted):
+        train(cfg, run_dir=run, quiet=True)
+    monkeypatch.setattr(train_mod.Trainer, "train_step", real_step)
+    assert read_checkpoint(run / "checkpoints" / "last.pt")["iteration"] == 2
+    train(None, run_dir=run, resume=True, quiet=True)
+    assert rows(run) == rows(ref)
+    assert any(float(x) > 0 for x in _column(ref, "relabel/ec_cells"))
+
+
+def _column(run: Path, name: str) -> list[str]:
+    header, *body = (run / "progress.csv").read_text().splitlines()
+    i = header.split(",").index(name)
+    return [r.split(",")[i] for r in body]
 
 
 def _launch(run: Path) -> subprocess.Popen:

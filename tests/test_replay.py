@@ -15,6 +15,7 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 
 from metarelabel.data import Episodes, TaskReplay, Transitions
+from metarelabel.data.replay import PooledTaskReplay
 
 TAG = 100_000
 OBS_DIM, ACT_DIM = 3, 2
@@ -351,11 +352,12 @@ _op = st.one_of(
 )
 
 
+@pytest.mark.parametrize("layout", [TaskReplay, PooledTaskReplay])
 @settings(max_examples=60, deadline=None)
 @given(capacity=st.integers(1, 12), initial=st.integers(1, 4), ops=st.lists(_op, min_size=1, max_size=12))
-def test_matches_deque_model(capacity: int, initial: int, ops: list) -> None:
+def test_matches_deque_model(layout: type[TaskReplay], capacity: int, initial: int, ops: list) -> None:
     n_tasks = 3
-    buf = TaskReplay(n_tasks, capacity, OBS_DIM, ACT_DIM, initial_capacity=initial)
+    buf = layout(n_tasks, capacity, OBS_DIM, ACT_DIM, initial_capacity=initial)
     steps = [deque(maxlen=capacity) for _ in range(n_tasks)]  # model: tags of retained steps per task
     episodes: list[list[list[int]]] = [[] for _ in range(n_tasks)]  # model: tags of each episode per task
     counters: dict[int, int] = {}
@@ -396,3 +398,109 @@ def test_matches_deque_model(capacity: int, initial: int, ops: list) -> None:
             batch, mask = buf.sample_episodes(np.full(8, t), rng)
             for i in range(8):
                 assert tags(batch)[i][mask[i]].tolist() in whole
+
+
+# ---------------------------------------------------------------------------------------------- the pooled layout
+
+
+def _random_ops(buf: TaskReplay, twin: TaskReplay, seed: int, n_ops: int = 40) -> None:
+    """The same random adds (episodes long enough to wrap the rings) and clears on two buffers."""
+    rng = np.random.default_rng(seed)
+    counters: dict[int, int] = {}
+    for _ in range(n_ops):
+        if rng.random() < 0.15:
+            ids = rng.integers(0, buf.n_tasks, size=rng.integers(1, 3))
+            buf.clear(ids)
+            twin.clear(ids)
+            for t in ids.tolist():
+                counters[t] = 0
+            continue
+        ids = rng.integers(0, buf.n_tasks, size=rng.integers(1, 4)).tolist()
+        lens = rng.integers(0, 9, size=len(ids)).tolist()
+        ep = make_episodes(ids, lens, dict(counters), horizon=9)
+        buf.add(np.array(ids), ep)
+        twin.add(np.array(ids), make_episodes(ids, lens, counters, horizon=9))
+
+
+def _same_draws(a: TaskReplay, b: TaskReplay, seed: int) -> None:
+    np.testing.assert_array_equal(a.sizes, b.sizes)
+    np.testing.assert_array_equal(a.episode_counts, b.episode_counts)
+    assert a.total_steps_added == b.total_steps_added
+    have = np.flatnonzero(a.sizes > 0)
+    whole = np.flatnonzero(a.episode_counts > 0)
+    if have.size:
+        ids = np.repeat(have, 2)
+        for kind in ("dense", "sparse"):
+            x, y = (
+                a.sample(ids, 32, np.random.default_rng(seed), kind),
+                b.sample(ids, 32, np.random.default_rng(seed), kind),
+            )
+            for f in ("obs", "action", "reward", "next_obs", "terminated", "truncated", "log_prob", "pre_tanh"):
+                np.testing.assert_array_equal(getattr(x, f), getattr(y, f), err_msg=f)
+        slots = a.sample_indices(ids, 16, np.random.default_rng(seed))
+        for f in ("ep_id", "ep_start", "ep_len", "success"):
+            np.testing.assert_array_equal(a.gather_field(f, ids, slots), b.gather_field(f, ids, slots), err_msg=f)
+    if whole.size:
+        ea, ma = a.sample_episodes(np.repeat(whole, 3), np.random.default_rng(seed), max_len=12)
+        eb, mb = b.sample_episodes(np.repeat(whole, 3), np.random.default_rng(seed), max_len=12)
+        np.testing.assert_array_equal(ma, mb)
+        np.testing.assert_array_equal(ea.obs, eb.obs)
+        np.testing.assert_array_equal(ea.reward, eb.reward)
+
+
+@pytest.mark.parametrize("seed", range(6))
+def test_pooled_replay_draws_as_the_dense_one(seed: int) -> None:
+    """Under the same adds (rings wrapping, several episodes of a task in one call) and clears, the pooled buffer
+    returns exactly the dense buffer's transitions, fields and episodes for the same generator state; after a
+    checkpoint round trip both the restored buffer and its further adds still agree."""
+    cap, initial = int(np.random.default_rng(seed).integers(3, 20)), int(np.random.default_rng(seed + 9).integers(1, 6))
+    dense = TaskReplay(5, cap, OBS_DIM, ACT_DIM, initial_capacity=initial)
+    pooled = PooledTaskReplay(5, cap, OBS_DIM, ACT_DIM, initial_capacity=initial)
+    _random_ops(dense, pooled, seed)
+    _same_draws(dense, pooled, seed)
+    restored = PooledTaskReplay(5, cap, OBS_DIM, ACT_DIM)
+    restored.load_state_dict(pooled.state_dict())
+    _same_draws(dense, restored, seed + 1)
+    _random_ops(dense, restored, seed + 100, n_ops=10)
+    _same_draws(dense, restored, seed + 2)
+
+
+def test_pooled_memory_follows_the_written_rows() -> None:
+    """One task of 1024 filled to its capacity of 20,000 (and past it: the ring reuses its rows), five others with
+    10 steps: the pool holds those 20,050 rows (allocated to the next power of two), where the dense layout holds
+    20,000 slots for every task."""
+    n, cap = 1024, 20_000
+    pooled = PooledTaskReplay(n, cap, OBS_DIM, ACT_DIM, initial_capacity=256)
+    dense = TaskReplay(n, cap, OBS_DIM, ACT_DIM, initial_capacity=256)
+    counters: dict[int, int] = {}
+    for buf in (pooled, dense):
+        counters.clear()
+        for _ in range(25):
+            buf.add(np.array([0]), make_episodes([0], [1000], counters, horizon=1000))
+        buf.add(np.arange(1, 6), make_episodes(list(range(1, 6)), [10] * 5, counters, horizon=10))
+    assert pooled.pooled_rows == cap + 50 and pooled.allocated_slots == dense.allocated_slots == cap
+    per_row = sum(v.itemsize * int(np.prod(v.shape[1:])) for v in pooled._arrays().values())
+    assert next(iter(pooled._data.values())).shape[0] == 32_768
+    assert pooled.nbytes == 32_768 * per_row + n * cap * 8 + pooled._log.nbytes  # pool + the slot map + the log
+    assert dense.nbytes == n * cap * per_row + dense._log.nbytes
+    np.testing.assert_array_equal(pooled.sizes[:7], [cap, 10, 10, 10, 10, 10, 0])
+
+
+def test_pooled_replay_refuses_unwritten_slots_and_foreign_states() -> None:
+    pooled = PooledTaskReplay(3, 8, OBS_DIM, ACT_DIM, initial_capacity=8)
+    pooled.add(np.array([0]), make_episodes([0], [3], {}))
+    assert pooled.gather_field("obs", np.array([0]), np.array([[0, 2]])).shape == (1, 2, OBS_DIM)
+    with pytest.raises(ValueError, match="never written"):
+        pooled.gather_field("obs", np.array([0]), np.array([[3]]))
+    with pytest.raises(ValueError, match="never written"):
+        pooled.gather(np.array([1]), np.array([[0]]))
+    dense = TaskReplay(3, 8, OBS_DIM, ACT_DIM)
+    dense.add(np.array([0]), make_episodes([0], [3], {}))
+    with pytest.raises(ValueError, match="loads its own kind"):
+        pooled.load_state_dict(dense.state_dict())
+    state = pooled.state_dict()
+    state["slot_row"] = np.where(state["slot_row"] == 2, 1, state["slot_row"])  # two slots on one row
+    with pytest.raises(ValueError, match="one to one"):
+        PooledTaskReplay(3, 8, OBS_DIM, ACT_DIM).load_state_dict(state)
+    with pytest.raises(ValueError, match="capacity"):
+        PooledTaskReplay(3, 9, OBS_DIM, ACT_DIM).load_state_dict(pooled.state_dict())

@@ -2,7 +2,7 @@
 
 from __future__ import annotations
 
-from metarelabel.data.replay import TaskReplay
+from metarelabel.data.replay import PooledTaskReplay, TaskReplay
 from metarelabel.data.types import (
     Episodes,
     MetaBatch,
@@ -12,4 +12,13 @@ from metarelabel.data.types import (
     context_tensor,
 )
 
-__all__ = ["Episodes", "MetaBatch", "TaskReplay", "TorchMetaBatch", "TorchTransitions", "Transitions", "context_tensor"]
+__all__ = [
+    "Episodes",
+    "MetaBatch",
+    "PooledTaskReplay",
+    "TaskReplay",
+    "TorchMetaBatch",
+    "TorchTransitions",
+    "Transitions",
+    "context_tensor",
+]

@@ -199,14 +199,14 @@ class TaskReplay:
         keep = a >= new_count[tr] - self.capacity
         r, j, tr, a = r[keep], j[keep], tr[keep], a[keep]
         src = rows[r]
-        slot = a % self.capacity
+        at = self._write_rows(tr, a % self.capacity)
         for name, arr in self._data.items():
-            arr[tr, slot] = getattr(episodes, name)[src, j]
+            self._view(arr)[at] = getattr(episodes, name)[src, j]
         for k in self.reward_kinds:
-            self._rewards[k][tr, slot] = episodes.rewards[k][src, j]
-        self._ep_start[tr, slot] = start[r]
-        self._ep_len[tr, slot] = ln[r]
-        self._ep_id[tr, slot] = serial[r]
+            self._view(self._rewards[k])[at] = episodes.rewards[k][src, j]
+        self._view(self._ep_start)[at] = start[r]
+        self._view(self._ep_len)[at] = ln[r]
+        self._view(self._ep_id)[at] = serial[r]
 
         old_head = self._ep_head
         self._count, self._ep_head = new_count, new_head
@@ -351,7 +351,7 @@ class TaskReplay:
         counts = self._check_nonempty(t, self.episode_counts, "whole episodes")
         serial = self._ep_first[t] + rng.integers(0, counts, dtype=np.int64)
         start = self._log[t, serial % self._log_alloc]
-        length = self._ep_len[t, start % self.capacity].astype(np.int64)
+        length = self._view(self._ep_len)[self._rows(t, start % self.capacity)].astype(np.int64)
         return start, length
 
     def sample_episodes(
@@ -423,6 +423,17 @@ class TaskReplay:
         Raises:
             ValueError: on a configuration mismatch or missing/ill-shaped entries.
         """
+        self._check_state_config(d)
+        alloc = np.asarray(d["obs"]).shape[1]
+        log_alloc = np.asarray(d["log"]).shape[1]
+        if not 1 <= alloc <= self.capacity or not 1 <= log_alloc <= self.capacity:
+            raise ValueError(f"state_dict slot axes ({alloc}, {log_alloc}) must lie in [1, {self.capacity}]")
+        new = self._state_arrays(d, (self.n_tasks, alloc))
+        self._set_arrays(new)
+        self._alloc = alloc
+        self._load_state_vectors(d, log_alloc)
+
+    def _check_state_config(self, d: dict[str, np.ndarray | int]) -> None:
         for key in ("n_tasks", "capacity", "obs_dim", "action_dim"):
             if key not in d or int(d[key]) != getattr(self, key):
                 mine = getattr(self, key)
@@ -430,31 +441,30 @@ class TaskReplay:
         kinds = sorted(k.removeprefix("reward/") for k in d if k.startswith("reward/"))
         if kinds != sorted(self.reward_kinds):
             raise ValueError(f"state_dict reward kinds {kinds} do not match {sorted(self.reward_kinds)}")
-        names = list(self._arrays())
-        required = [*names, "log", "count", "ep_head", "ep_first", "total_steps_added"]
+        required = [*self._arrays(), "log", "count", "ep_head", "ep_first", "total_steps_added"]
         missing = [k for k in required if k not in d]
         if missing:
             raise ValueError(f"state_dict is missing {missing}")
-        alloc = np.asarray(d["obs"]).shape[1]
-        log_alloc = np.asarray(d["log"]).shape[1]
-        if not 1 <= alloc <= self.capacity or not 1 <= log_alloc <= self.capacity:
-            raise ValueError(f"state_dict slot axes ({alloc}, {log_alloc}) must lie in [1, {self.capacity}]")
+
+    def _state_arrays(self, d: dict[str, np.ndarray | int], lead: tuple[int, ...]) -> dict[str, np.ndarray]:
+        """Copies of the storage arrays of ``d`` in this buffer's dtypes, checked to be ``[*lead, ...]``."""
         new = {}
-        for k in names:
-            cur = self._arrays()[k]
+        for k, cur in self._arrays().items():
             v = np.array(d[k], dtype=cur.dtype, copy=True)
-            if v.shape != (self.n_tasks, alloc, *cur.shape[2:]):
-                want = (self.n_tasks, alloc, *cur.shape[2:])
+            want = (*lead, *self._view(cur).shape[1:])
+            if v.shape != want:
                 raise ValueError(f"state_dict[{k!r}] has shape {v.shape}, expected {want}")
             new[k] = v
+        return new
+
+    def _load_state_vectors(self, d: dict[str, np.ndarray | int], log_alloc: int) -> None:
         vecs = {k: np.array(d[k], dtype=np.int64, copy=True) for k in ("count", "ep_head", "ep_first")}
         if any(v.shape != (self.n_tasks,) for v in vecs.values()):
             raise ValueError("state_dict count/ep_head/ep_first must have shape [n_tasks]")
         log = np.array(d["log"], dtype=np.int64, copy=True)
         if log.shape != (self.n_tasks, log_alloc):
             raise ValueError(f"state_dict['log'] has shape {log.shape}, expected {(self.n_tasks, log_alloc)}")
-        self._set_arrays(new)
-        self._alloc, self._log_alloc, self._log = alloc, log_alloc, log
+        self._log_alloc, self._log = log_alloc, log
         self._count, self._ep_head, self._ep_first = vecs["count"], vecs["ep_head"], vecs["ep_first"]
         self._total_steps_added = int(d["total_steps_added"])
 
@@ -497,9 +507,9 @@ class TaskReplay:
         size = np.minimum(self._count, self.capacity)
         oldest = self._count - size  # absolute index of the oldest retained step
         slot0 = oldest % self.capacity
-        rows = np.arange(self.n_tasks)
+        at = self._rows(np.arange(self.n_tasks), slot0)  # (an empty task's row is read but not used)
         # The oldest retained step's episode is whole iff that step is its first; otherwise the next one is.
-        first = self._ep_id[rows, slot0] + (self._ep_start[rows, slot0] != oldest)
+        first = self._view(self._ep_id)[at] + (self._view(self._ep_start)[at] != oldest)
         return np.where(size > 0, first, self._ep_head)
 
     def _grow_log(self, old_head: np.ndarray) -> None:
@@ -519,18 +529,30 @@ class TaskReplay:
         new_log[rows, serial % new_alloc] = self._log[rows, serial % self._log_alloc]
         self._log, self._log_alloc = new_log, new_alloc
 
+    def _view(self, arr: np.ndarray) -> np.ndarray:
+        """A storage array as rows ``[n_tasks * alloc, ...]`` (a view), the axis :meth:`_rows` indexes."""
+        return arr.reshape(self.n_tasks * self._alloc, *arr.shape[2:])
+
+    def _rows(self, task_ids: np.ndarray, slots: np.ndarray) -> np.ndarray:
+        """Storage rows of ``(task_ids, slots)`` (broadcast together), unchecked."""
+        return np.asarray(task_ids, dtype=np.int64) * self._alloc + slots
+
+    def _write_rows(self, task_ids: np.ndarray, slots: np.ndarray) -> np.ndarray:
+        """Storage rows that :meth:`add` writes ``(task_ids[k], slots[k])`` to (pairs are distinct)."""
+        return self._rows(task_ids, slots)
+
     def _flat_index(self, task_ids: np.ndarray, slots: np.ndarray) -> tuple[np.ndarray, tuple[int, ...]]:
-        """Row indices into the ``[n_tasks * alloc, ...]`` view for ``[task_ids[:, None], slots]``."""
+        """Row indices into the :meth:`_view` rows for ``[task_ids[:, None], slots]``."""
         slots = np.asarray(slots, dtype=np.int64)
         if slots.size and (slots.min() < 0 or slots.max() >= self._alloc):
             raise ValueError(f"slots must lie in [0, {self._alloc}), got [{slots.min()}, {slots.max()}]")
-        idx = np.asarray(task_ids, dtype=np.int64)[:, None] * self._alloc + slots
+        idx = self._rows(np.asarray(task_ids, dtype=np.int64)[:, None], slots)
         return idx.ravel(), idx.shape
 
     def _take(self, arr: np.ndarray, flat: np.ndarray, shape: tuple[int, ...]) -> np.ndarray:
         # ``take`` on the flattened task*slot axis is ~2-3x faster than 2-D fancy indexing.
-        rows = arr.reshape(self.n_tasks * self._alloc, *arr.shape[2:])
-        return np.take(rows, flat, axis=0).reshape(*shape, *arr.shape[2:])
+        rows = self._view(arr)
+        return np.take(rows, flat, axis=0).reshape(*shape, *rows.shape[1:])
 
     def _reward_array(self, reward_kind: str) -> np.ndarray:
         if reward_kind not in self._rewards:
@@ -588,3 +610,120 @@ class TaskReplay:
         if n and horizon and not np.array_equal(valid, np.arange(horizon)[None, :] < valid.sum(1)[:, None]):
             raise ValueError("episodes.valid must be a prefix mask (valid steps first, then padding)")
         return n, horizon
+
+
+class PooledTaskReplay(TaskReplay):
+    """A :class:`TaskReplay` whose memory follows the rows actually written, for many sparsely filled tasks.
+
+    :class:`TaskReplay` keeps every task's slots side by side, so one task that fills ``capacity`` slots makes
+    every task hold ``capacity`` slots. Here the stored rows form one pool ``[rows, ...]`` that grows by doubling
+    as new ``(task, slot)`` pairs are written, with a map ``[n_tasks, slots]`` from each pair to its pool row (-1:
+    never written). A slot keeps its row when it is overwritten or its task is cleared, so the pool holds at most
+    ``sum over tasks of min(steps written, capacity)`` rows. Episode Clustering's grid-cell buffers are the case:
+    up to ``ec_max_cells`` cells of ``ec_buffer_size`` slots, of which a few fill and most hold little or nothing.
+    Reads, draws and checkpoints behave as :class:`TaskReplay`'s (``tests/test_replay.py`` runs its model test on
+    both); reading a slot that was never written raises instead of returning zeros.
+    """
+
+    def __init__(
+        self,
+        n_tasks: int,
+        capacity: int,
+        obs_dim: int,
+        action_dim: int,
+        reward_kinds: tuple[str, ...] = ("dense", "sparse"),
+        initial_capacity: int = 1024,
+    ) -> None:
+        super().__init__(n_tasks, capacity, obs_dim, action_dim, reward_kinds, initial_capacity=1)
+        self._alloc = min(_positive_int(initial_capacity, "initial_capacity"), self.capacity)
+        self._slot_row = np.full((self.n_tasks, self._alloc), -1, np.int64)
+        self._used = 0
+        self._set_arrays({k: np.zeros((1, *v.shape[2:]), v.dtype) for k, v in self._arrays().items()})
+
+    @property
+    def pooled_rows(self) -> int:
+        """Pool rows in use: the distinct ``(task, slot)`` pairs ever written."""
+        return self._used
+
+    @property
+    def nbytes(self) -> int:
+        return super().nbytes + int(self._slot_row.nbytes)
+
+    def _view(self, arr: np.ndarray) -> np.ndarray:
+        return arr
+
+    def _rows(self, task_ids: np.ndarray, slots: np.ndarray) -> np.ndarray:
+        return self._slot_row[task_ids, slots]
+
+    def _write_rows(self, task_ids: np.ndarray, slots: np.ndarray) -> np.ndarray:
+        rows = self._slot_row[task_ids, slots]
+        new = rows < 0
+        n_new = int(new.sum())
+        if n_new:
+            rows[new] = self._used + np.arange(n_new)
+            self._slot_row[task_ids[new], slots[new]] = rows[new]
+            self._used += n_new
+            self._grow_pool(self._used)
+        return rows
+
+    def _flat_index(self, task_ids: np.ndarray, slots: np.ndarray) -> tuple[np.ndarray, tuple[int, ...]]:
+        flat, shape = super()._flat_index(task_ids, slots)
+        if flat.size and flat.min() < 0:
+            raise ValueError("some of the requested slots were never written (a pooled buffer stores no zeros)")
+        return flat, shape
+
+    def _grow_pool(self, needed: int) -> None:
+        size = next(iter(self._data.values())).shape[0]
+        if needed <= size:
+            return
+        while size < needed:
+            size *= 2
+        grown = {}
+        for k, v in self._arrays().items():
+            g = np.zeros((size, *v.shape[1:]), v.dtype)
+            g[: v.shape[0]] = v
+            grown[k] = g
+        self._set_arrays(grown)
+
+    def _grow_slots(self, needed: int) -> None:
+        if needed <= self._alloc:
+            return
+        new_alloc = self._alloc
+        while new_alloc < needed:
+            new_alloc *= 2
+        new_alloc = min(new_alloc, self.capacity)
+        grown = np.full((self.n_tasks, new_alloc), -1, np.int64)
+        grown[:, : self._alloc] = self._slot_row
+        self._slot_row, self._alloc = grown, new_alloc
+
+    def state_dict(self) -> dict[str, np.ndarray | int]:
+        """As :meth:`TaskReplay.state_dict`, with the pool's used rows ``[rows, ...]`` and the map ``slot_row``."""
+        d = super().state_dict()
+        for k in self._arrays():
+            d[k] = np.asarray(d[k])[: self._used]
+        d["slot_row"] = self._slot_row.copy()
+        return d
+
+    def load_state_dict(self, d: dict[str, np.ndarray | int]) -> None:
+        """Restore from :meth:`state_dict` of a pooled buffer of the same configuration.
+
+        Raises:
+            ValueError: on a configuration mismatch, a dense :class:`TaskReplay` state, or ill-shaped entries.
+        """
+        if "slot_row" not in d:
+            raise ValueError("state_dict is a TaskReplay's (no 'slot_row'): a PooledTaskReplay loads its own kind")
+        self._check_state_config(d)
+        slot_row = np.array(d["slot_row"], dtype=np.int64, copy=True)
+        if slot_row.ndim != 2 or slot_row.shape[0] != self.n_tasks or not 1 <= slot_row.shape[1] <= self.capacity:
+            raise ValueError(f"state_dict['slot_row'] has shape {slot_row.shape}, expected ({self.n_tasks}, slots)")
+        used = int(np.asarray(d["obs"]).shape[0])
+        written = np.sort(slot_row[slot_row >= 0])
+        if slot_row.min() < -1 or not np.array_equal(written, np.arange(used)):
+            raise ValueError(f"state_dict['slot_row'] must map its written slots one to one onto the {used} rows")
+        log_alloc = np.asarray(d["log"]).shape[1]
+        if not 1 <= log_alloc <= self.capacity:
+            raise ValueError(f"state_dict log axis {log_alloc} must lie in [1, {self.capacity}]")
+        new = self._state_arrays(d, (used,))
+        self._set_arrays({k: v if used else np.zeros((1, *v.shape[1:]), v.dtype) for k, v in new.items()})
+        self._slot_row, self._alloc, self._used = slot_row, slot_row.shape[1], used
+        self._load_state_vectors(d, log_alloc)

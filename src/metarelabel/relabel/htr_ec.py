@@ -25,7 +25,7 @@ from typing import Any
 import numpy as np
 
 from metarelabel.config.schema import ConfigError, StrategyConfig, non_negative
-from metarelabel.data.replay import TaskReplay
+from metarelabel.data.replay import PooledTaskReplay
 from metarelabel.data.types import Episodes, MetaBatch
 from metarelabel.relabel.base import (
     Relabeler,
@@ -71,7 +71,8 @@ class EpisodeClustering(Relabeler):
     def __init__(self, cfg: StrategyConfig, ctx: StrategyContext) -> None:
         super().__init__(cfg, ctx)
         fam = self.ctx.family
-        self.buffers = TaskReplay(
+        # pooled: a few cells fill and most hold little, so memory follows the rows written (data/replay.py)
+        self.buffers = PooledTaskReplay(
             self.cfg.ec_max_cells,
             self.cfg.ec_buffer_size,
             fam.obs_dim,
