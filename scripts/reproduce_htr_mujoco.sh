@@ -59,7 +59,17 @@ for part in $PARTS; do
   done
   [[ ${#done_runs[@]} -gt 0 ]] || continue
   out=$OUT/htr-mujoco/$part
-  $MR report "${done_runs[@]}" -o "$out" --group-by "$G" > /dev/null
+  # only the strategy keys that some finished run has (report refuses a key no run has, e.g. EC's without htr-ec)
+  g=$($PY -c '
+import json, sys
+from metarelabel.config import flatten_dict
+have = set()
+for run in sys.argv[2:]:
+    with open(run + "/config.json") as f:
+        have |= set(flatten_dict(json.load(f)))
+print(",".join(k for k in sys.argv[1].split(",") if not k.startswith("relabel.") or k in have))
+' "$G" "${done_runs[@]}")
+  $MR report "${done_runs[@]}" -o "$out" --group-by "$g" > /dev/null
   for y in AverageReturn_all_test_tasks eval_test/success_last eval_test/success_any; do
     $MR plot "${done_runs[@]}" -o "$out/${y//\//_}.png" --y "$y" \
       --title "$family, $iters iterations (mean and 95% band over seeds)" > /dev/null
