@@ -531,6 +531,8 @@ class TaskReplay:
 
     def _view(self, arr: np.ndarray) -> np.ndarray:
         """A storage array as rows ``[n_tasks * alloc, ...]`` (a view), the axis :meth:`_rows` indexes."""
+        if not arr.flags.c_contiguous:  # reshape would copy, and writes through it would be lost
+            raise RuntimeError("TaskReplay storage arrays must be C-contiguous")
         return arr.reshape(self.n_tasks * self._alloc, *arr.shape[2:])
 
     def _rows(self, task_ids: np.ndarray, slots: np.ndarray) -> np.ndarray:
