@@ -25,11 +25,23 @@ PARTS = {
     "point-robot-dense": ("runs/drat/point-robot-dense", "Point-Robot-Params, dense, one goal (Fig. 3a)"),
     "hopper": ("runs/drat/hopper-params", "Hopper-Params (Fig. 3b)"),
     "reacher3d": ("runs/drat/reacher3d", "3-D reacher, goals and parameters, sparse (Fig. 2)"),
+    "reacher3d-r035": (
+        "runs/drat/reacher3d-r035",
+        "3-D reacher, goals and parameters, sparse, success radius 0.35 (Fig. 2)",
+    ),
 }
 CLAIMS = {
     "point-robot-dense": [("drat", "pearl"), ("drat", "ist"), ("drat", "mql")],
     "hopper": [("drat", "pearl"), ("drat", "ist")],
     "reacher3d": [("drat", "pearl"), ("pearl", "air"), ("drat", "air"), ("drat", "hfr"), ("drat", "mql")],
+    "reacher3d-r035": [
+        ("drat", "pearl"),
+        ("drat", "htr-ser"),
+        ("pearl", "air"),
+        ("htr-ser", "air"),
+        ("drat", "air"),
+        ("drat", "hfr"),
+    ],
 }
 
 
@@ -123,11 +135,12 @@ def _claim(stats: dict[str, tuple[float, float, float, int]], a: str, b: str) ->
     return f"{a} > {b}: {compare_claim(stats[a], stats[b])}; {a} {stats[a][0]:.3f} vs {b} {stats[b][0]:.3f}"
 
 
-def main() -> None:
+def main(argv: list[str] | None = None) -> None:
     p = argparse.ArgumentParser(description=__doc__)
     p.add_argument("--iters", default="preset", help="DRAT_ITERS of the runs ('preset': the presets' own)")
     p.add_argument("-o", "--output", type=Path, default=Path("docs/results/drat.md"))
-    args = p.parse_args()
+    p.add_argument("--parts", nargs="+", choices=list(PARTS), default=list(PARTS), help="parts on the page (all)")
+    args = p.parse_args(argv)
     out_dir = args.output.with_suffix("")
     out_dir.mkdir(parents=True, exist_ok=True)
     budget = (
@@ -141,7 +154,7 @@ def main() -> None:
         " comes from the runs listed under each table; a part that was not run is marked so.",
         "",
     ]
-    for part in PARTS:
+    for part in args.parts:
         root = budget_root(Path(PARTS[part][0]), None if args.iters == "preset" else int(args.iters))
         title = PARTS[part][1]
         lines += [f"## {title}", ""]

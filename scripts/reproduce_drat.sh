@@ -4,7 +4,10 @@
 # (Fig. 4) and value-error (Fig. 5) curves of one DRaT run.
 #
 #   DRAT_ITERS=N      meta-training iterations of every run (default: the presets' own, 40 / 60 / 60)
-#   DRAT_PARTS="..."  which sweeps to run (default "point-robot-dense hopper reacher3d")
+#   DRAT_PARTS="..."  which sweeps to run (default "point-robot-dense hopper reacher3d"; also reacher3d-r035, the
+#                     reacher with a 0.35 m success radius, where random exploration sometimes succeeds)
+#   DRAT_OUT=FILE     the page written, with the parts run (default docs/results/drat.md), e.g.
+#                     DRAT_PARTS=reacher3d-r035 DRAT_OUT=docs/results/drat-reacher.md
 #   DRAT_WORKERS=N    parallel runs (default 2)
 #   DRAT_THREADS=N    torch threads of each run (default: the sweep's choice; 1 when other work shares the cores)
 #   DRAT_ALGOS="..."  only these algorithms of each part's spec (default: all of them), e.g. without mql, whose
@@ -25,7 +28,8 @@ for part in $PARTS; do
     point-robot-dense) spec=drat_point_robot_dense ;;
     hopper) spec=drat_hopper ;;
     reacher3d) spec=drat_reacher3d ;;
-    *) echo "unknown part $part (point-robot-dense, hopper, reacher3d)" >&2; exit 2 ;;
+    reacher3d-r035) spec=drat_reacher3d_r035 ;;
+    *) echo "unknown part $part (point-robot-dense, hopper, reacher3d, reacher3d-r035)" >&2; exit 2 ;;
   esac
   src=examples/sweeps/$spec.toml
   if [[ -n "${DRAT_ITERS:-}${DRAT_THREADS:-}${DRAT_ALGOS:-}" ]]; then  # fewer iterations (own root), threads, algos
@@ -42,4 +46,5 @@ for part in $PARTS; do
   fi
   /usr/bin/time -f "$spec: %e s wall" nice .venv/bin/metarelabel sweep "$src" --workers "$WORKERS"
 done
-$PY scripts/drat_results.py --iters "${DRAT_ITERS:-preset}" -o docs/results/drat.md  # every part with runs
+# the parts run, on DRAT_OUT (default docs/results/drat.md)
+$PY scripts/drat_results.py --iters "${DRAT_ITERS:-preset}" -o "${DRAT_OUT:-docs/results/drat.md}" --parts $PARTS

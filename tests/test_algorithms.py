@@ -5,6 +5,7 @@ alone, collection stores what importance weighting needs, optional batch fields 
 from __future__ import annotations
 
 import importlib
+from dataclasses import replace
 
 import numpy as np
 import pytest
@@ -51,6 +52,8 @@ def test_family_capabilities_are_checked_before_any_work(algo, capsys, monkeypat
     assert a.requires or not lacking
     if "hindsight_task" in a.requires:
         assert "point-robot-params" in lacking  # its dynamics vary: a reached state names no task
+    if "hindsight_goal" in a.requires:  # but it names a goal, under the dynamics the episode had
+        assert "hopper-params" in lacking and "point-robot-params" not in lacking
     started = []
     monkeypatch.setattr(train_mod, "Trainer", lambda *a, **k: started.append(1))
     for family in lacking:
@@ -99,6 +102,25 @@ def test_strategy_reads_but_never_writes_agent_or_buffers(algo):
     fresh = tiny_trainer(algo).relabeler
     fresh.load_state_dict(tr.relabeler.state_dict())
     assert type(fresh.state_dict()) is dict
+
+
+def test_htr_ser_trains_on_a_goal_and_dynamics_family_under_each_slots_own_dynamics():
+    """point-robot-params (goal and mass/damping): collected episodes are relabelled to the position they reached
+    and keep the dynamics exponents of the task that collected them; a train step on that batch is finite."""
+    tr = tiny_trainer("htr-ser", "point-robot-params")
+    tr.relabeler.cfg = replace(tr.relabeler.cfg, k=1.0)
+    tr.collect_iteration()
+    ids = np.arange(4)
+    batch, _ = tr.relabeler.sample(ids, np.random.default_rng(0), iteration=0)
+    assert batch.relabeled.all()
+    np.testing.assert_array_equal(batch.tasks[:, 2:], tr.split.train[ids, 2:])
+    assert not np.allclose(batch.tasks[:, :2], tr.split.train[ids, :2])
+    # every reward is the family's under the hindsight task (goal reached, own dynamics)
+    for part, kind in ((batch.rl, tr.cfg.reward.rl), (batch.context, tr.cfg.reward.context)):
+        want = tr.family.reward(batch.tasks[:, None], part.obs, part.action, part.next_obs, kind)
+        np.testing.assert_allclose(part.reward, want, atol=1e-6)
+    losses = tr.train_steps(2)
+    assert losses and all(np.isfinite(v) for v in losses.values())
 
 
 @pytest.mark.parametrize("algo", NAMES)

@@ -181,6 +181,34 @@ def check_capabilities(fam: TaskFamily, r: Rollout) -> None:
     else:
         with pytest.raises(NotImplementedError):
             fam.hindsight_task(obs, a, nxt)
+    # hindsight_goal: implied by hindsight_task (then it is that task); otherwise the goal moves to what the transition
+    # reached, the rest of its own task stays, and no task of the same dynamics scores higher on it
+    if "hindsight_task" in caps:
+        assert "hindsight_goal" in caps
+    if "hindsight_goal" in caps:
+        goal = fam.hindsight_goal(tasks, obs, a, nxt)
+        assert goal.shape == (len(obs), fam.task_dim) and goal.dtype == np.float64
+        if "hindsight_task" in caps:
+            np.testing.assert_array_equal(goal, fam.hindsight_task(obs, a, nxt))
+        else:
+            k = fam.goal_dim
+            np.testing.assert_array_equal(goal[:, k:], tasks[:, k:])
+            assert fam.success(goal, obs, a, nxt).all()
+            others = fam.sample_tasks(np.random.default_rng(1)).train[:5]
+            same_dynamics = np.concatenate(
+                [
+                    np.broadcast_to(others[:, None, :k], (len(others), len(obs), k)),
+                    np.broadcast_to(tasks[None, :, k:], (len(others), *tasks[:, k:].shape)),
+                ],
+                axis=-1,
+            )
+            for kind in fam.reward_kinds:
+                best = fam.reward(goal, obs, a, nxt, kind)
+                rest = fam.reward(same_dynamics, obs[None], a[None], nxt[None], kind)
+                assert (best[None] >= rest).all(), f"a goal scores higher than the hindsight goal ({kind})"
+    else:
+        with pytest.raises(NotImplementedError):
+            fam.hindsight_goal(tasks, obs, a, nxt)
     # termination_fn: the pure function is the env's own termination, step by step
     if "termination_fn" in caps:
         for o, act, res in r.steps:
@@ -363,7 +391,7 @@ def test_registered_gymnasium_id(env_id: str) -> None:
 
 
 def test_capability_names() -> None:
-    assert set(CAPABILITIES) == {"hindsight_task", "termination_fn", "reward_fn"}
+    assert set(CAPABILITIES) == {"hindsight_task", "hindsight_goal", "termination_fn", "reward_fn"}
     assert TaskFamily.capabilities == frozenset({"reward_fn"})
 
 

@@ -77,7 +77,7 @@ def test_a_family_without_pure_reward_is_refused_by_every_relabelling_algorithm(
     register_family("pendulum-g", with_reward, replace=True)
     with pytest.raises(ConfigError) as e:
         validate(make_config("pendulum-g", algo="htr-ser"))
-    assert "hindsight_task" in str(e.value) and "reward_fn" not in str(e.value)
+    assert "hindsight_goal" in str(e.value) and "reward_fn" not in str(e.value)
 
 
 @pytest.mark.parametrize("source", ["list", "callback"])

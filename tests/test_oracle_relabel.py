@@ -10,6 +10,7 @@ import torch
 from metarelabel.data.replay import TaskReplay
 from metarelabel.data.types import Episodes, Transitions
 from metarelabel.envs.point_robot import PointRobot
+from metarelabel.envs.rand_params import PointRobotParams
 from metarelabel.relabel import ECConfig, EpisodeClustering, SERConfig, SingleEpisodeRelabeling, StrategyContext
 from metarelabel.relabel.base import relabel_rewards, replace_slots
 
@@ -118,6 +119,67 @@ def test_ser_hindsight_task_is_the_final_next_obs_and_every_reward_is_recomputed
         # the step into the hindsight goal (reward 1) and the one before it (0.4 / 0.2 away: reward 0) differ
         # although that step's obs is the same point: reward is a function of next_obs
     assert np.isclose(batch.rl.reward, 1.0).any()
+
+
+def test_ser_on_a_goal_and_dynamics_family_moves_the_goal_and_keeps_each_slots_dynamics():
+    """point-robot-params: task [g_x, g_y, u_m, u_d]. The hindsight task is the final position with the slot's own
+    exponents (the episode was collected under them); rewards are recomputed under that goal by hand."""
+    fam = PointRobotParams(success_radius=0.2)
+    train = np.array([[1.0, 0.0, 0.7, -0.3], [0.0, 1.0, -0.9, 0.4]])
+    rl = TaskReplay(2, 100, 4, 2, fam.reward_kinds)
+    # positions, velocities arbitrary (the reward reads p' only): task 0 ends at (0.5, 0.25), task 1 at (-0.1, 0.3)
+    paths = [
+        np.array([[0, 0, 0, 0], [0.2, 0.1, 0.2, 0.1], [0.5, 0.25, 0.3, 0.15]], np.float32),
+        np.array([[0, 0, 0, 0], [0.1, 0.1, 0.1, 0.1], [0.0, 0.35, -0.1, 0.25], [-0.1, 0.3, -0.1, -0.05]], np.float32),
+    ]
+    horizon = 3
+    obs = np.zeros((2, horizon, 4), np.float32)
+    nxt = np.zeros_like(obs)
+    valid = np.zeros((2, horizon), bool)
+    for i, q in enumerate(paths):
+        k = len(q) - 1
+        obs[i, :k], nxt[i, :k], valid[i, :k] = q[:-1], q[1:], True
+    act = np.zeros((2, horizon, 2), np.float32)
+    z = np.zeros((2, horizon), bool)
+    tasks = train[:, None, :]
+    rl.add(
+        np.array([0, 1]),
+        Episodes(
+            obs=obs,
+            action=act,
+            pre_tanh=act.copy(),
+            rewards={k: fam.reward(tasks, obs, act, nxt, k) * valid for k in fam.reward_kinds},
+            next_obs=nxt,
+            terminated=z,
+            truncated=z.copy(),
+            log_prob=np.zeros((2, horizon), np.float32),
+            success=fam.success(tasks, obs, act, nxt) & valid,
+            valid=valid,
+        ),
+    )
+    ctx = StrategyContext(
+        **{
+            **ctx_of(rl, seed=2, batch=30, context=10).__dict__,
+            "family": fam,
+            "train_tasks": train,
+            "reward_fn": fam.reward,
+        }
+    )
+    batch, info = SingleEpisodeRelabeling(SERConfig(k=1.0), ctx).sample(
+        np.array([1, 0, 0]), np.random.default_rng(5), 0
+    )
+    want = np.array([[-0.1, 0.3, -0.9, 0.4], [0.5, 0.25, 0.7, -0.3], [0.5, 0.25, 0.7, -0.3]])
+    np.testing.assert_allclose(batch.tasks, want, atol=1e-6)
+    assert batch.relabeled.all()
+    for i in range(3):
+        pos = batch.rl.next_obs[i, :, :2].astype(np.float64)
+        np.testing.assert_allclose(batch.rl.reward[i], sparse(pos, want[i, :2]), atol=1e-6)
+        cpos = batch.context.next_obs[i, :, :2].astype(np.float64)
+        np.testing.assert_allclose(batch.context.reward[i], -np.linalg.norm(cpos - want[i, :2], axis=-1), atol=1e-6)
+    assert np.isclose(batch.rl.reward, 1.0).any()  # the step into the hindsight goal pays in full
+    # HTR's Fig. 10 distance is the goal's, not the norm of goal and dynamics exponents together
+    goal_norms = [np.hypot(-0.1, 0.3), np.hypot(0.5, 0.25), np.hypot(0.5, 0.25)]
+    assert info["relabel/task_distance"] == pytest.approx(np.mean(goal_norms), abs=1e-6)
 
 
 def test_ec_relabels_valid_steps_under_the_cell_centre_from_the_last_valid_transition():

@@ -8,8 +8,10 @@ import sys
 from pathlib import Path
 from types import SimpleNamespace
 
+import numpy as np
 import pytest
 
+from metarelabel.envs import make_family
 from metarelabel.train import train
 from tests.test_config_cli import tiny_config
 
@@ -136,6 +138,18 @@ def test_drat_results_table_reads_each_algorithms_runs(tiny_runs, tmp_path):
     assert n == 2 and mean == pytest.approx(sum(ret) / 2) and lo <= mean <= hi
     assert "drat" not in stats and any("Unfinished" in line and "drat" in line for line in lines)
     assert (out / "dense_test_return.png").is_file()
+
+
+def test_drat_results_writes_only_the_parts_asked_for(tmp_path, monkeypatch, capsys):
+    mod = _script("drat_results")
+    monkeypatch.chdir(tmp_path)  # no runs here: every part asked for is "Not run"
+    mod.main(["--parts", "reacher3d-r035", "-o", str(tmp_path / "page.md")])
+    page = (tmp_path / "page.md").read_text()
+    assert "success radius 0.35" in page and "Not run (`runs/drat/reacher3d-r035` does not exist)" in page
+    assert "Hopper-Params" not in page and "Point-Robot-Params" not in page
+    with pytest.raises(SystemExit):
+        mod.main(["--parts", "no-such-part"])
+    assert set(mod.CLAIMS) == set(mod.PARTS)
 
 
 def _fake_run(run: Path, iters: int, last: float, any_: float, ret: float) -> None:
@@ -265,3 +279,21 @@ def test_probe_drat_hopper_table_by_hand(tmp_path, monkeypatch):
         "relabel.rho_d_max=1",
     ]
     assert cmd[cmd.index("--run-dir") + 1] == str(tmp_path / "drat-heads-s0")
+
+
+def test_probe_random_exploration_shares_by_hand(capsys):
+    """point-robot (goals at distance 1, at most 0.1 * sqrt(2) per step): a radius of 3 is met by the first step of
+    every episode, one of 1e-6 by none; the shares grow with the radius; no episode gets closer than the 20 steps
+    can carry it (1 - 20 * 0.1 * sqrt(2) < 0, so only >= 0 is checked) nor further than 1 + 0.1 * sqrt(2)."""
+    _script("probe_random_exploration").main(
+        ["--family", "point-robot", "--radii", "1e-6", "0.2", "0.5", "3", "--episodes", "2"]
+    )
+    res = json.loads(capsys.readouterr().out)
+    shares = [res["radii"][k] for k in ("1e-06", "0.2", "0.5", "3.0")]
+    assert shares[0] == 0.0 and shares[-1] == 1.0
+    assert shares == sorted(shares)
+    assert res["n_episodes"] == 2 * len(make_family("point-robot").sample_tasks(np.random.default_rng(0)).train)
+    q = res["closest_distance_quantiles_0_10_50_90"]
+    assert 0.0 <= q[0] <= q[-1] <= 1.0 + 0.1 * 2**0.5 + 1e-9
+    with pytest.raises(SystemExit):
+        _script("probe_random_exploration").main(["--family", "point-robot", "--radii", "0"])

@@ -156,7 +156,13 @@ def test_a_sections_own_check_is_prefixed_with_the_section():
 
 def test_the_family_must_offer_what_the_algorithm_needs():
     cfg = base("hopper-params", algo="htr-ser")
-    refused(cfg, r"^algo htr-ser needs what family hopper-params does not provide: hindsight_task \(")
+    refused(cfg, r"^algo htr-ser needs what family hopper-params does not provide: hindsight_goal \(")
+    refused(
+        base("hopper-params", algo="htr-ec"), r"^algo htr-ec needs .* hopper-params does not provide: hindsight_task \("
+    )
+    # a goal-and-dynamics family names a hindsight goal (SER) but no hindsight task (EC clusters whole tasks)
+    validate(base("point-robot-params", algo="htr-ser"))
+    refused(base("point-robot-params", algo="htr-ec"), r"^algo htr-ec needs .*: hindsight_task \(")
 
 
 @pytest.mark.parametrize("consumer", ["rl", "context", "eval"])
@@ -224,7 +230,7 @@ def test_every_missing_capability_and_every_reward_kind_is_named(monkeypatch):
     family = V._check_family(base())
     bare = type("Bare", (), {"capabilities": frozenset(), "reward_kinds": family.reward_kinds})()
     monkeypatch.setattr(V, "_check_family", lambda cfg: bare)
-    both = r"^algo htr-ser needs what family point-robot does not provide: hindsight_task \(.*\); reward_fn \("
+    both = r"^algo htr-ser needs what family point-robot does not provide: hindsight_goal \(.*\); reward_fn \("
     refused(base(algo="htr-ser"), both)
     monkeypatch.undo()
     refused(section(base(), "reward", rl="shaped"), r"^reward\.rl='shaped': point-robot has dense, sparse reward$")

@@ -36,7 +36,13 @@ from metarelabel.envs.helpers import (
     task_count,
     wrap_angle,
 )
-from metarelabel.envs.mixins import NegatedJointsMixin, RandParamsMixin, SustainedSuccessMixin, negated_joint_masks
+from metarelabel.envs.mixins import (
+    HindsightGoalMixin,
+    NegatedJointsMixin,
+    RandParamsMixin,
+    SustainedSuccessMixin,
+    negated_joint_masks,
+)
 from metarelabel.envs.mujoco_base import HealthyTerminationMixin, MujocoFamily
 
 if TYPE_CHECKING:
@@ -344,7 +350,7 @@ class AntGoalSemicircle(_AntGoalBase):
 # --------------------------------------------------------------------------------------------- goal + params
 
 
-class AntGoalParamsSparse(RandParamsMixin, AntGoalSemicircle):
+class AntGoalParamsSparse(HindsightGoalMixin, RandParamsMixin, AntGoalSemicircle):
     """DRaT's ``Ant-Goal-Params-Sparse``: :class:`AntGoalSemicircle` (goal at radius 2 on the upper semicircle, HTR's
     sparse reward ``1 - d`` inside ``success_radius`` plus control, contact and survive terms) under randomised
     dynamics (:class:`~metarelabel.envs.mixins.RandParamsMixin`).
@@ -354,11 +360,13 @@ class AntGoalParamsSparse(RandParamsMixin, AntGoalSemicircle):
     torso sphere and never touch the floor, so their friction is not randomised), ``u ~ U(-L, L)``.
     ``log_scale_limit`` defaults to 1 [decision]: DRaT gives none; 1 is rand_param_envs' default (its PR2), milder
     than Hopper/Walker's 3 so that the sparse goal stays reachable (not measured). Rewards
-    ``sparse`` (the family's) and ``dense`` (``-d`` plus the same terms) on the goal part. No hindsight task.
+    ``sparse`` (the family's) and ``dense`` (``-d`` plus the same terms) on the goal part. No hindsight task; the
+    hindsight goal is the torso position reached, with the task's own dynamics.
     """
 
     name: ClassVar[str] = "ant-goal-params-sparse"
-    capabilities: ClassVar[frozenset[str]] = frozenset({"reward_fn", "termination_fn"})
+    capabilities: ClassVar[frozenset[str]] = frozenset({"reward_fn", "termination_fn", "hindsight_goal"})
+    goal_dim: ClassVar[int] = 2
     n_params: ClassVar[int] = 70
     param_offset: ClassVar[int] = 2
     frictionless_geoms: ClassVar[tuple[str, ...]] = ("aux_1_geom", "aux_2_geom", "aux_3_geom", "aux_4_geom")
@@ -375,6 +383,10 @@ class AntGoalParamsSparse(RandParamsMixin, AntGoalSemicircle):
         """
         super().__init__(**params)
         self.log_scale_limit = check_finite(log_scale_limit, "log_scale_limit", non_negative=True)
+
+    def achieved_goal(self, next_obs: np.ndarray) -> np.ndarray:
+        """``[..., 2]`` float64: the torso position reached (the hindsight goal; the dynamics stay the task's)."""
+        return self.torso_xy(next_obs)
 
     def distance(self, tasks: np.ndarray, next_obs: np.ndarray) -> np.ndarray:
         """``[...]`` float64 distance of the torso to the task's goal (``tasks[..., :2]``) after the step."""

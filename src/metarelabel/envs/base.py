@@ -9,6 +9,8 @@ relabeling strategy needs from an environment goes through this interface:
 * :meth:`TaskFamily.reward` is the reward as a *pure*, vectorised function of ``(task, obs, action, next_obs)``.
   The batched env's ``step`` calls this very function, so relabeling never needs an env instance;
 * :meth:`TaskFamily.hindsight_task` maps an achieved transition to the task it solved (for hindsight relabeling);
+  :meth:`TaskFamily.hindsight_goal` does the same given the task the transition was collected under, which is all a
+  family whose tasks also vary the dynamics can do (the goal changes, the dynamics stay the transition's own);
 * :meth:`TaskFamily.success` says whether a transition is inside the task's success region;
 * :meth:`TaskFamily.episode_success` says whether an episode solved its task, from its per-step successes;
 * :meth:`TaskFamily.terminated` is the env's termination as a pure function of the transition, where one exists.
@@ -16,7 +18,9 @@ relabeling strategy needs from an environment goes through this interface:
 What a family really provides beyond the abstract methods is declared in :attr:`TaskFamily.capabilities`, a subset
 of :data:`CAPABILITIES` (``tests/test_family_contract.py`` checks every declaration of every registered family):
 a family without ``"hindsight_task"`` raises ``NotImplementedError`` from :meth:`~TaskFamily.hindsight_task`, one
-without ``"termination_fn"`` from :meth:`~TaskFamily.terminated`.
+without ``"hindsight_goal"`` from :meth:`~TaskFamily.hindsight_goal`, one without ``"termination_fn"`` from
+:meth:`~TaskFamily.terminated`. Declaring ``"hindsight_task"`` implies ``"hindsight_goal"`` (the whole task is the
+goal; :meth:`TaskFamily.__init_subclass__` adds it).
 
 Tasks are plain ``float64`` arrays ``[n, task_dim]``; observations and actions are ``float32`` arrays. Actions are
 always normalised to ``[-1, 1]`` per dimension; the env scales them to its physical range.
@@ -36,6 +40,10 @@ REWARD_KINDS: tuple[str, ...] = ("dense", "sparse")
 
 CAPABILITIES: dict[str, str] = {
     "hindsight_task": "``hindsight_task`` maps an achieved transition to the task it solved",
+    "hindsight_goal": (
+        "``hindsight_goal`` maps an achieved transition and the task it was collected under to the task with the goal "
+        "it reached and the rest (the dynamics) unchanged"
+    ),
     "termination_fn": "a pure ``terminated(tasks, obs, action, next_obs)`` that equals the env's own termination",
     "reward_fn": "the pure ``reward`` function; every family has it",
 }
@@ -119,6 +127,12 @@ class TaskFamily(ABC):
     capabilities: ClassVar[frozenset[str]] = frozenset({"reward_fn"})
     """What the family really provides, a subset of :data:`CAPABILITIES` (``"reward_fn"`` always)."""
 
+    def __init_subclass__(cls, **kwargs: object) -> None:
+        """A family that declares ``"hindsight_task"`` also has ``"hindsight_goal"`` (the default implementation)."""
+        super().__init_subclass__(**kwargs)
+        if "hindsight_task" in cls.capabilities:
+            cls.capabilities = cls.capabilities | {"hindsight_goal"}
+
     @abstractmethod
     def sample_tasks(
         self, rng: np.random.Generator, n_train: int | None = None, n_test: int | None = None
@@ -181,6 +195,26 @@ class TaskFamily(ABC):
         Raises:
             NotImplementedError: if the family does not declare the ``"hindsight_task"`` capability.
         """
+
+    def hindsight_goal(
+        self, tasks: np.ndarray, obs: np.ndarray, action: np.ndarray, next_obs: np.ndarray
+    ) -> np.ndarray:
+        """``[..., task_dim]``: ``tasks`` (each transition's own task) with the goal replaced by the one it reached.
+
+        What hindsight relabeling may change when the tasks also vary the dynamics: the transition happened under its
+        own task's dynamics, so a relabelled task keeps them and only its goal moves to what was achieved (DRaT's HTR
+        baseline, REFERENCE Part B §2.4). The default, for a family with :meth:`hindsight_task`, is that task (the
+        whole task is the goal; ``tasks`` only sets the broadcast shape).
+        :class:`~metarelabel.envs.mixins.HindsightGoalMixin` implements it for goal-and-dynamics families.
+
+        Raises:
+            NotImplementedError: if the family does not declare the ``"hindsight_goal"`` capability.
+        """
+        if "hindsight_task" not in self.capabilities:
+            raise NotImplementedError(f"{self.name} has no hindsight goal: no reached state names its tasks' goals")
+        hind = self.hindsight_task(obs, action, next_obs)
+        lead = np.broadcast_shapes(np.shape(tasks)[:-1], hind.shape[:-1])
+        return np.broadcast_to(hind, (*lead, self.task_dim)).copy()
 
     def terminated(self, tasks: np.ndarray, obs: np.ndarray, action: np.ndarray, next_obs: np.ndarray) -> np.ndarray:
         """``[...]`` bool: whether each transition ends in a terminal state, exactly as the env's ``step`` reports it.

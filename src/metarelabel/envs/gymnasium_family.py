@@ -127,7 +127,7 @@ class GymTaskFamily(TaskFamily):
         )
         caps = {"reward_fn"} if reward_fn else set()
         caps |= {"termination_fn"} if terminated_fn else set()
-        caps |= {"hindsight_task"} if hindsight_fn else set()
+        caps |= {"hindsight_task", "hindsight_goal"} if hindsight_fn else set()
         self.capabilities = frozenset(caps)  # type: ignore[misc]  # per instance: what the callbacks provide
 
     @classmethod

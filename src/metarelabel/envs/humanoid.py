@@ -33,7 +33,7 @@ from metarelabel.envs.helpers import (
     task_count,
     wrap_angle,
 )
-from metarelabel.envs.mixins import RandParamsMixin, SustainedSuccessMixin
+from metarelabel.envs.mixins import HindsightGoalMixin, RandParamsMixin, SustainedSuccessMixin
 from metarelabel.envs.mujoco_base import HealthyTerminationMixin, MujocoFamily
 
 if TYPE_CHECKING:
@@ -186,7 +186,7 @@ class HumanoidDir(SustainedSuccessMixin, HealthyTerminationMixin, MujocoFamily):
 # --------------------------------------------------------------------------------------------- goal + params
 
 
-class HumanoidGoalParamsSparse(RandParamsMixin, HumanoidDir):
+class HumanoidGoalParamsSparse(HindsightGoalMixin, RandParamsMixin, HumanoidDir):
     """DRaT's ``Humanoid-Goal-Params-Sparse``: the humanoid walks to a goal on the upper semicircle under randomised
     dynamics (REFERENCE Part B §2.4: "goals on a semicircle"; the sparse structure of the ant's, "with radius and
     threshold to be tuned so that random exploration rarely succeeds").
@@ -213,11 +213,12 @@ class HumanoidGoalParamsSparse(RandParamsMixin, HumanoidDir):
       sliding friction 1 and MuJoCo takes the larger of the two geoms' coefficients, so a multiplier below 1 would
       have no effect. Task ``[g_x, g_y, u (69)]``.
     * 100 train / 30 test tasks (as ``humanoid-dir`` and ``ant-goal-params-sparse``). No hindsight task (the task
-      includes dynamics).
+      includes dynamics); the hindsight goal is the centre of mass reached, with the task's own dynamics.
     """
 
     name: ClassVar[str] = "humanoid-goal-params-sparse"
-    capabilities: ClassVar[frozenset[str]] = frozenset({"reward_fn", "termination_fn"})
+    capabilities: ClassVar[frozenset[str]] = frozenset({"reward_fn", "termination_fn", "hindsight_goal"})
+    goal_dim: ClassVar[int] = 2
     rand_fields: ClassVar[tuple[str, ...]] = ("body_mass", "body_inertia", "dof_damping")
     n_params: ClassVar[int] = 69
     param_offset: ClassVar[int] = 2
@@ -282,6 +283,10 @@ class HumanoidGoalParamsSparse(RandParamsMixin, HumanoidDir):
     def com_xy(self, obs: np.ndarray) -> np.ndarray:
         """``[..., 2]`` float64 planar centre of mass."""
         return last_dim(obs, self.obs_dim, "obs")[..., _COM].astype(np.float64)
+
+    def achieved_goal(self, next_obs: np.ndarray) -> np.ndarray:
+        """``[..., 2]`` float64: the centre of mass reached (the hindsight goal; the dynamics stay the task's)."""
+        return self.com_xy(next_obs)
 
     def distance(self, tasks: np.ndarray, next_obs: np.ndarray) -> np.ndarray:
         """``[...]`` float64 distance of the centre of mass to the goal (``tasks[..., :2]``) after the step."""

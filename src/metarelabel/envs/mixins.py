@@ -8,6 +8,10 @@ here, in :mod:`~metarelabel.envs.mujoco_base` or in :mod:`~metarelabel.envs.help
 episode succeeds when its per-step success held on at least ``success_fraction`` of the second half's steps, not
 when one step entered the success region (see ``docs/envs.md``, "What success means").
 
+**Hindsight goals** (:class:`HindsightGoalMixin`; the goal-and-dynamics families): the task's first ``goal_dim``
+coordinates are a goal that a reached state names, the rest are dynamics parameters that it does not. Relabelling
+moves the goal to the one reached and keeps the transition's own dynamics.
+
 **Negated joints** (:class:`NegatedJointsMixin`, :func:`negated_joint_masks`; ``cheetah-negated-joints``,
 ``ant-negated-joints``): a task is a fixed sign mask over the actuators, applied to the controls.
 
@@ -41,7 +45,7 @@ the new parameters. Models are cached per task by :class:`~metarelabel.envs.mujo
 Users: ``hopper-params``, ``walker2d-params`` (:mod:`~metarelabel.envs.rand_params`), ``ant-goal-params-sparse``
 (:mod:`~metarelabel.envs.ant`), ``reacher3d-goal-params`` (:mod:`~metarelabel.envs.reacher3d`) and
 ``humanoid-goal-params-sparse`` (:mod:`~metarelabel.envs.humanoid`). None of them has a hindsight task: a transition
-does not reveal the dynamics parameters that produced it.
+does not reveal the dynamics parameters that produced it. The goal families among them have a hindsight goal.
 """
 
 from __future__ import annotations
@@ -62,6 +66,7 @@ if TYPE_CHECKING:
 __all__ = [
     "RAND_PARAM_BASES",
     "NegatedJointsMixin",
+    "HindsightGoalMixin",
     "ParamBlock",
     "RandParamsMixin",
     "SustainedSuccessMixin",
@@ -88,6 +93,35 @@ class SustainedSuccessMixin(TaskFamily):
     def episode_success(self, step_success: np.ndarray, valid: np.ndarray) -> np.ndarray:
         """``[n]`` bool: the per-step success held on at least ``success_fraction`` of the second half's steps."""
         return sustained_success(step_success, valid, self.success_fraction)
+
+
+# ------------------------------------------------------------------------------------------------ hindsight goals
+
+
+class HindsightGoalMixin(TaskFamily):
+    """Tasks ``[goal (goal_dim), dynamics ...]``: :meth:`hindsight_goal` keeps the dynamics, moves the goal.
+
+    A family sets :attr:`goal_dim`, implements :meth:`achieved_goal` (the point its ``distance`` measures from the
+    goal) and declares ``"hindsight_goal"`` in its capabilities.
+    """
+
+    goal_dim: ClassVar[int]
+    """How many leading task coordinates are the goal."""
+
+    def achieved_goal(self, next_obs: np.ndarray) -> np.ndarray:
+        """``[..., goal_dim]`` float64: the goal a transition ending in ``next_obs`` reaches exactly."""
+        raise NotImplementedError
+
+    def hindsight_goal(
+        self, tasks: np.ndarray, obs: np.ndarray, action: np.ndarray, next_obs: np.ndarray
+    ) -> np.ndarray:
+        """``[..., task_dim]`` float64: ``tasks`` with ``[..., :goal_dim]`` set to :meth:`achieved_goal`."""
+        tasks = last_dim(tasks, self.task_dim, "tasks").astype(np.float64)
+        goal = self.achieved_goal(next_obs)
+        lead = np.broadcast_shapes(tasks.shape[:-1], goal.shape[:-1])
+        out = np.broadcast_to(tasks, (*lead, self.task_dim)).copy()
+        out[..., : self.goal_dim] = goal
+        return out
 
 
 # --------------------------------------------------------------------------------------------- negated joints

@@ -20,7 +20,7 @@ from typing import TYPE_CHECKING, ClassVar, Literal
 
 import numpy as np
 
-from metarelabel.envs.base import BatchedEnv, StepResult, TaskFamily, TaskSplit
+from metarelabel.envs.base import BatchedEnv, StepResult, TaskSplit
 from metarelabel.envs.helpers import (
     DYNAMICS_NO_HINDSIGHT,
     check_bool,
@@ -32,7 +32,7 @@ from metarelabel.envs.helpers import (
     never_terminates,
     task_count,
 )
-from metarelabel.envs.mixins import RandParamsMixin, SustainedSuccessMixin
+from metarelabel.envs.mixins import HindsightGoalMixin, RandParamsMixin, SustainedSuccessMixin
 from metarelabel.envs.mujoco_base import HealthyTerminationMixin
 
 if TYPE_CHECKING:
@@ -197,7 +197,7 @@ class Walker2dParams(_PlanarParams):
 _PR_PARAM_BASES = (1.5, 1.3)  # mass, damping: rand_param_envs' bases of body_mass and dof_damping
 
 
-class PointRobotParams(TaskFamily):
+class PointRobotParams(HindsightGoalMixin):
     """DRaT's ``Point-Robot-Params``: a 2-D point robot with inertia whose mass and damping vary per task.
 
     REFERENCE Part B §2.4 leaves the robot open ("a MuJoCo point mass ... or a PEARL point robot with a random
@@ -211,11 +211,13 @@ class PointRobotParams(TaskFamily):
     at ``fixed_goal`` (REFERENCE's "dense -distance to a fixed goal" reading). ``u ~ U(-L, L)``, ``L = 1`` by
     default (PR2's limit; with 3 heavy, strongly damped robots cannot reach the goal in 20 steps). Rewards on the new
     position, ``d = ||p' - g||``: ``sparse`` ``1 - d`` if ``d <= success_radius`` else 0 (HTR), ``dense`` ``-d``.
-    Starts at rest at the origin; never terminates; horizon 20. No hindsight task.
+    Starts at rest at the origin; never terminates; horizon 20. No hindsight task; the hindsight goal is the position
+    reached, with the task's own mass and damping.
     """
 
     name: ClassVar[str] = "point-robot-params"
-    capabilities: ClassVar[frozenset[str]] = frozenset({"reward_fn", "termination_fn"})
+    capabilities: ClassVar[frozenset[str]] = frozenset({"reward_fn", "termination_fn", "hindsight_goal"})
+    goal_dim: ClassVar[int] = 2
     obs_dim: int = 4
     action_dim: int = 2
     task_dim: int = 4
@@ -277,6 +279,10 @@ class PointRobotParams(TaskFamily):
         u = rng.uniform(-self.log_scale_limit, self.log_scale_limit, size=(n, 2))
         tasks = np.concatenate([goals, u], axis=1)
         return TaskSplit(train=tasks[:n_tr].copy(), test=tasks[n_tr:].copy())
+
+    def achieved_goal(self, next_obs: np.ndarray) -> np.ndarray:
+        """``[..., 2]`` float64: the position reached, ``p'`` (the hindsight goal; mass and damping stay the task's)."""
+        return last_dim(next_obs, 4, "next_obs", np.float64)[..., :2]
 
     def distance(self, tasks: np.ndarray, next_obs: np.ndarray) -> np.ndarray:
         """``[...]`` float64 ``||p' - g||``."""

@@ -27,7 +27,9 @@ our own MJCF (:data:`REACHER3D_XML`). Every choice the paper leaves open is mark
 * **Horizon** 200 steps (4 s; PEARL's default, DRaT uses PEARL's settings); 100 / 30 tasks (as
   ``ant-goal-params-sparse``) [decisions].
 
-No hindsight task: the task includes dynamics parameters (as every randomised-dynamics family).
+No hindsight task: the task includes dynamics parameters (as every randomised-dynamics family). A hindsight goal
+(:class:`~metarelabel.envs.mixins.HindsightGoalMixin`): the fingertip position reached, with the task's own dynamics
+(what HTR relabels here, DRaT's baseline).
 """
 
 from __future__ import annotations
@@ -38,7 +40,7 @@ import numpy as np
 
 from metarelabel.envs.base import TaskSplit
 from metarelabel.envs.helpers import check_finite, check_positive_int, goal_reward, last_dim, task_count
-from metarelabel.envs.mixins import RandParamsMixin
+from metarelabel.envs.mixins import HindsightGoalMixin, RandParamsMixin
 
 if TYPE_CHECKING:
     import mujoco
@@ -83,14 +85,14 @@ GOAL_HIGH = (0.5, 0.4, 1.5)
 """Corners of the goal box (rand_param_envs' PR2 reach task)."""
 
 
-class Reacher3DGoalParams(RandParamsMixin):
+class Reacher3DGoalParams(HindsightGoalMixin, RandParamsMixin):
     """Reach a 3-D goal with the fingertip of a 4-joint arm whose masses, inertias and dampings vary per task.
 
     See the module docstring for the arm, the task ``[g (3), u (13)]``, observation and rewards.
     """
 
     name: ClassVar[str] = "reacher3d-goal-params"
-    capabilities: ClassVar[frozenset[str]] = frozenset({"reward_fn", "termination_fn"})
+    capabilities: ClassVar[frozenset[str]] = frozenset({"reward_fn", "termination_fn", "hindsight_goal"})
     xml: ClassVar[str] = "<REACHER3D_XML>"
     xml_string: ClassVar[str] = REACHER3D_XML
     frame_skip: ClassVar[int] = 2
@@ -98,6 +100,7 @@ class Reacher3DGoalParams(RandParamsMixin):
     rand_fields: ClassVar[tuple[str, ...]] = ("body_mass", "body_inertia", "dof_damping")
     n_params: ClassVar[int] = 13
     param_offset: ClassVar[int] = 3
+    goal_dim: ClassVar[int] = 3
     obs_dim: int = 11
     action_dim: int = 4
     task_dim: int = 3 + 13
@@ -158,6 +161,10 @@ class Reacher3DGoalParams(RandParamsMixin):
     def fingertip(self, obs: np.ndarray) -> np.ndarray:
         """``[..., 3]`` float64 fingertip position."""
         return last_dim(obs, self.obs_dim, "obs")[..., 8:11].astype(np.float64)
+
+    def achieved_goal(self, next_obs: np.ndarray) -> np.ndarray:
+        """``[..., 3]`` float64: the fingertip position reached (the hindsight goal; the dynamics stay the task's)."""
+        return self.fingertip(next_obs)
 
     def distance(self, tasks: np.ndarray, next_obs: np.ndarray) -> np.ndarray:
         """``[...]`` float64 distance of the fingertip to the goal (``tasks[..., :3]``) after the step."""

@@ -236,7 +236,7 @@ def replace_slots(batch: Transitions, mask: np.ndarray, rows: Transitions) -> Tr
 def reward_diagnostics(
     ctx: StrategyContext, rl: Transitions, relabeled: np.ndarray, tasks: np.ndarray
 ) -> dict[str, float]:
-    """Diagnostics of HTR's Figs. 9-10: relabelled-task distance and where the rewarded transitions come from.
+    """Diagnostics of HTR's Figs. 9-10: relabelled-goal distance and where the rewarded transitions come from.
 
     A transition is *rewarded* when it ends inside the success region of its slot's task (``family.success``):
     that is where the sparse reward pays. Counting ``reward != 0`` instead would count every transition on
@@ -253,7 +253,7 @@ def reward_diagnostics(
         "relabel/success_true": n_true / rewarded.size,
         "relabel/hindsight_success_share": n_hind / total if total > 0 else 0.0,
     }
-    out["relabel/task_distance"] = (
-        float(np.linalg.norm(tasks[relabeled], axis=-1).mean()) if relabeled.any() else float("nan")
-    )
+    # the goal's distance from the origin: on a goal-and-dynamics family, of the goal coordinates only
+    goal = tasks[relabeled][:, : getattr(ctx.family, "goal_dim", tasks.shape[-1])]
+    out["relabel/task_distance"] = float(np.linalg.norm(goal, axis=-1).mean()) if relabeled.any() else float("nan")
     return out

@@ -4,6 +4,12 @@ Per task slot of the meta-batch, with probability K: pick one whole stored episo
 buffer), take a hindsight task from a state reached in it, and draw **both** the context batch and the RL batch from
 that one episode, with every reward recomputed under the hindsight task. Otherwise the slot is sampled as in PEARL.
 
+The hindsight task is the family's :meth:`~metarelabel.envs.base.TaskFamily.hindsight_goal` of the slot's own task:
+on a family whose whole task is a goal it is the task reached; on a goal-and-dynamics family (``reacher3d-goal-params``,
+``ant-goal-params-sparse``, ``point-robot-params``, ...) the goal moves to the one reached and the dynamics parameters
+stay the slot's, under which the episode was collected (the HTR baseline of DRaT's Fig. 2, which relabels the goal of
+a state reached in one episode).
+
 Settings (:class:`SERConfig`):
 
 * ``relabel.hindsight_state = "final"``: the task achieved by the episode's last transition;
@@ -53,7 +59,7 @@ class SingleEpisodeRelabeling(Relabeler):
 
     name = "htr-ser"
     config_class = SERConfig
-    requires = frozenset({"hindsight_task"})
+    requires = frozenset({"hindsight_goal"})
     cfg: SERConfig
 
     def __init__(self, cfg: StrategyConfig, ctx: StrategyContext) -> None:
@@ -87,7 +93,9 @@ class SingleEpisodeRelabeling(Relabeler):
                 step = (self.rng.random(len(ids)) * length).astype(np.int64)
             cap = v.rl.capacity
             goal_tr = v.rl.gather(ids, ((start + step) % cap)[:, None], v.rl_reward)
-            hind = v.family.hindsight_task(goal_tr.obs[:, 0], goal_tr.action[:, 0], goal_tr.next_obs[:, 0])
+            hind = v.family.hindsight_goal(
+                tasks[relabel], goal_tr.obs[:, 0], goal_tr.action[:, 0], goal_tr.next_obs[:, 0]
+            )
             # RL and context transitions: uniform with replacement within the one episode
             rl_idx = (self.rng.random((len(ids), v.batch_size)) * length[:, None]).astype(np.int64)
             ctx_idx = (self.rng.random((len(ids), v.context_size)) * length[:, None]).astype(np.int64)
