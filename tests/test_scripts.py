@@ -225,6 +225,11 @@ def test_htr_mujoco_close_to_the_oracle_and_nothing_learned():
     assert mod.above(zero, zero, "success_last").startswith("not tested")
     assert mod.above(zero, zero, "return").startswith("equal means")
     assert mod.above((0.1, 0.05, 0.15, 2), zero, "success_last") == "holds (CIs disjoint)"
+    # only one HTR variant ran (HTR_ALGOS): no "better variant" is claimed, and no "other variant" line
+    one = {name: zero for name in ("success_last", "success_any", "return")}
+    only_ser = mod.claims({"HTR-SER": one, "PEARL-sparse": one})
+    assert only_ser[0] == "Only **HTR-SER** of the HTR variants was run (`HTR_ALGOS`)."
+    assert not any("Better" in x or "other variant" in x for x in only_ser)
 
 
 def test_budget_root_falls_back_to_the_largest_budget_run(tmp_path):
