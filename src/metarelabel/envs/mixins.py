@@ -65,8 +65,8 @@ if TYPE_CHECKING:
 
 __all__ = [
     "RAND_PARAM_BASES",
-    "NegatedJointsMixin",
     "HindsightGoalMixin",
+    "NegatedJointsMixin",
     "ParamBlock",
     "RandParamsMixin",
     "SustainedSuccessMixin",
@@ -110,7 +110,7 @@ class HindsightGoalMixin(TaskFamily):
 
     def achieved_goal(self, next_obs: np.ndarray) -> np.ndarray:
         """``[..., goal_dim]`` float64: the goal a transition ending in ``next_obs`` reaches exactly."""
-        raise NotImplementedError
+        raise NotImplementedError(f"{type(self).__name__} sets goal_dim but does not implement achieved_goal")
 
     def hindsight_goal(
         self, tasks: np.ndarray, obs: np.ndarray, action: np.ndarray, next_obs: np.ndarray
