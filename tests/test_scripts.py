@@ -302,3 +302,21 @@ def test_probe_random_exploration_shares_by_hand(capsys):
     assert 0.0 <= q[0] <= q[-1] <= 1.0 + 0.1 * 2**0.5 + 1e-9
     with pytest.raises(SystemExit):
         _script("probe_random_exploration").main(["--family", "point-robot", "--radii", "0"])
+
+
+def test_probe_goal_endpoints_matches_the_prior_trajectories(tiny_runs, capsys):
+    """On the point robot (never terminates, the goal is the position) the endpoints are the last states of
+    ``exploration.prior_trajectories`` under the same seed, which draws the same latents and actions."""
+    from metarelabel.api import load_run
+    from metarelabel.exploration import prior_trajectories
+
+    _script("probe_goal_endpoints").main([str(tiny_runs / "s0"), "--n", "12"])
+    (res,) = json.loads(capsys.readouterr().out)
+    run = load_run(tiny_runs / "s0")
+    end = prior_trajectories(run, n=12, seed=0)[:, -1, :2].astype(np.float64)
+    np.testing.assert_allclose(res["endpoint_mean"], end.mean(0), atol=1e-4)
+    assert res["endpoint_spread"] == pytest.approx(np.linalg.norm(end - end.mean(0), axis=-1).mean(), abs=1e-5)
+    tasks = run.split.test[np.arange(12) % len(run.split.test)]
+    assert res["distance_to_own_goal"] == pytest.approx(np.linalg.norm(end - tasks, axis=-1).mean(), abs=1e-5)
+    assert res["travelled"] <= run.family.horizon * run.family.max_action * 2**0.5 + 1e-6
+    assert 0.0 <= res["success_share"] <= 1.0 and res["episodes"] == 12
