@@ -6,11 +6,16 @@ Each variant is one algorithm with its overrides, trained on ``hopper-params`` `
     metarelabel train --family hopper-params --preset fast --algo ALGO --seed S --run-dir RUNS/NAME-sS \\
         collect.num_iterations=ITERS eval.every=2 num_threads=1 OVERRIDES...
 
+``--family`` trains another family instead (e.g. the sparse 3-D reacher) and ``--set KEY=VALUE`` adds an override
+to every run of the probe (e.g. that family's ``env.params``).
+
 Then it prints a Markdown table per variant (mean over the seeds that finished, and each seed): the final and the
 peak test return, the final ``train/q_mean``, and the mean ``rho_d`` and ``rho_pi`` of the transferred steps over the
 run. A finished run (``eval.json``) is not trained again, so ``--table-only`` and reruns are cheap.
 
     .venv/bin/python scripts/probe_drat_hopper.py --variants pearl air drat drat-rho1 --seeds 0 1 --workers 2
+    .venv/bin/python scripts/probe_drat_hopper.py --family reacher3d-goal-params --iters 15 \\
+        --set 'env.params={"success_radius": 0.35}' --runs runs/drat/probe-reacher-r035 --variants drat-trunc-rho1
 """
 
 from __future__ import annotations
@@ -62,15 +67,17 @@ def run_dir(runs: Path, name: str, seed: int) -> Path:
     return runs / f"{name}-s{seed}"
 
 
-def train(runs: Path, name: str, seed: int, iters: int) -> int:
+def train(
+    runs: Path, name: str, seed: int, iters: int, family: str = "hopper-params", extra: tuple[str, ...] = ()
+) -> int:
     out = run_dir(runs, name, seed)
     if (out / "eval.json").is_file():
         return 0
     algo, overrides, _ = VARIANTS[name]
     cmd = [
-        sys.executable, "-m", "metarelabel", "train", "--family", "hopper-params", "--preset", "fast",
+        sys.executable, "-m", "metarelabel", "train", "--family", family, "--preset", "fast",
         "--algo", algo, "--seed", str(seed), "--run-dir", str(out), "--overwrite", "--quiet",
-        f"collect.num_iterations={iters}", "eval.every=2", "num_threads=1", *overrides,
+        f"collect.num_iterations={iters}", "eval.every=2", "num_threads=1", *extra, *overrides,
     ]  # fmt: skip
     env = dict(os.environ, OMP_NUM_THREADS="1", PYTHONPATH=str(ROOT / "src"))
     out.parent.mkdir(parents=True, exist_ok=True)
@@ -129,16 +136,25 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--seeds", nargs="+", type=int, default=[0, 1])
     p.add_argument("--iters", type=int, default=10)
     p.add_argument("--workers", type=int, default=2)
+    p.add_argument("--family", default="hopper-params", help="the task family every run trains on")
+    p.add_argument(
+        "--set", action="append", default=[], metavar="KEY=VALUE", help="an override for every run (repeatable)"
+    )
     p.add_argument("--runs", type=Path, default=Path("runs/drat/probe-hopper"))
     p.add_argument("--table-only", action="store_true", help="print the table of the runs that exist, train none")
     args = p.parse_args(argv)
     if args.iters < 1 or args.workers < 1:
         p.error("--iters and --workers must be >= 1")
+    bad = [kv for kv in args.set if "=" not in kv or not kv.split("=", 1)[0]]
+    if bad:
+        p.error(f"--set takes KEY=VALUE, got {bad}")
     failed = []
     if not args.table_only:
         jobs = [(n, s) for n in args.variants for s in args.seeds]
         with ThreadPoolExecutor(args.workers) as pool:
-            codes = list(pool.map(lambda j: train(args.runs, j[0], j[1], args.iters), jobs))
+            codes = list(
+                pool.map(lambda j: train(args.runs, j[0], j[1], args.iters, args.family, tuple(args.set)), jobs)
+            )
         failed = [f"{n}-s{s}" for (n, s), rc in zip(jobs, codes, strict=True) if rc != 0]
     print("\n".join(table(args.runs, args.variants, args.seeds)))
     if failed:

@@ -284,6 +284,16 @@ def test_probe_drat_hopper_table_by_hand(tmp_path, monkeypatch):
         "relabel.rho_d_max=1",
     ]
     assert cmd[cmd.index("--run-dir") + 1] == str(tmp_path / "drat-heads-s0")
+    assert cmd[cmd.index("--family") + 1] == "hopper-params"
+    calls.clear()  # another family, and an override for every run before the variant's own
+    argv = ["--variants", "drat-heads", "--seeds", "1", "--runs", str(tmp_path), "--family", "reacher3d-goal-params"]
+    assert mod.main([*argv, "--set", 'env.params={"success_radius": 0.35}', "--set", "eval.every=3"]) == 1
+    (cmd,) = calls
+    assert cmd[cmd.index("--family") + 1] == "reacher3d-goal-params"
+    assert cmd[-4:] == ['env.params={"success_radius": 0.35}', "eval.every=3", *cmd[-2:]]
+    assert cmd[-2:] == ["relabel.dynamics_ratio=heads", "relabel.rho_d_max=1"]
+    with pytest.raises(SystemExit):
+        mod.main([*argv, "--set", "no-equals-sign"])
 
 
 def test_probe_random_exploration_shares_by_hand(capsys):
