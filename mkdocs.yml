@@ -42,6 +42,7 @@ nav:
       - HTR on the MuJoCo goal families: results/htr-mujoco.md
       - PEARL on HalfCheetah-Vel: results/cheetah-vel-pearl.md
       - DRaT at a reduced budget: results/drat.md
+      - DRaT on the sparse reacher (0.35 m): results/drat-reacher.md
       - MIER at a reduced budget: results/mier.md
       - Baselines at a reduced budget: results/baselines.md
       - Seeds batched and separate: results/seed-batch.md

@@ -38,6 +38,7 @@ VARIANTS: dict[str, tuple[str, tuple[str, ...], str]] = {
     "drat": ("drat", (), "DRaT, the defaults (sigma = the model's std, mix 0.5)"),
     "drat-trunc": ("drat-trunc", (), "DRaT, rho_pi truncated at 1"),
     "ist": ("ist", (), "IST, the defaults"),
+    "htr-ser-k0.3": ("htr-ser", ("relabel.k=0.3",), "HTR-SER, K = 0.3 (the best K on the point robot)"),
     "drat-mix0.1": ("drat", ("relabel.mix_ratio=0.1",), "DRaT, mix 0.1"),
     "drat-sigma0.01": ("drat", ("relabel.sigma=0.01",), "DRaT, sigma 0.01"),
     "drat-heads": (
