@@ -51,18 +51,23 @@ def episodes(paths: list[np.ndarray], horizon: int) -> Episodes:
         k = len(p) - 1
         obs[i, :k], nxt[i, :k], valid[i, :k] = p[:-1], p[1:], True
     act = np.clip((nxt - obs) / FAM.max_action, -1, 1).astype(np.float32)
-    tasks = TRAIN[np.arange(n) % 2][:, None, :]
-    z = np.zeros((n, horizon), bool)
+    return episodes_under(FAM, TRAIN[np.arange(n) % 2][:, None, :], obs, act, nxt, valid)
+
+
+def episodes_under(fam, tasks, obs, act, nxt, valid) -> Episodes:
+    """Episodes of these transitions, with every reward kind and the success computed by ``fam`` under ``tasks``
+    (``[n, 1, task_dim]``), never terminated or truncated."""
+    z = np.zeros(valid.shape, bool)
     return Episodes(
         obs=obs,
         action=act,
         pre_tanh=act.copy(),
-        rewards={k: FAM.reward(tasks, obs, act, nxt, k) * valid for k in FAM.reward_kinds},
+        rewards={k: fam.reward(tasks, obs, act, nxt, k) * valid for k in fam.reward_kinds},
         next_obs=nxt,
         terminated=z,
         truncated=z.copy(),
-        log_prob=np.zeros((n, horizon), np.float32),
-        success=FAM.success(tasks, obs, act, nxt) & valid,
+        log_prob=np.zeros(valid.shape, np.float32),
+        success=fam.success(tasks, obs, act, nxt) & valid,
         valid=valid,
     )
 
@@ -140,23 +145,7 @@ def test_ser_on_a_goal_and_dynamics_family_moves_the_goal_and_keeps_each_slots_d
         k = len(q) - 1
         obs[i, :k], nxt[i, :k], valid[i, :k] = q[:-1], q[1:], True
     act = np.zeros((2, horizon, 2), np.float32)
-    z = np.zeros((2, horizon), bool)
-    tasks = train[:, None, :]
-    rl.add(
-        np.array([0, 1]),
-        Episodes(
-            obs=obs,
-            action=act,
-            pre_tanh=act.copy(),
-            rewards={k: fam.reward(tasks, obs, act, nxt, k) * valid for k in fam.reward_kinds},
-            next_obs=nxt,
-            terminated=z,
-            truncated=z.copy(),
-            log_prob=np.zeros((2, horizon), np.float32),
-            success=fam.success(tasks, obs, act, nxt) & valid,
-            valid=valid,
-        ),
-    )
+    rl.add(np.array([0, 1]), episodes_under(fam, train[:, None, :], obs, act, nxt, valid))
     ctx = StrategyContext(
         **{
             **ctx_of(rl, seed=2, batch=30, context=10).__dict__,
