@@ -12,6 +12,7 @@
 #   DRAT_THREADS=N    torch threads of each run (default: the sweep's choice; 1 when other work shares the cores)
 #   DRAT_ALGOS="..."  only these algorithms of each part's spec (default: all of them), e.g. without mql, whose
 #                     evaluation (TD3 adaptation steps per evaluated task) is the costliest part of a run
+#   DRAT_SEEDS="..."  these seeds instead of the spec's (e.g. "0 1 2": a third seed; finished seeds are skipped)
 #
 # The results page states which parts ran at which budget. Rerunning resumes: finished runs are skipped and
 # interrupted ones continue from their checkpoints (a changed DRAT_ITERS starts new run directories).
@@ -32,14 +33,19 @@ for part in $PARTS; do
     *) echo "unknown part $part (point-robot-dense, hopper, reacher3d, reacher3d-r035)" >&2; exit 2 ;;
   esac
   src=examples/sweeps/$spec.toml
-  if [[ -n "${DRAT_ITERS:-}${DRAT_THREADS:-}${DRAT_ALGOS:-}" ]]; then  # fewer iterations (own root), threads, algos
-    algos=""
+  if [[ -n "${DRAT_ITERS:-}${DRAT_THREADS:-}${DRAT_ALGOS:-}${DRAT_SEEDS:-}" ]]; then  # iterations (own root), ...
+    algos="" seeds=""
     if [[ -n "${DRAT_ALGOS:-}" ]]; then
       algos=$(printf '"%s", ' $DRAT_ALGOS)
       algos="[${algos%, }]"
     fi
+    if [[ -n "${DRAT_SEEDS:-}" ]]; then
+      seeds=$(printf '%s, ' $DRAT_SEEDS)
+      seeds="[${seeds%, }]"
+    fi
     sed -e "${DRAT_ITERS:+s|^root = \"\(.*\)\"|root = \"\1-it$DRAT_ITERS\"|}" \
       -e "${algos:+s|^algos = .*|algos = $algos|}" \
+      -e "${seeds:+s|^seeds = .*|seeds = $seeds|}" \
       -e "s|^\[overrides\]|[overrides]${DRAT_ITERS:+\n\"collect.num_iterations\" = $DRAT_ITERS}${DRAT_THREADS:+\n\"num_threads\" = $DRAT_THREADS}|" \
       "$src" > "$SPECS/$spec.toml"
     src=$SPECS/$spec.toml
