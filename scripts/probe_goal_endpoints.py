@@ -20,10 +20,9 @@ import argparse
 import json
 
 import numpy as np
-import torch
 
 from metarelabel.api import load_run
-from metarelabel.collect import RolloutRng, rollout
+from metarelabel.exploration import prior_episodes
 
 
 def probe(run_dir: str, n: int = 200, seed: int = 0) -> dict:
@@ -32,11 +31,7 @@ def probe(run_dir: str, n: int = 200, seed: int = 0) -> dict:
     if "hindsight_goal" not in fam.capabilities:
         raise SystemExit(f"{run_dir}: {fam.name} has no hindsight goal, so no endpoint names a goal")
     k = getattr(fam, "goal_dim", fam.task_dim)
-    tasks = run.split.test[np.arange(n) % len(run.split.test)]
-    gen = torch.Generator(device=run.agent.device).manual_seed(seed)
-    z = run.agent.prior(n).sample(gen)
-    eps = rollout(fam.make_env(n), run.agent, tasks, z, fam.horizon, RolloutRng(np.random.default_rng(seed), gen),
-                  deterministic=True)  # fmt: skip
+    tasks, eps = prior_episodes(run, n, seed, deterministic=True)
     last = eps.valid.sum(1) - 1
     rows = np.arange(n)
     end = fam.hindsight_goal(tasks, eps.obs[rows, last], eps.action[rows, last], eps.next_obs[rows, last])[:, :k]

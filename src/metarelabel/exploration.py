@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 import numpy as np
 import torch
@@ -10,9 +11,12 @@ import torch
 from metarelabel.api import Run, load_run
 from metarelabel.collect import RolloutRng, rollout
 
+if TYPE_CHECKING:
+    from metarelabel.data.types import Episodes
 
-def prior_trajectories(run: Run, n: int = 300, seed: int = 0, deterministic: bool = True) -> np.ndarray:
-    """States visited by ``n`` episodes acting with ``z ~ N(0, I)`` (no context): ``[n, horizon + 1, obs_dim]``.
+
+def prior_episodes(run: Run, n: int = 300, seed: int = 0, deterministic: bool = True) -> tuple[np.ndarray, Episodes]:
+    """``n`` episodes acting with ``z ~ N(0, I)`` (no context), as ``(tasks [n, task_dim], episodes)``.
 
     The episodes run under the run's test tasks (cycled), which only matters for families whose dynamics depend on
     the task; the point robot's do not.
@@ -23,7 +27,12 @@ def prior_trajectories(run: Run, n: int = 300, seed: int = 0, deterministic: boo
     gen.manual_seed(seed)
     rng = RolloutRng(np.random.default_rng(seed), gen)
     z = run.agent.prior(n).sample(gen)
-    eps = rollout(fam.make_env(n), run.agent, tasks, z, fam.horizon, rng, deterministic=deterministic)
+    return tasks, rollout(fam.make_env(n), run.agent, tasks, z, fam.horizon, rng, deterministic=deterministic)
+
+
+def prior_trajectories(run: Run, n: int = 300, seed: int = 0, deterministic: bool = True) -> np.ndarray:
+    """States visited by the :func:`prior_episodes`: ``[n, horizon + 1, obs_dim]``."""
+    _, eps = prior_episodes(run, n, seed, deterministic)
     return np.concatenate([eps.obs[:, :1], eps.next_obs], axis=1)
 
 
