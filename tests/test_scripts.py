@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import importlib.util
 import json
+import shutil
 import sys
 from pathlib import Path
 from types import SimpleNamespace
@@ -330,3 +331,46 @@ def test_probe_goal_endpoints_matches_the_prior_trajectories(tiny_runs, capsys):
     assert res["distance_to_own_goal"] == pytest.approx(np.linalg.norm(end - tasks, axis=-1).mean(), abs=1e-5)
     assert res["travelled"] <= run.family.horizon * run.family.max_action * 2**0.5 + 1e-6
     assert 0.0 <= res["success_share"] <= 1.0 and res["episodes"] == 12
+
+
+def test_mier_results_tables_from_fabricated_runs(tiny_runs, tmp_path, capsys):
+    root = tmp_path / "runs"
+    finals = {"mier": (-50.0, -70.0), "pearl": (-90.0,)}
+    for algo, vals in finals.items():
+        for seed, v in enumerate(vals):
+            d = root / "cheetah-vel-ood" / algo / f"s{seed}"
+            shutil.copytree(tiny_runs / "s0", d)
+            # test goals of different norms: the zero-action return tells them apart
+            tasks = dict(np.load(d / "tasks.npz"))
+            np.savez(d / "tasks.npz", **{**tasks, "test": np.array([[0.5, 0.0], [0.0, 1.5]])})
+            ev = json.loads((d / "eval.json").read_text())
+            ev["summary"].update(AverageReturn_all_test_tasks=v, AverageReturn_all_train_tasks=v / 10)
+            (d / "eval.json").write_text(json.dumps(ev))
+    # [tasks, epochs] returns, one task of the run's two: the table reads epoch 0, the last and the best
+    ood = root / "cheetah-vel-ood"
+    (ood / "mier/s0/extrapolation_off_policy.json").write_text(json.dumps({"returns": [[-15, -6, -4]]}))
+    (ood / "mier/s1/extrapolation_off_policy.json").write_text(json.dumps({"returns": [[-30, -30, -20]]}))
+    (ood / "mier/s0/extrapolation_none.json").write_text(json.dumps({"returns": [[-15, -17, -19]]}))
+    (ood / "pearl/s0/extrapolation_baseline.json").write_text(json.dumps({"returns": [[-50]]}))
+    out = tmp_path / "mier"
+    assert _script("mier_results").main([str(root), str(out)]) == 0
+    text = (tmp_path / "mier.md").read_text()
+    assert text.strip() == capsys.readouterr().out.strip() and (out / "cheetah-vel-ood.png").stat().st_size > 0
+    rows = {
+        tuple(c.strip() for c in line.strip("|").split("|")[:2]): [c.strip() for c in line.strip("|").split("|")]
+        for line in text.splitlines()
+        if line.startswith("| ")
+    }
+    # zero actions on the point robot: it stays at the origin, so each step's reward is minus the goal's norm
+    run = root / "cheetah-vel-ood/mier/s0"
+    fam = make_family("point-robot")
+    test_goals = np.load(run / "tasks.npz")["test"]
+    still = -fam.horizon * float(np.linalg.norm(test_goals, axis=-1).mean())
+    assert rows[("cheetah-vel-ood", "test")][2:] == ["-60.0 (-50.0 / -70.0)", "-90.0 (-90.0)", f"{still:.1f}"]
+    assert rows[("cheetah-vel-ood", "train")][2:4] == ["-6.0 (-5.0 / -7.0)", "-9.0 (-9.0)"]
+    # seed 0's per-epoch means -15, -6, -4; seed 1's -30, -30, -20: epoch 0 -22.5, final -12, best epoch -12
+    assert rows[("MIER (cross-task relabeling)", "2")][2:] == ["-22.5", "-12.0 (-4.0 / -20.0)", "-12.0"]
+    assert rows[("MIER without cross-task relabeling", "1")][2:] == ["-15.0", "-19.0 (-19.0)", "-15.0"]
+    assert rows[("PEARL, same data", "1")][2:] == ["-50.0", "-50.0 (-50.0)", "-50.0"]
+    one = -fam.horizon * float(np.linalg.norm(test_goals[0]))
+    assert f"Test tasks extrapolated: the first 1; standing still: {one:.1f}." in text
