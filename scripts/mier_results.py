@@ -18,6 +18,7 @@ import numpy as np
 
 from metarelabel.envs import make_family
 from metarelabel.experiments.plot import plot_runs
+from metarelabel.experiments.stats import curve_band
 
 SETTINGS = ("cheetah-vel", "cheetah-vel-ood", "cheetah-negated-joints")
 EXTRAPOLATED = ("cheetah-vel-ood", "cheetah-negated-joints")
@@ -55,6 +56,30 @@ def _finished(root: Path, setting: str, algo: str) -> list[Path]:
 
 def _final(run: Path, key: str) -> float:
     return float(json.loads((run / "eval.json").read_text())["summary"][key])
+
+
+def plot_extrapolation(curves: dict[str, np.ndarray], still: float, path: Path, title: str) -> None:
+    """Mean test return by extrapolation epoch per method (``[seeds, epochs]`` each), with a 95% bootstrap band
+    over seeds, and the zero-action return as a dashed line."""
+    from matplotlib.backends.backend_agg import FigureCanvasAgg
+    from matplotlib.figure import Figure
+
+    fig = Figure(figsize=(7.0, 4.5), layout="constrained")
+    FigureCanvasAgg(fig)
+    ax = fig.add_subplot(1, 1, 1)
+    for label, r in curves.items():
+        mean, lo, hi = curve_band(r, reps=2000, ci=0.95, seed=0)
+        epochs = np.arange(r.shape[1])
+        (line,) = ax.plot(epochs, mean, marker="o", label=f"{label} (n={len(r)} seeds)")
+        ax.fill_between(epochs, lo, hi, alpha=0.25, color=line.get_color(), linewidth=0)
+    ax.axhline(still, color="grey", linestyle="--", label="standing still")
+    ax.set_xlabel("extrapolation epoch (0: adapted, before continued training)")
+    ax.set_ylabel("test return (mean over tasks)")
+    ax.set_title(title)
+    ax.grid(True, alpha=0.3)
+    ax.legend(fontsize="small")
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fig.savefig(path, dpi=150)
 
 
 def page(root: Path, out: Path) -> str:
@@ -96,13 +121,14 @@ def page(root: Path, out: Path) -> str:
     lines += ["", "Meta-training curves (test return, mean and 95% bootstrap band over seeds):", "", *figures, ""]
     lines += ["## Extrapolation (test return after adapting on the same test-task data; mean over tasks)", ""]
     for s in EXTRAPOLATED:
-        rows, first = [], None
+        rows, first, curves = [], None, {}
         for label, pattern in EXTRAPOLATIONS:
             files = sorted((root / s).glob(pattern))
             if not files:
                 continue
             first = first or files[0]
             r = np.stack([np.asarray(json.loads(f.read_text())["returns"], float).mean(0) for f in files])
+            curves[label] = r
             rows.append(
                 f"| {label} | {len(files)} | {r[:, 0].mean():.1f} | {_cell(list(r[:, -1]))} | {r.mean(0).max():.1f} |"
             )
@@ -110,6 +136,7 @@ def page(root: Path, out: Path) -> str:
             continue
         n_tasks = len(json.loads(first.read_text())["returns"])
         still = zero_action_return(first.parent, "test", n_tasks)
+        plot_extrapolation(curves, still, out / f"extrapolation-{s}.png", f"{s}: extrapolation")
         lines += [
             f"### {s}",
             "",
@@ -118,6 +145,10 @@ def page(root: Path, out: Path) -> str:
             "| method | seeds | epoch 0 (adapted) | final epoch (each seed) | best epoch (mean over seeds) |",
             "|---|---:|---:|---:|---:|",
             *rows,
+            "",
+            "PEARL is not trained further (one value). Curves: mean and 95% bootstrap band over seeds.",
+            "",
+            f"![{s} extrapolation]({out.name}/extrapolation-{s}.png)",
             "",
         ]
     return "\n".join(lines)

@@ -355,7 +355,9 @@ def test_mier_results_tables_from_fabricated_runs(tiny_runs, tmp_path, capsys):
     out = tmp_path / "mier"
     assert _script("mier_results").main([str(root), str(out)]) == 0
     text = (tmp_path / "mier.md").read_text()
-    assert text.strip() == capsys.readouterr().out.strip() and (out / "cheetah-vel-ood.png").stat().st_size > 0
+    assert text.strip() == capsys.readouterr().out.strip()
+    assert all((out / f).stat().st_size > 0 for f in ("cheetah-vel-ood.png", "extrapolation-cheetah-vel-ood.png"))
+    assert "![cheetah-vel-ood extrapolation](mier/extrapolation-cheetah-vel-ood.png)" in text
     rows = {
         tuple(c.strip() for c in line.strip("|").split("|")[:2]): [c.strip() for c in line.strip("|").split("|")]
         for line in text.splitlines()
