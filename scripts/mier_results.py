@@ -19,8 +19,10 @@ import numpy as np
 from metarelabel.envs import make_family
 from metarelabel.experiments.plot import plot_runs
 from metarelabel.experiments.stats import curve_band
+from metarelabel.logger import PROGRESS_FILE, read_progress
 
 SETTINGS = ("cheetah-vel", "cheetah-vel-ood", "cheetah-negated-joints")
+LAST = 3  # evaluations averaged in the "last 3" columns
 EXTRAPOLATED = ("cheetah-vel-ood", "cheetah-negated-joints")
 EXTRAPOLATIONS = (
     ("MIER (cross-task relabeling)", "mier/s*/extrapolation_[mo]*.json"),
@@ -56,6 +58,12 @@ def _finished(root: Path, setting: str, algo: str) -> list[Path]:
 
 def _final(run: Path, key: str) -> float:
     return float(json.loads((run / "eval.json").read_text())["summary"][key])
+
+
+def _last_evals(run: Path, key: str, k: int = LAST) -> float:
+    """Mean of the run's last ``k`` evaluations of ``key`` in ``progress.csv`` (steadier than the final one)."""
+    col = read_progress(run / PROGRESS_FILE)[key]
+    return float(col[~np.isnan(col)][-k:].mean())
 
 
 def plot_extrapolation(curves: dict[str, np.ndarray], still: float, path: Path, title: str) -> None:
@@ -95,14 +103,16 @@ def page(root: Path, out: Path) -> str:
         f"Budget: {c['num_iterations']} iterations x {c['num_train_steps_per_itr']} gradient steps, `fast` preset "
         f"(the paper: 400 x 1000). Settings run: {', '.join(settings)}.",
         "",
-        "## Meta-training (final evaluation, last trajectory's dense return; mean over seeds, then each seed)",
+        "## Meta-training (last trajectory's dense return)",
         "",
         "Test tasks are the setting's held-out tasks (out of distribution on the OOD split); train tasks are the",
-        'meta-training tasks themselves (in distribution). "Standing still" is one episode of zero actions on the',
-        "same tasks, the return of an agent that has learned nothing.",
+        "meta-training tasks themselves (in distribution). *Final*: the run's final evaluation, mean over seeds,",
+        f"then each seed; *last {LAST}*: the mean of each run's last {LAST} evaluations in `progress.csv`, mean over",
+        'seeds. "Standing still" is one episode of zero actions on the same tasks, the return of an agent that has',
+        "learned nothing.",
         "",
-        "| setting | tasks | MIER | PEARL | standing still |",
-        "|---|---|---:|---:|---:|",
+        f"| setting | tasks | MIER final | MIER last {LAST} | PEARL final | PEARL last {LAST} | standing still |",
+        "|---|---|---:|---:|---:|---:|---:|",
     ]
     figures = []
     for s in settings:
@@ -112,10 +122,11 @@ def page(root: Path, out: Path) -> str:
             continue
         for split in ("test", "train"):
             key = f"AverageReturn_all_{split}_tasks"
-            mier, pearl = ([_final(d, key) for d in runs[a]] for a in ("mier", "pearl"))
-            lines.append(
-                f"| {s} | {split} | {_cell(mier)} | {_cell(pearl)} | {zero_action_return(every[0], split):.1f} |"
-            )
+            cells = []
+            for a in ("mier", "pearl"):
+                last = [_last_evals(d, key) for d in runs[a]]
+                cells += [_cell([_final(d, key) for d in runs[a]]), f"{np.mean(last):.1f}" if last else "—"]
+            lines.append(f"| {s} | {split} | {' | '.join(cells)} | {zero_action_return(every[0], split):.1f} |")
         plot_runs(every, out / f"{s}.png", label_by=lambda p, _c: p.parent.name, title=s)
         figures.append(f"![{s}]({out.name}/{s}.png)")
     lines += ["", "Meta-training curves (test return, mean and 95% bootstrap band over seeds):", "", *figures, ""]

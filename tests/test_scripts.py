@@ -346,6 +346,10 @@ def test_mier_results_tables_from_fabricated_runs(tiny_runs, tmp_path, capsys):
             ev = json.loads((d / "eval.json").read_text())
             ev["summary"].update(AverageReturn_all_test_tasks=v, AverageReturn_all_train_tasks=v / 10)
             (d / "eval.json").write_text(json.dumps(ev))
+            (d / "progress.csv").write_text(  # evaluations at 4 of 6 iterations
+                "Number of env steps total,AverageReturn_all_test_tasks,AverageReturn_all_train_tasks\n"
+                "10,-10,-1\n20,,\n30,-20,-2\n40,-30,-3\n50,,\n60,-40,-4\n"
+            )
     # [tasks, epochs] returns, one task of the run's two: the table reads epoch 0, the last and the best
     ood = root / "cheetah-vel-ood"
     (ood / "mier/s0/extrapolation_off_policy.json").write_text(json.dumps({"returns": [[-15, -6, -4]]}))
@@ -358,21 +362,31 @@ def test_mier_results_tables_from_fabricated_runs(tiny_runs, tmp_path, capsys):
     assert text.strip() == capsys.readouterr().out.strip()
     assert all((out / f).stat().st_size > 0 for f in ("cheetah-vel-ood.png", "extrapolation-cheetah-vel-ood.png"))
     assert "![cheetah-vel-ood extrapolation](mier/extrapolation-cheetah-vel-ood.png)" in text
-    rows = {
-        tuple(c.strip() for c in line.strip("|").split("|")[:2]): [c.strip() for c in line.strip("|").split("|")]
-        for line in text.splitlines()
-        if line.startswith("| ")
-    }
+    cells = [[c.strip() for c in line.strip("|").split("|")] for line in text.splitlines() if line.startswith("| ")]
+    rows = {tuple(c[:2]): c[2:] for c in cells}
     # zero actions on the point robot: it stays at the origin, so each step's reward is minus the goal's norm
     run = root / "cheetah-vel-ood/mier/s0"
     fam = make_family("point-robot")
-    test_goals = np.load(run / "tasks.npz")["test"]
-    still = -fam.horizon * float(np.linalg.norm(test_goals, axis=-1).mean())
-    assert rows[("cheetah-vel-ood", "test")][2:] == ["-60.0 (-50.0 / -70.0)", "-90.0 (-90.0)", f"{still:.1f}"]
-    assert rows[("cheetah-vel-ood", "train")][2:4] == ["-6.0 (-5.0 / -7.0)", "-9.0 (-9.0)"]
+    tasks = np.load(run / "tasks.npz")
+    still = {k: -fam.horizon * float(np.linalg.norm(tasks[k], axis=-1).mean()) for k in ("test", "train")}
+    # final: mean over seeds (each seed); last 3: the mean of the last 3 evaluations (-20, -30, -40)
+    assert rows[("cheetah-vel-ood", "test")] == [
+        "-60.0 (-50.0 / -70.0)",
+        "-30.0",
+        "-90.0 (-90.0)",
+        "-30.0",
+        f"{still['test']:.1f}",
+    ]
+    assert rows[("cheetah-vel-ood", "train")] == [
+        "-6.0 (-5.0 / -7.0)",
+        "-3.0",
+        "-9.0 (-9.0)",
+        "-3.0",
+        f"{still['train']:.1f}",
+    ]
     # seed 0's per-epoch means -15, -6, -4; seed 1's -30, -30, -20: epoch 0 -22.5, final -12, best epoch -12
-    assert rows[("MIER (cross-task relabeling)", "2")][2:] == ["-22.5", "-12.0 (-4.0 / -20.0)", "-12.0"]
-    assert rows[("MIER without cross-task relabeling", "1")][2:] == ["-15.0", "-19.0 (-19.0)", "-15.0"]
-    assert rows[("PEARL, same data", "1")][2:] == ["-50.0", "-50.0 (-50.0)", "-50.0"]
-    one = -fam.horizon * float(np.linalg.norm(test_goals[0]))
+    assert rows[("MIER (cross-task relabeling)", "2")] == ["-22.5", "-12.0 (-4.0 / -20.0)", "-12.0"]
+    assert rows[("MIER without cross-task relabeling", "1")] == ["-15.0", "-19.0 (-19.0)", "-15.0"]
+    assert rows[("PEARL, same data", "1")] == ["-50.0", "-50.0 (-50.0)", "-50.0"]
+    one = -fam.horizon * float(np.linalg.norm(tasks["test"][0]))
     assert f"Test tasks extrapolated: the first 1; standing still: {one:.1f}." in text
