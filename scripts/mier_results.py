@@ -1,11 +1,13 @@
 """The page of MIER's reduced-budget reproduction (docs/results/mier.md) from the runs of scripts/reproduce_mier.sh.
 
-    python scripts/mier_results.py RUNS_ROOT OUT    # writes OUT.md and OUT/<setting>.png, prints the page
+    python scripts/mier_results.py RUNS_ROOT OUT    # writes OUT.md and its figures in OUT/, prints the page
 
 RUNS_ROOT holds ``<setting>/<algo>/s<seed>/`` run directories (``eval.json``, ``progress.csv``) and their
 extrapolation results (``extrapolation_<relabel>.json`` of MIER, ``extrapolation_baseline.json`` of PEARL).
-Every table gives the mean over seeds, then each seed. "Standing still" is the mean dense return of one episode of
-zero actions on the same tasks: the return of an agent that has learned nothing.
+A cell gives the mean over seeds, then each seed (the "last 3" cells: the mean over seeds of each run's last 3
+evaluations). "Standing still" is the mean dense return of one episode of zero actions on the same tasks: the
+return of an agent that has learned nothing. Figures: OUT/<setting>.png (meta-training curves) and
+OUT/extrapolation-<setting>.png (test return by extrapolation epoch).
 """
 
 from __future__ import annotations
