@@ -12,6 +12,7 @@ from typing import Any
 import torch
 from torch import nn
 
+from metarelabel.agents.adam import adam_step
 from metarelabel.agents.base import Action, Agent
 from metarelabel.agents.losses import actor_value_loss, critic_loss, flatten, kl_loss
 from metarelabel.agents.networks import MLP, EnsembleMLP, PolicyOutput, TanhGaussianPolicy
@@ -45,6 +46,10 @@ class PearlAgent(Agent):
         generator: torch.Generator | None = None,
     ) -> None:
         super().__init__()
+        if cfg.compile:
+            from metarelabel.agents.fused import check_compile  # agent.compile: fails here, before any work
+
+            check_compile(device)
         self.cfg = cfg
         self.obs_dim, self.action_dim, self.latent_dim = obs_dim, action_dim, cfg.latent_dim
         self.ctx_dim = obs_dim + action_dim + 1 + (obs_dim if cfg.use_next_obs_in_context else 0)
@@ -141,7 +146,7 @@ class PearlAgent(Agent):
         if self.cfg.fused and batch.rl.weight is None and batch.rl.bootstrap is None:
             from metarelabel.agents.fused import fused_update  # agent.fused: no autograd (agents/fused.py)
 
-            return fused_update(self, batch.rl, batch.context, generator)
+            return fused_update(self, batch.rl, batch.context, generator, compiled=self.cfg.compile)
         with torch.autocast(self.device.type, dtype=torch.bfloat16, enabled=self.precision == "bf16"):
             return self._update(batch.rl, batch.context, generator)
 
@@ -152,13 +157,13 @@ class PearlAgent(Agent):
         q_loss, info, actor_in = self.critic_part(rl_batch, ctx_batch, eps_z, eps_a)
         self.critic_optim.zero_grad(set_to_none=True)
         q_loss.backward()
-        self.critic_optim.step()
+        adam_step(self.critic_optim)
 
         # V and policy, against the freshly updated Q (as the reference)
         av_loss, av_info = self.actor_part(*actor_in)
         self.actor_optim.zero_grad(set_to_none=True)
         av_loss.backward()
-        self.actor_optim.step()
+        adam_step(self.actor_optim)
 
         with torch.no_grad():
             torch._foreach_lerp_(

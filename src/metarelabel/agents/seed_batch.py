@@ -35,6 +35,7 @@ import torch
 from torch import nn
 from torch.func import functional_call
 
+from metarelabel.agents.adam import adam_step
 from metarelabel.agents.pearl import PearlAgent, _ordered_info
 from metarelabel.data.types import TorchMetaBatch, TorchTransitions
 
@@ -207,13 +208,13 @@ class SeedBatchedPearl:
         opt = self.optims["critic_optim"]
         opt.zero_grad(set_to_none=True)
         q_loss.sum().backward()
-        opt.step()
+        adam_step(opt)
 
         av_loss, a_info = functional_call(self._parts, params, ("actor_part", *actor_in))
         opt = self.optims["actor_optim"]
         opt.zero_grad(set_to_none=True)
         av_loss.sum().backward()
-        opt.step()
+        adam_step(opt)
 
         with torch.no_grad():
             torch._foreach_lerp_(self._target, self._online, self.cfg.soft_target_tau)

@@ -91,6 +91,11 @@ class AgentConfig:
     """The gradient step with hand-written backward passes instead of autograd (agents/fused.py; the same losses and
     updates to float tolerance). Needs ``use_information_bottleneck`` and ``precision=fp32``; batches with per-row
     weights or bootstrap targets take the plain path. Off by default (docs/performance.md has the timings)."""
+    compile: bool = False
+    """With ``fused``: the fused step after its noise draws (both halves, both Adam steps, the target update) as one
+    graph through ``torch.compile`` (inductor; on a CPU it needs a C++ compiler). The same losses and updates to
+    float tolerance; the first step runs eagerly and compiling takes tens of seconds once per process and shape.
+    Off by default (docs/performance.md has the timings)."""
     init: Literal["rlkit", "fan_in"] = "rlkit"
     """Bound b of the hidden layers' U(-b, b) weights (bias 0.1 in both). ``rlkit`` (the reference's
     ``ptu.fanin_init``): it takes ``size[0]`` of an ``nn.Linear`` weight, which is ``[out, in]``, so despite its name
@@ -115,6 +120,8 @@ class AgentConfig:
             raise ConfigError("fused: needs use_information_bottleneck=true (no point-estimate path in the fused step)")
         if self.fused and self.precision != "fp32":
             raise ConfigError(f"fused: needs precision=fp32 (the fused step has no autocast), got {self.precision!r}")
+        if self.compile and not self.fused:
+            raise ConfigError("compile: compiles the fused step, so it needs fused=true as well")
 
 
 @dataclass(frozen=True)

@@ -1,0 +1,87 @@
+"""``agents/adam.py``: ``adam_step`` computes what ``torch.optim.Adam(fused=True).step()`` computes, bit for bit,
+and falls back to ``optim.step()`` where it cannot tell that the two are the same."""
+
+from __future__ import annotations
+
+import pytest
+import torch
+
+from metarelabel.agents import adam as adam_mod
+from metarelabel.agents.adam import adam_step
+
+
+def _model_and_optim(**group1):
+    torch.manual_seed(0)
+    a, b = torch.nn.Linear(5, 7), torch.nn.Linear(7, 3)
+    groups = [{"params": list(a.parameters()), "lr": 1e-2}, {"params": list(b.parameters()), "lr": 3e-3, **group1}]
+    return (a, b), torch.optim.Adam(groups, betas=(0.8, 0.95), eps=1e-6, fused=True)
+
+
+def _train(step, steps: int = 4, **group1):
+    nets, opt = _model_and_optim(**group1)
+    g = torch.Generator().manual_seed(1)
+    for _ in range(steps):
+        x = torch.randn(11, 5, generator=g)
+        opt.zero_grad(set_to_none=True)
+        nets[1](nets[0](x).relu()).pow(2).sum().backward()
+        step(opt)
+    return [p.detach().clone() for n in nets for p in n.parameters()], opt
+
+
+@pytest.mark.parametrize("group1", [{}, {"weight_decay": 0.1}])
+def test_adam_step_equals_the_fused_optimizer_step_bit_for_bit(group1):
+    ref, ref_opt = _train(lambda o: o.step(), **group1)
+    got, got_opt = _train(adam_step, **group1)
+    for p, q in zip(ref, got, strict=True):
+        assert torch.equal(p, q)
+    for (_, s), (_, t) in zip(ref_opt.state.items(), got_opt.state.items(), strict=True):
+        assert float(s["step"]) == float(t["step"]) == 4.0
+        assert torch.equal(s["exp_avg"], t["exp_avg"]) and torch.equal(s["exp_avg_sq"], t["exp_avg_sq"])
+
+
+def test_adam_step_calls_the_kernel_itself_once_the_state_exists(monkeypatch):
+    """The first step (no state yet) goes through ``optim.step()``; the later ones do not."""
+    calls = []
+    real = torch.optim.Adam.step
+
+    def counted(self, *a, **k):
+        calls.append(1)
+        return real(self, *a, **k)
+
+    monkeypatch.setattr(torch.optim.Adam, "step", counted)
+    _train(adam_step, steps=3)
+    assert len(calls) == 1
+
+
+@pytest.mark.parametrize("group1", [{"amsgrad": True}, {"maximize": True}])
+def test_settings_the_direct_call_does_not_cover_take_optim_step(group1, monkeypatch):
+    calls = []
+    real = torch.optim.Adam.step
+
+    def counted(self, *a, **k):
+        calls.append(1)
+        return real(self, *a, **k)
+
+    monkeypatch.setattr(torch.optim.Adam, "step", counted)
+    got, _ = _train(adam_step, steps=3, **group1)
+    monkeypatch.setattr(torch.optim.Adam, "step", real)
+    ref, _ = _train(lambda o: o.step(), steps=3, **group1)
+    assert len(calls) == 3
+    for p, q in zip(ref, got, strict=True):
+        assert torch.equal(p, q)
+
+
+def test_a_parameter_without_a_gradient_takes_optim_step():
+    (a, b), opt = _model_and_optim()
+    x = torch.randn(4, 5)
+    for _ in range(2):
+        opt.zero_grad(set_to_none=True)
+        b(a(x)).sum().backward()
+        adam_step(opt)
+    opt.zero_grad(set_to_none=True)
+    b(a(x)).sum().backward()
+    b.bias.grad = None
+    assert adam_mod.direct_calls(opt) is None
+    before = b.bias.detach().clone()
+    adam_step(opt)  # optim.step() skips the parameter without a gradient
+    assert torch.equal(b.bias, before) and float(opt.state[b.bias]["step"]) == 2.0
