@@ -139,3 +139,47 @@ def test_compile_without_a_cpp_compiler_is_refused_before_any_work(monkeypatch):
     cfg = AgentConfig(latent_dim=3, net_size=16, n_layers=2, encoder_hidden=(16, 16), fused=True, compile=True)
     with pytest.raises(ConfigError, match="agent.compile: torch.compile on the CPU needs a C\\+\\+ compiler"):
         PearlAgent(2, 2, cfg, CPU)
+
+
+def test_compiled_runs_log_the_plain_runs_losses_and_resume_exactly(tmp_path, monkeypatch):
+    """Through the trainer: a compiled run's per-iteration losses equal the plain run's (iterations 2 and 3 are all
+    compiled steps); a compiled run interrupted between two steps of iteration 2 and resumed writes the rows of the
+    uninterrupted compiled run."""
+    import csv
+    import importlib
+    import os
+    import signal
+
+    from metarelabel.train import TrainingInterrupted, train
+    from tests.test_config_cli import tiny_config
+    from tests.test_reliability import rows
+
+    train_mod = importlib.import_module("metarelabel.train")  # the package re-exports the function `train`
+
+    over = {"collect.num_iterations": "3", "collect.num_train_steps_per_itr": "10", "agent.n_layers": "2"}
+    comp = {**over, "agent.fused": "true", "agent.compile": "true"}
+    plain_run = train(tiny_config(**over), run_dir=tmp_path / "plain", quiet=True).run_dir
+    comp_run = train(tiny_config(**comp), run_dir=tmp_path / "comp", quiet=True).run_dir
+    with (plain_run / "progress.csv").open() as f, (comp_run / "progress.csv").open() as g:
+        pairs = list(zip(csv.DictReader(f), csv.DictReader(g), strict=True))
+    assert len(pairs) == 3
+    for it, (p, c) in enumerate(pairs):
+        for k in ("train/qf_loss", "train/vf_loss", "train/policy_loss", "train/kl_div", "train/z_var"):
+            assert float(c[k]) == pytest.approx(float(p[k]), rel=1e-4, abs=1e-6), (it, k)
+
+    real_step = train_mod.Trainer.train_step
+    calls = {"n": 0}
+
+    def step_then_signal(self):
+        real_step(self)
+        calls["n"] += 1
+        if calls["n"] == 15:  # iteration 2, step 5 of 10
+            os.kill(os.getpid(), signal.SIGINT)
+
+    monkeypatch.setattr(train_mod.Trainer, "train_step", step_then_signal)
+    run = tmp_path / "resumed"
+    with pytest.raises(TrainingInterrupted):
+        train(tiny_config(**comp), run_dir=run, quiet=True)
+    monkeypatch.setattr(train_mod.Trainer, "train_step", real_step)
+    train(None, run_dir=run, resume=True, quiet=True)
+    assert rows(run) == rows(comp_run)
