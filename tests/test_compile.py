@@ -183,3 +183,12 @@ def test_compiled_runs_log_the_plain_runs_losses_and_resume_exactly(tmp_path, mo
     monkeypatch.setattr(train_mod.Trainer, "train_step", real_step)
     train(None, run_dir=run, resume=True, quiet=True)
     assert rows(run) == rows(comp_run)
+
+
+def test_compile_on_a_gpu_without_triton_is_refused(monkeypatch):
+    """Device-agnostic: the GPU branch of the check runs on any machine (triton's import made to fail)."""
+    import sys
+
+    monkeypatch.setitem(sys.modules, "triton", None)
+    with pytest.raises(ConfigError, match="agent.compile: torch.compile on a GPU needs triton"):
+        fused_mod.check_compile(torch.device("cuda"))

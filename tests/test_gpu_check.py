@@ -16,6 +16,7 @@ def test_gpu_check_on_cpu_writes_one_json_with_bench_and_learning_run(tmp_path, 
 
     def fake_bench(presets, steps, device, envs, overrides):  # the bench itself is tested in test_config_cli
         calls.append((tuple(presets), steps, device, envs, overrides["agent.precision"], overrides.get("agent.fused")))
+        assert overrides.get("agent.compile", "false") == ("true" if len(calls) == 3 else "false")
         return {
             "results": [
                 {"preset": p, "device": device, "precision_requested": overrides["agent.precision"]} for p in presets
@@ -54,9 +55,9 @@ def test_gpu_check_on_cpu_writes_one_json_with_bench_and_learning_run(tmp_path, 
     # fp32, native bf16 and auto, side by side in one command, on the one device
     assert calls == [
         (("fast",), 1, "cpu", False, p, f)
-        for p, f in (("fp32", None), ("fp32", "true"), ("bf16", None), ("auto", None))
+        for p, f in (("fp32", None), ("fp32", "true"), ("fp32", "true"), ("bf16", None), ("auto", None))
     ]
-    assert list(got["bench"]) == ["fp32", "fp32_fused", "bf16", "auto"]
+    assert list(got["bench"]) == ["fp32", "fp32_fused", "fp32_compiled", "bf16", "auto"]
     assert seeds == [([1, 2, 5, 10], 1, "cpu")] and got["seed_batch"] == {"results": [1, 2, 5, 10]}
     run = got["learning_run"]
     assert run["iterations"] == 2 and run["wall_s"] > 0
@@ -75,8 +76,27 @@ def test_gpu_check_without_native_bf16_benches_fp32_and_auto_only(tmp_path, monk
     monkeypatch.setattr("metarelabel.agents.precision.native_bf16", lambda device: False)
     monkeypatch.setattr(gc, "learning_run", lambda *a: {"stub": True})
     result = gc.run_check("cpu", ("fast",), 1, 1, seed_sizes=())
-    assert seen == ["fp32", "fp32", "auto"] and list(result["bench"]) == ["fp32", "fp32_fused", "auto"]
+    assert seen == ["fp32", "fp32", "fp32", "auto"]
+    assert list(result["bench"]) == ["fp32", "fp32_fused", "fp32_compiled", "auto"]
     assert result["learning_run"] == {"stub": True} and result["seed_batch"] is None
+
+
+def test_gpu_check_records_a_missing_compiler_and_goes_on(monkeypatch):
+    from metarelabel.config.schema import ConfigError
+
+    def bench(presets, steps, device, envs, overrides):
+        if overrides.get("agent.compile") == "true":
+            raise ConfigError("agent.compile: torch.compile on the CPU needs a C++ compiler and none was found")
+        return {"results": [overrides["agent.precision"]]}
+
+    monkeypatch.setattr("metarelabel.experiments.bench.run_bench", bench)
+    monkeypatch.setattr("metarelabel.agents.precision.native_bf16", lambda device: False)
+    monkeypatch.setattr(gc, "learning_run", lambda *a: {"stub": True})
+    result = gc.run_check("cpu", ("fast",), 1, 1, seed_sizes=())
+    assert result["bench"]["fp32_compiled"] == {
+        "error": "agent.compile: torch.compile on the CPU needs a C++ compiler and none was found"
+    }
+    assert result["bench"]["auto"] == ["auto"]
 
 
 @pytest.mark.skipif(torch.cuda.is_available(), reason="checks the message where there is no GPU")

@@ -198,7 +198,8 @@ def fused_update(
 
 def check_compile(device: torch.device) -> None:
     """Raise :class:`~metarelabel.config.schema.ConfigError` where ``agent.compile`` cannot work on ``device``: on a
-    CPU, inductor compiles C++ and needs a compiler (``CXX`` or ``g++`` on the path)."""
+    CPU, inductor compiles C++ and needs a compiler (``CXX`` or ``g++`` on the path); on a GPU it writes triton
+    kernels and needs triton."""
     from metarelabel.config.schema import ConfigError
 
     if device.type == "cpu":
@@ -211,6 +212,14 @@ def check_compile(device: torch.device) -> None:
                 "agent.compile: torch.compile on the CPU needs a C++ compiler and none was found "
                 f"({type(e).__name__}: {e}); install g++ (Debian: apt install g++) or set CXX, "
                 "or set agent.compile=false"
+            ) from e
+    elif device.type == "cuda":
+        try:
+            import triton  # noqa: F401
+        except ImportError as e:
+            raise ConfigError(
+                "agent.compile: torch.compile on a GPU needs triton, which is not installed "
+                "(pip install triton, matching the torch build), or set agent.compile=false"
             ) from e
 
 

@@ -7,9 +7,10 @@ What it runs, on the device chosen once at the start (``--device``, resolved by 
 ``cuda`` without a GPU is a one-line error):
 
 1. ``metarelabel bench`` of ``--presets`` (default ``fast,paper``) on the point robot, ``--bench-steps`` gradient
-   steps each, in fp32, in fp32 with ``agent.fused=true``, with ``agent.precision=bf16`` where bf16 is native on
-   the device, and with ``agent.precision=auto`` (to record what it resolves to there), one after the other in the
-   same command (so they are side by side).
+   steps each, in fp32, in fp32 with ``agent.fused=true``, with ``agent.fused=true agent.compile=true`` (its entry
+   holds the error instead where the device lacks the compiler torch.compile needs), with
+   ``agent.precision=bf16`` where bf16 is native on the device, and with ``agent.precision=auto`` (to record what
+   it resolves to there), one after the other in the same command (so they are side by side).
 2. ``metarelabel bench --seed-batch`` on the device (``--seed-batch``, default ``1,2,5,10``): S runs' gradient
    steps as one batched step against the S runs one by one, the lever that should gain most on a GPU, where a
    ``fast`` step is bound by kernel launches.
@@ -18,8 +19,8 @@ What it runs, on the device chosen once at the start (``--device``, resolved by 
    progress row and the precision the agent ran in.
 
 The JSON (``--out``, default ``gpu_check.json``) has ``command``, ``device``, ``machine`` (bench's record: CPU
-features, torch build, GPU name), ``bench`` (one entry per variant: ``fp32``, ``fp32_fused``, ``bf16``,
-``auto``), ``seed_batch``, ``learning_run`` and ``elapsed_s``. Extra ``key=value`` arguments override the
+features, torch build, GPU name), ``bench`` (one entry per variant: ``fp32``, ``fp32_fused``, ``fp32_compiled``,
+``bf16``, ``auto``), ``seed_batch``, ``learning_run`` and ``elapsed_s``. Extra ``key=value`` arguments override the
 learning run's config (e.g. to make it smaller).
 """
 
@@ -96,13 +97,19 @@ def run_check(
     variants: dict[str, dict[str, str]] = {
         "fp32": {"agent.precision": "fp32"},
         "fp32_fused": {"agent.precision": "fp32", "agent.fused": "true"},
+        "fp32_compiled": {"agent.precision": "fp32", "agent.fused": "true", "agent.compile": "true"},
     }
     if native_bf16(dev):
         variants["bf16"] = {"agent.precision": "bf16"}
     variants["auto"] = {"agent.precision": "auto"}
     bench: dict[str, Any] = {}
     for key, over in variants.items():
-        bench[key] = run_bench(list(presets), steps=bench_steps, device=name, envs=False, overrides=over)["results"]
+        try:
+            bench[key] = run_bench(list(presets), steps=bench_steps, device=name, envs=False, overrides=over)["results"]
+        except ConfigError as e:  # agent.compile without its compiler (C++ on a CPU, triton on a GPU): say so
+            if key != "fp32_compiled":
+                raise
+            bench[key] = {"error": str(e)}
     from metarelabel.experiments import bench_seeds
 
     seed_batch = None
