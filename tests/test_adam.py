@@ -39,34 +39,31 @@ def test_adam_step_equals_the_fused_optimizer_step_bit_for_bit(group1):
         assert torch.equal(s["exp_avg"], t["exp_avg"]) and torch.equal(s["exp_avg_sq"], t["exp_avg_sq"])
 
 
-def test_adam_step_calls_the_kernel_itself_once_the_state_exists(monkeypatch):
-    """The first step (no state yet) goes through ``optim.step()``; the later ones do not."""
-    calls = []
+@pytest.fixture
+def step_calls(monkeypatch) -> list[int]:
+    """Counts the calls of ``torch.optim.Adam.step`` (the fallback) made by ``adam_step``."""
+    calls: list[int] = []
     real = torch.optim.Adam.step
 
     def counted(self, *a, **k):
         calls.append(1)
         return real(self, *a, **k)
 
-    monkeypatch.setattr(torch.optim.Adam, "step", counted)
+    monkeypatch.setattr(adam_mod, "_optim_step", counted)
+    return calls
+
+
+def test_adam_step_calls_the_kernel_itself_once_the_state_exists(step_calls):
+    """The first step (no state yet) goes through ``optim.step()``; the later ones do not."""
     _train(adam_step, steps=3)
-    assert len(calls) == 1
+    assert len(step_calls) == 1
 
 
 @pytest.mark.parametrize("group1", [{"amsgrad": True}, {"maximize": True}])
-def test_settings_the_direct_call_does_not_cover_take_optim_step(group1, monkeypatch):
-    calls = []
-    real = torch.optim.Adam.step
-
-    def counted(self, *a, **k):
-        calls.append(1)
-        return real(self, *a, **k)
-
-    monkeypatch.setattr(torch.optim.Adam, "step", counted)
+def test_settings_the_direct_call_does_not_cover_take_optim_step(group1, step_calls):
     got, _ = _train(adam_step, steps=3, **group1)
-    monkeypatch.setattr(torch.optim.Adam, "step", real)
     ref, _ = _train(lambda o: o.step(), steps=3, **group1)
-    assert len(calls) == 3
+    assert len(step_calls) == 3
     for p, q in zip(ref, got, strict=True):
         assert torch.equal(p, q)
 

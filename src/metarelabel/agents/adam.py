@@ -22,10 +22,14 @@ def adam_step(optim: torch.optim.Optimizer) -> None:
     """``optim.step()``, through the fused kernel directly where that is provably the same (see the module)."""
     calls = direct_calls(optim)
     if calls is None:
-        optim.step()
+        _optim_step(optim)
         return
     with torch.no_grad():
         _run(calls)
+
+
+def _optim_step(optim: torch.optim.Optimizer) -> None:
+    optim.step()
 
 
 def _run(calls: list[tuple]) -> None:
