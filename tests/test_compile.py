@@ -192,3 +192,20 @@ def test_compile_on_a_gpu_without_triton_is_refused(monkeypatch):
     monkeypatch.setitem(sys.modules, "triton", None)
     with pytest.raises(ConfigError, match="agent.compile: torch.compile on a GPU needs triton"):
         fused_mod.check_compile(torch.device("cuda"))
+
+
+def test_a_step_under_a_dispatch_mode_runs_eagerly_and_counts_the_same_flops():
+    """The bench counts a step's FLOPs under ``FlopCounterMode``, which torch.compile cannot trace: such a step takes
+    the eager fused path (the same matmuls as the plain step) instead of failing."""
+    from torch.utils.flop_counter import FlopCounterMode
+
+    plain, comp = _pair()
+    batch = _batch2(4)
+    _steps(plain, comp, batch, range(2))  # the optimizers have state: the next step would be compiled
+    flops = []
+    for agent in (plain, comp):
+        with FlopCounterMode(display=False) as fc:
+            agent.update(batch, torch.Generator().manual_seed(9))
+        flops.append(fc.get_total_flops())
+    assert flops[0] > 0 and flops[1] == flops[0]
+    _compare(plain, comp)

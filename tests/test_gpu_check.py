@@ -85,11 +85,14 @@ def test_gpu_check_records_a_missing_compiler_and_goes_on(monkeypatch):
     from metarelabel.config.schema import ConfigError
 
     def bench(presets, steps, device, envs, overrides):
-        if overrides.get("agent.compile") == "true":
-            raise ConfigError("agent.compile: torch.compile on the CPU needs a C++ compiler and none was found")
+        assert overrides.get("agent.compile") != "true", "no bench of a variant the device cannot run"
         return {"results": [overrides["agent.precision"]]}
 
+    def no_compiler(device):
+        raise ConfigError("agent.compile: torch.compile on the CPU needs a C++ compiler and none was found")
+
     monkeypatch.setattr("metarelabel.experiments.bench.run_bench", bench)
+    monkeypatch.setattr("metarelabel.agents.fused.check_compile", no_compiler)
     monkeypatch.setattr("metarelabel.agents.precision.native_bf16", lambda device: False)
     monkeypatch.setattr(gc, "learning_run", lambda *a: {"stub": True})
     result = gc.run_check("cpu", ("fast",), 1, 1, seed_sizes=())

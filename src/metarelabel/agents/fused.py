@@ -22,6 +22,7 @@ import math
 from typing import TYPE_CHECKING, NamedTuple
 
 import torch
+from torch.utils._python_dispatch import _get_current_dispatch_mode
 
 from metarelabel.agents.adam import adam_step, direct_calls
 from metarelabel.agents.networks import LOG_STD_MAX, LOG_STD_MIN, MLP
@@ -169,7 +170,8 @@ def fused_update(
 
     ``compiled`` (``agent.compile``): the step after the noise draws, both halves, both Adam steps and the target
     update, is one graph through ``torch.compile`` (:func:`whole_step`). A step before the optimizers have state
-    (the first one) runs eagerly: ``torch.optim.Adam`` creates the state.
+    (the first one) runs eagerly, as ``torch.optim.Adam`` creates the state, and so does a step under a torch
+    dispatch mode (``torch.utils.flop_counter.FlopCounterMode`` in the bench), which torch.compile cannot trace.
     """
     with torch.no_grad():
         # the step's two draws, in the plain path's order (agent.update_noise), in the weights' dtype and device
@@ -181,7 +183,7 @@ def fused_update(
         w, k = Weights.of(agent), Consts.of(agent)
         data = (c, rl.obs, rl.action, rl.next_obs, rl.reward, rl.terminated, eps_z, eps_a)
         pol_layers = [*w.policy_trunk, w.policy_mean, w.policy_log_std]
-        if compiled:
+        if compiled and _get_current_dispatch_mode() is None:  # a dispatch mode (FLOP counting) runs eagerly
             critic_adam = adam_groups(agent.critic_optim, [w.encoder, w.qf])
             actor_adam = adam_groups(agent.actor_optim, [w.vf, pol_layers])
             if critic_adam is not None and actor_adam is not None:

@@ -85,6 +85,7 @@ def run_check(
     bench (``metarelabel bench --seed-batch``; empty: skipped)."""
     import torch
 
+    from metarelabel.agents.fused import check_compile
     from metarelabel.agents.precision import native_bf16
     from metarelabel.experiments.bench import machine, run_bench
     from metarelabel.utils import resolve_device
@@ -104,12 +105,13 @@ def run_check(
     variants["auto"] = {"agent.precision": "auto"}
     bench: dict[str, Any] = {}
     for key, over in variants.items():
-        try:
-            bench[key] = run_bench(list(presets), steps=bench_steps, device=name, envs=False, overrides=over)["results"]
-        except ConfigError as e:  # agent.compile without its compiler (C++ on a CPU, triton on a GPU): say so
-            if key != "fp32_compiled":
-                raise
-            bench[key] = {"error": str(e)}
+        if over.get("agent.compile") == "true":
+            try:  # agent.compile without its compiler (C++ on a CPU, triton on a GPU): say so, bench the rest
+                check_compile(dev)
+            except ConfigError as e:
+                bench[key] = {"error": str(e)}
+                continue
+        bench[key] = run_bench(list(presets), steps=bench_steps, device=name, envs=False, overrides=over)["results"]
     from metarelabel.experiments import bench_seeds
 
     seed_batch = None
