@@ -14,6 +14,7 @@
 #   oracle-probe   budget probe: the paper's oracle with oyster's sparse-point-robot data protocol on the fast
 #                  networks, 60 iterations, seed 0 (about 20-30 min on one core); its curve (OUT/oracle-probe/curve.md)
 #                  and re-evaluation (OUT/oracle-probe/reeval10.md)
+#   oracle-probe-90  the same for 90 iterations with the compiled fused step (about 25-30 min; OUT/oracle-probe-90/)
 #   future         the overshoot test: HTR-SER, K = 0.3, hindsight states from anywhere in the episode, seed 0,
 #                  re-evaluated and probed against seed 0 of the main table's HTR-SER (OUT/future/)
 #   k-sweep k02 variants k-sweep-ec k08
@@ -36,6 +37,28 @@ sweep() {  # sweep SPEC...: run each spec, printing its wall time
   for spec in "$@"; do
     /usr/bin/time -f "$spec: %e s wall" $MR sweep "examples/sweeps/$spec.toml" --workers "$WORKERS"
   done
+}
+
+curve() {  # curve RUN: the run's own evaluations as a markdown table (its progress.csv)
+  $PY - "$1" <<'PY'
+import sys
+from pathlib import Path
+
+import numpy as np
+
+from metarelabel.logger import read_progress
+
+c = read_progress(Path(sys.argv[1]) / "progress.csv")
+print("Seed 0, 100 test tasks, one adaptation run each (the run's own evaluations): last trajectory's sparse return,")
+print("success of the last trajectory and of any trajectory; wall time since the start.\n")
+print("| iteration | env steps | gradient steps | test return (last) | success (last) | success (any) | wall (min) |")
+print("|---:|---:|---:|---:|---:|---:|---:|")
+for i in np.flatnonzero(np.isfinite(c["AverageReturn_all_test_tasks"])):
+    print(f"| {int(c['Iteration'][i])} | {int(c['Number of env steps total'][i])} "
+          f"| {int(c['Number of train steps total'][i])} | {c['AverageReturn_all_test_tasks'][i]:.3f} "
+          f"| {c['eval_test/success_last'][i]:.0%} | {c['eval_test/success_any'][i]:.0%} "
+          f"| {c['time/total_s'][i] / 60:.1f} |")
+PY
 }
 
 for part in "${PARTS[@]}"; do
@@ -80,27 +103,16 @@ PY
   oracle-probe)
     sweep htr_point_robot_oracle_probe
     mkdir -p "$OUT/oracle-probe"
-    $PY - $R/oracle-probe/pearl/s0 > "$OUT/oracle-probe/curve.md" <<'PY'
-import sys
-from pathlib import Path
-
-import numpy as np
-
-from metarelabel.logger import read_progress
-
-c = read_progress(Path(sys.argv[1]) / "progress.csv")
-print("Seed 0, 100 test tasks, one adaptation run each (the run's own evaluations): last trajectory's sparse return,")
-print("success of the last trajectory and of any trajectory; wall time since the start.\n")
-print("| iteration | env steps | gradient steps | test return (last) | success (last) | success (any) | wall (min) |")
-print("|---:|---:|---:|---:|---:|---:|---:|")
-for i in np.flatnonzero(np.isfinite(c["AverageReturn_all_test_tasks"])):
-    print(f"| {int(c['Iteration'][i])} | {int(c['Number of env steps total'][i])} "
-          f"| {int(c['Number of train steps total'][i])} | {c['AverageReturn_all_test_tasks'][i]:.3f} "
-          f"| {c['eval_test/success_last'][i]:.0%} | {c['eval_test/success_any'][i]:.0%} "
-          f"| {c['time/total_s'][i] / 60:.1f} |")
-PY
+    curve $R/oracle-probe/pearl/s0 > "$OUT/oracle-probe/curve.md"
     $PY scripts/reevaluate_runs.py --num-evals 10 -o "$OUT/oracle-probe/reeval10.md" \
       -g "oracle, sparse-point-robot data protocol, 60 iterations" $R/oracle-probe/pearl
+    ;;
+  oracle-probe-90)
+    sweep htr_point_robot_oracle_probe90
+    mkdir -p "$OUT/oracle-probe-90"
+    curve $R/oracle-probe-90/pearl/s0 > "$OUT/oracle-probe-90/curve.md"
+    $PY scripts/reevaluate_runs.py --num-evals 10 -o "$OUT/oracle-probe-90/reeval10.md" \
+      -g "oracle, sparse-point-robot data protocol, 90 iterations" $R/oracle-probe-90/pearl
     ;;
   future)
     sweep htr_point_robot_future
