@@ -144,13 +144,14 @@ def test_encoder_gradients_come_from_critic_and_kl_only(monkeypatch):
     rl, ctx = _batch(4, 8, 2, 2, 0), _batch(4, 8, 2, 2, 1)
     enc_before = [p.detach().clone() for p in agent.encoder.parameters()]
     grads: dict[str, list[torch.Tensor | None]] = {}
-    orig_step = agent.critic_optim.step
+    real_step = pearl_mod.adam_step
 
-    def record_step(*a, **k):
-        grads["enc"] = [None if p.grad is None else p.grad.clone() for p in agent.encoder.parameters()]
-        return orig_step(*a, **k)
+    def record_step(optim):  # the agent's Adam steps (agents/adam.py): the critic's sees the encoder's gradients
+        if optim is agent.critic_optim:
+            grads["enc"] = [None if p.grad is None else p.grad.clone() for p in agent.encoder.parameters()]
+        return real_step(optim)
 
-    monkeypatch.setattr(agent.critic_optim, "step", record_step)
+    monkeypatch.setattr(pearl_mod, "adam_step", record_step)
     real_critic, real_kl = pearl_mod.critic_loss, pearl_mod.kl_loss
     monkeypatch.setattr(pearl_mod, "critic_loss", lambda *a: (real_critic(*a)[0] * 0.0, real_critic(*a)[1]))
     monkeypatch.setattr(pearl_mod, "kl_loss", lambda *a: (real_kl(*a)[0] * 0.0, real_kl(*a)[1]))
@@ -163,6 +164,7 @@ def test_encoder_gradients_come_from_critic_and_kl_only(monkeypatch):
     # with the real losses the encoder gets non-zero gradients
     monkeypatch.setattr(pearl_mod, "critic_loss", real_critic)
     monkeypatch.setattr(pearl_mod, "kl_loss", real_kl)
+    grads.clear()
     agent.update(_meta(rl, ctx), torch.Generator().manual_seed(0))
     assert any(torch.count_nonzero(g) > 0 for g in grads["enc"] if g is not None)
 
