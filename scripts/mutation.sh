@@ -43,6 +43,7 @@ MODULES=(
   "mql_history|relabel/mql_history.py|tests/test_mql.py"
   "base|agents/base.py|tests/test_agent.py tests/test_mql.py tests/test_mier.py tests/test_oracle_eval_protocol.py"
   "fused|agents/fused.py|tests/test_fused.py"
+  "adam|agents/adam.py|tests/test_adam.py tests/test_fused.py"
   "precision|agents/precision.py|tests/test_precision.py"
   "model_relabel|models/model_relabel.py|tests/test_mier.py"
   "identity|relabel/identity.py|tests/test_relabel.py tests/test_oracle_relabel.py"

@@ -43,11 +43,10 @@ def test_adam_step_equals_the_fused_optimizer_step_bit_for_bit(group1):
 def step_calls(monkeypatch) -> list[int]:
     """Counts the calls of ``torch.optim.Adam.step`` (the fallback) made by ``adam_step``."""
     calls: list[int] = []
-    real = torch.optim.Adam.step
 
-    def counted(self, *a, **k):
+    def counted(optim):
         calls.append(1)
-        return real(self, *a, **k)
+        optim.step()  # through torch's wrapper, which runs the optimizer's hooks
 
     monkeypatch.setattr(adam_mod, "_optim_step", counted)
     return calls
@@ -82,3 +81,30 @@ def test_a_parameter_without_a_gradient_takes_optim_step():
     before = b.bias.detach().clone()
     adam_step(opt)  # optim.step() skips the parameter without a gradient
     assert torch.equal(b.bias, before) and float(opt.state[b.bias]["step"]) == 2.0
+
+
+def _two_steps(opt, params, x):
+    for _ in range(2):
+        opt.zero_grad(set_to_none=True)
+        sum((p.double() * x[: p.numel()].reshape(p.shape)).sum() ** 2 for p in params).backward()
+        adam_step(opt)
+
+
+@pytest.mark.parametrize("case", ["step_pre_hook", "step_post_hook", "subclass", "tensor_lr", "mixed_dtypes"])
+def test_what_the_direct_call_cannot_vouch_for_takes_optim_step(case, step_calls):
+    """Hooks (the direct call would skip them), a subclass of Adam (its own ``step``), a tensor learning rate and
+    parameters of two dtypes go through ``optim.step()`` on every step, and the hooks run."""
+    params = [torch.nn.Parameter(torch.randn(3, 2)), torch.nn.Parameter(torch.randn(4))]
+    if case == "mixed_dtypes":
+        params[1] = torch.nn.Parameter(params[1].detach().double())
+    cls = type("MyAdam", (torch.optim.Adam,), {}) if case == "subclass" else torch.optim.Adam
+    lr = torch.tensor(1e-2) if case == "tensor_lr" else 1e-2
+    opt = cls(params, lr=lr, fused=True)
+    ran = []
+    if case == "step_pre_hook":
+        opt.register_step_pre_hook(lambda o, a, k: ran.append(1))
+    if case == "step_post_hook":
+        opt.register_step_post_hook(lambda o, a, k: ran.append(1))
+    _two_steps(opt, params, torch.randn(6, dtype=torch.float64))
+    assert len(step_calls) == 2 and adam_mod.direct_calls(opt) is None
+    assert len(ran) == (2 if "hook" in case else 0)
