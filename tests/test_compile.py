@@ -25,7 +25,7 @@ KW = {"policy_pre_activation_reg": 0.3, "policy_mean_reg": 0.2, "policy_std_reg"
 def _pair(seed: int = 0) -> tuple[PearlAgent, PearlAgent]:
     cfg = AgentConfig(latent_dim=3, net_size=16, n_layers=2, encoder_hidden=(16, 16), reward_scale=3.0, **KW)
     plain = PearlAgent(2, 2, cfg, CPU, torch.Generator().manual_seed(seed))
-    comp = PearlAgent(2, 2, replace(cfg, fused=True, compile=True), CPU, torch.Generator().manual_seed(seed))
+    comp = PearlAgent(2, 2, replace(cfg, compile=True), CPU, torch.Generator().manual_seed(seed))
     _perturb(plain, comp, seed=seed + 7)
     return plain, comp
 
@@ -124,9 +124,31 @@ def test_the_in_graph_adam_formula_equals_torch_adam(weight_decay):
         torch.testing.assert_close(v[i], opt.state[p]["exp_avg_sq"], rtol=1e-6, atol=1e-10)
 
 
-def test_compile_needs_the_fused_step():
-    with pytest.raises(ConfigError, match="compile: compiles the fused step, so it needs fused=true"):
-        AgentConfig(compile=True).check()
+@pytest.mark.parametrize(
+    ("kw", "msg"),
+    [
+        ({"use_information_bottleneck": False}, "compile: needs use_information_bottleneck=true"),
+        ({"precision": "bf16"}, "compile: needs precision=fp32"),
+        ({"precision": "auto"}, "compile: needs precision=fp32"),
+    ],
+)
+def test_compile_has_the_fused_steps_needs(kw, msg):
+    with pytest.raises(ConfigError, match=msg):
+        AgentConfig(compile=True, **kw).check()
+
+
+def test_compile_alone_takes_the_compiled_fused_step(monkeypatch):
+    """``agent.compile=true`` implies the fused step: without ``fused=true`` its second step is the compiled one."""
+    calls = []
+    real = fused_mod._compiled_step
+    monkeypatch.setattr(fused_mod, "_compiled_step", lambda: calls.append(1) or real())
+    cfg = AgentConfig(latent_dim=3, net_size=16, n_layers=2, encoder_hidden=(16, 16), **KW)
+    plain = PearlAgent(2, 2, cfg, CPU, torch.Generator().manual_seed(0))
+    comp = PearlAgent(2, 2, replace(cfg, compile=True), CPU, torch.Generator().manual_seed(0))
+    assert not comp.cfg.fused
+    _steps(plain, comp, _batch2(4), range(2))
+    assert len(calls) == 1
+    _compare(plain, comp)
 
 
 def test_compile_without_a_cpp_compiler_is_refused_before_any_work(monkeypatch):
@@ -136,7 +158,7 @@ def test_compile_without_a_cpp_compiler_is_refused_before_any_work(monkeypatch):
         raise RuntimeError("no compiler")
 
     monkeypatch.setattr(cpp_builder, "get_cpp_compiler", none)
-    cfg = AgentConfig(latent_dim=3, net_size=16, n_layers=2, encoder_hidden=(16, 16), fused=True, compile=True)
+    cfg = AgentConfig(latent_dim=3, net_size=16, n_layers=2, encoder_hidden=(16, 16), compile=True)
     with pytest.raises(ConfigError, match="agent.compile: torch.compile on the CPU needs a C\\+\\+ compiler"):
         PearlAgent(2, 2, cfg, CPU)
 
@@ -157,7 +179,7 @@ def test_compiled_runs_log_the_plain_runs_losses_and_resume_exactly(tmp_path, mo
     train_mod = importlib.import_module("metarelabel.train")  # the package re-exports the function `train`
 
     over = {"collect.num_iterations": "3", "collect.num_train_steps_per_itr": "10", "agent.n_layers": "2"}
-    comp = {**over, "agent.fused": "true", "agent.compile": "true"}
+    comp = {**over, "agent.compile": "true"}
     plain_run = train(tiny_config(**over), run_dir=tmp_path / "plain", quiet=True).run_dir
     comp_run = train(tiny_config(**comp), run_dir=tmp_path / "comp", quiet=True).run_dir
     with (plain_run / "progress.csv").open() as f, (comp_run / "progress.csv").open() as g:

@@ -55,7 +55,7 @@ def test_gpu_check_on_cpu_writes_one_json_with_bench_and_learning_run(tmp_path, 
     # fp32, native bf16 and auto, side by side in one command, on the one device
     assert calls == [
         (("fast",), 1, "cpu", False, p, f)
-        for p, f in (("fp32", None), ("fp32", "true"), ("fp32", "true"), ("bf16", None), ("auto", None))
+        for p, f in (("fp32", None), ("fp32", "true"), ("fp32", None), ("bf16", None), ("auto", None))
     ]
     assert list(got["bench"]) == ["fp32", "fp32_fused", "fp32_compiled", "bf16", "auto"]
     assert seeds == [([1, 2, 5, 10], 1, "cpu")] and got["seed_batch"] == {"results": [1, 2, 5, 10]}

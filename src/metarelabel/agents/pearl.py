@@ -143,7 +143,7 @@ class PearlAgent(Agent):
         Returns:
             Detached scalar diagnostics.
         """
-        if self.cfg.fused and batch.rl.weight is None and batch.rl.bootstrap is None:
+        if (self.cfg.fused or self.cfg.compile) and batch.rl.weight is None and batch.rl.bootstrap is None:
             from metarelabel.agents.fused import fused_update  # agent.fused: no autograd (agents/fused.py)
 
             return fused_update(self, batch.rl, batch.context, generator, compiled=self.cfg.compile)

@@ -92,10 +92,10 @@ class AgentConfig:
     updates to float tolerance). Needs ``use_information_bottleneck`` and ``precision=fp32``; batches with per-row
     weights or bootstrap targets take the plain path. Off by default (docs/performance.md has the timings)."""
     compile: bool = False
-    """With ``fused``: the fused step after its noise draws (both halves, both Adam steps, the target update) as one
-    graph through ``torch.compile`` (inductor; on a CPU it needs a C++ compiler). The same losses and updates to
-    float tolerance; the first step runs eagerly and compiling takes tens of seconds once per process and shape.
-    Off by default (docs/performance.md has the timings)."""
+    """The fused step (``fused`` is implied, with its needs) after its noise draws, both halves, both Adam steps and
+    the target update, as one graph through ``torch.compile`` (inductor; on a CPU it needs a C++ compiler, on a GPU
+    triton). The same losses and updates to float tolerance; the first step runs eagerly, and compiling takes tens
+    of seconds once per process and shape. Off by default (docs/performance.md has the timings)."""
     init: Literal["rlkit", "fan_in"] = "rlkit"
     """Bound b of the hidden layers' U(-b, b) weights (bias 0.1 in both). ``rlkit`` (the reference's
     ``ptu.fanin_init``): it takes ``size[0]`` of an ``nn.Linear`` weight, which is ``[out, in]``, so despite its name
@@ -116,12 +116,15 @@ class AgentConfig:
             positive(f"encoder_hidden[{i}]", h)
         if self.init not in ("rlkit", "fan_in"):
             raise ConfigError(f"init: must be 'rlkit' or 'fan_in', got {self.init!r}")
-        if self.fused and not self.use_information_bottleneck:
-            raise ConfigError("fused: needs use_information_bottleneck=true (no point-estimate path in the fused step)")
-        if self.fused and self.precision != "fp32":
-            raise ConfigError(f"fused: needs precision=fp32 (the fused step has no autocast), got {self.precision!r}")
-        if self.compile and not self.fused:
-            raise ConfigError("compile: compiles the fused step, so it needs fused=true as well")
+        for name in ("fused", "compile"):  # compile runs the fused step, so it has the fused step's needs
+            if getattr(self, name) and not self.use_information_bottleneck:
+                raise ConfigError(
+                    f"{name}: needs use_information_bottleneck=true (no point-estimate path in the fused step)"
+                )
+            if getattr(self, name) and self.precision != "fp32":
+                raise ConfigError(
+                    f"{name}: needs precision=fp32 (the fused step has no autocast), got {self.precision!r}"
+                )
 
 
 @dataclass(frozen=True)

@@ -7,7 +7,7 @@ What it runs, on the device chosen once at the start (``--device``, resolved by 
 ``cuda`` without a GPU is a one-line error):
 
 1. ``metarelabel bench`` of ``--presets`` (default ``fast,paper``) on the point robot, ``--bench-steps`` gradient
-   steps each, in fp32, in fp32 with ``agent.fused=true``, with ``agent.fused=true agent.compile=true`` (its entry
+   steps each, in fp32, in fp32 with ``agent.fused=true``, with ``agent.compile=true`` (its entry
    holds the error instead where the device lacks the compiler torch.compile needs), with
    ``agent.precision=bf16`` where bf16 is native on the device, and with ``agent.precision=auto`` (to record what
    it resolves to there), one after the other in the same command (so they are side by side).
@@ -98,7 +98,7 @@ def run_check(
     variants: dict[str, dict[str, str]] = {
         "fp32": {"agent.precision": "fp32"},
         "fp32_fused": {"agent.precision": "fp32", "agent.fused": "true"},
-        "fp32_compiled": {"agent.precision": "fp32", "agent.fused": "true", "agent.compile": "true"},
+        "fp32_compiled": {"agent.precision": "fp32", "agent.compile": "true"},
     }
     if native_bf16(dev):
         variants["bf16"] = {"agent.precision": "bf16"}
