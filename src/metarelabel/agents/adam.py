@@ -1,8 +1,8 @@
 """``optim.step()`` of a fused Adam without its Python overhead (docs/performance.md).
 
-On the ``fast`` preset a gradient step takes two Adam steps, and ``torch.optim.Adam.step`` spends about 0.3-0.6 ms
-of Python (hooks, grouping tensors by device and dtype, argument checks) around a fused kernel that itself takes
-tens of microseconds: about a tenth of the step. :func:`adam_step` makes the same two calls that
+A gradient step takes two Adam steps, and ``torch.optim.Adam.step`` spends several times as long in Python (hooks,
+grouping tensors by device and dtype, argument checks) as in the fused kernel it calls, which on the ``fast``
+preset's small networks takes tens of microseconds. :func:`adam_step` makes the same two calls that
 ``torch.optim.Adam(fused=True).step()`` makes for each parameter group (``torch._foreach_add_`` of the step counts,
 then ``torch._fused_adam_`` with the group's settings), on the optimizer's own state, so it computes the same
 result bit for bit (``tests/test_adam.py``), and checkpoints and resumes are unchanged. It falls back to
