@@ -46,6 +46,7 @@ nav:
       - MIER at a reduced budget: results/mier.md
       - Baselines at a reduced budget: results/baselines.md
       - Seeds batched and separate: results/seed-batch.md
+      - The compiled step learns like the plain one: results/compile-check.md
   - Changelog: changelog.md
 markdown_extensions:
   - admonition
