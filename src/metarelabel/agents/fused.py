@@ -150,9 +150,7 @@ def _ensemble_backward(
 
 def _step(optim: torch.optim.Optimizer, pairs: list[tuple[Layers, Layers]]) -> None:
     """Adam step of ``optim`` with the gradient of every ``(layers, grads)`` pair's parameters."""
-    grads = {
-        id(p): g for layers, gl in pairs for lp, lg in zip(layers, gl, strict=True) for p, g in zip(lp, lg, strict=True)
-    }
+    grads = {id(p): g for layers, gl in pairs for p, g in zip(_flat(layers), _flat(gl), strict=True)}
     for group in optim.param_groups:
         for p in group["params"]:
             p.grad = grads[id(p)]
@@ -174,11 +172,7 @@ def fused_update(
     dispatch mode (``torch.utils.flop_counter.FlopCounterMode`` in the bench), which torch.compile cannot trace.
     """
     with torch.no_grad():
-        # the step's two draws, in the plain path's order (agent.update_noise), in the weights' dtype and device
-        t, b = rl.reward.shape
-        like = {"device": rl.reward.device, "dtype": agent.encoder.out.weight.dtype}
-        eps_z = torch.randn((t, agent.cfg.latent_dim), generator=generator, **like)
-        eps_a = torch.randn((t * b, agent.action_dim), generator=generator, **like)
+        eps_z, eps_a = agent.update_noise(rl, generator)  # the plain step's two draws, in its order
         c = context_tensor(ctx, agent.cfg.use_next_obs_in_context)
         w, k = Weights.of(agent), Consts.of(agent)
         data = (c, rl.obs, rl.action, rl.next_obs, rl.reward, rl.terminated, eps_z, eps_a)
@@ -425,7 +419,7 @@ def adam_groups(
     calls = direct_calls(optim, need_grads=False)
     if calls is None:
         return None
-    pos = {id(p): i for i, p in enumerate(p for ls in layers for pair in ls for p in pair)}
+    pos = {id(p): i for i, p in enumerate(_flat(*layers))}
     groups, counts = [], []
     for group, params, _grads, avgs, sqs, steps in calls:
         beta1, beta2 = group["betas"]

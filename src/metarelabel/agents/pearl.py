@@ -180,13 +180,14 @@ class PearlAgent(Agent):
         self, rl_batch: TorchTransitions, generator: torch.Generator | None
     ) -> tuple[torch.Tensor | None, torch.Tensor]:
         """The step's standard-normal noise, drawn from ``generator`` in the step's order: the latent sample
-        ``[T, latent]`` (None without the information bottleneck) then the policy's action sample ``[T*B, act]``."""
+        ``[T, latent]`` (None without the information bottleneck) then the policy's action sample ``[T*B, act]``,
+        on the batch's device and in the weights' dtype (not torch's default dtype)."""
         t, b = rl_batch.reward.shape
-        dev = rl_batch.reward.device
+        like = {"device": rl_batch.reward.device, "dtype": self.encoder.out.weight.dtype}
         eps_z = None
         if self.cfg.use_information_bottleneck:
-            eps_z = torch.randn((t, self.latent_dim), generator=generator, device=dev)
-        return eps_z, torch.randn((t * b, self.action_dim), generator=generator, device=dev)
+            eps_z = torch.randn((t, self.latent_dim), generator=generator, **like)
+        return eps_z, torch.randn((t * b, self.action_dim), generator=generator, **like)
 
     def critic_part(
         self,
