@@ -90,3 +90,18 @@ def test_compare_claim_reads_the_intervals():
     assert compare_claim((0.5, 0.5, 0.5, 1), (0.2, 0.1, 0.3, 3)).startswith("higher mean, but a single seed")
     assert compare_claim((0.1, 0.1, 0.5, 2), (0.2, 0.1, 0.3, 1)).startswith("lower mean, but a single seed")
     assert compare_claim((0.0, 0.0, 0.0, 2), (0.0, 0.0, 0.0, 2)).startswith("equal means")
+
+
+def test_intervals_are_reproducible_whatever_the_global_numpy_state():
+    # rliable resamples with np.random.choice (the global generator) and ignores its random_state argument
+    from metarelabel.experiments.stats import aggregate_estimates, probability_of_improvement
+
+    x, y = np.array([0.0, 0.095, 0.082, 0.1, 0.083]), np.array([0.0, 0.0, 0.001, 0.006, 0.08])
+    np.random.seed(1)
+    a = aggregate_estimates({"x": x}, reps=300), probability_of_improvement(x, y, reps=300)
+    np.random.seed(2)
+    before = np.random.get_state()[1].copy()
+    b = aggregate_estimates({"x": x}, reps=300), probability_of_improvement(x, y, reps=300)
+    assert a == b
+    assert np.array_equal(np.random.get_state()[1], before)  # the caller's global stream is left as it was
+    assert aggregate_estimates({"x": x}, reps=300, seed=1) != a[0]  # the seed is what fixes them

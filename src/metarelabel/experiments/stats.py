@@ -14,12 +14,21 @@ rliable is imported when a function here is first called (it takes a few seconds
 from __future__ import annotations
 
 import warnings
-from collections.abc import Mapping, Sequence
+from collections.abc import Iterator, Mapping, Sequence
+from contextlib import contextmanager
 from typing import Any
 
 import numpy as np
 
-__all__ = ["AGGREGATES", "N_BOOT", "aggregate_estimates", "compare_claim", "curve_band", "performance_profiles"]
+__all__ = [
+    "AGGREGATES",
+    "N_BOOT",
+    "aggregate_estimates",
+    "compare_claim",
+    "curve_band",
+    "performance_profiles",
+    "probability_of_improvement",
+]
 
 N_BOOT = 2000
 """Bootstrap replications of a report's intervals (rliable's performance-profile default)."""
@@ -33,6 +42,22 @@ def _rliable() -> tuple[Any, Any]:
         warnings.simplefilter("ignore")  # its dependencies' import-time deprecation notices
         from rliable import library, metrics
     return library, metrics
+
+
+@contextmanager
+def _global_numpy_seed(seed: int) -> Iterator[None]:
+    """Seed NumPy's global generator for the duration, then restore its state.
+
+    rliable's bootstraps draw their resampling indices with ``np.random.choice`` (the global generator) and ignore
+    the ``random_state`` they are given (rliable 1.2 with arch 7), so a seeded interval is reproducible only this
+    way; restoring the state keeps the caller's global stream as it was.
+    """
+    state = np.random.get_state()
+    np.random.seed(seed)
+    try:
+        yield
+    finally:
+        np.random.set_state(state)
 
 
 def _matrix(scores: np.ndarray) -> np.ndarray:
@@ -60,7 +85,7 @@ def _estimates(
             points[name], intervals[name] = p, np.stack([p, p])
             continue
         library, _ = _rliable()  # not for a single run: a one-seed learning curve needs no import of rliable
-        with warnings.catch_warnings():
+        with warnings.catch_warnings(), _global_numpy_seed(seed):
             warnings.simplefilter("ignore", FutureWarning)  # arch: random_state -> generator (rliable passes it)
             p, i = library.get_interval_estimates(
                 {name: x}, func, reps=reps, confidence_interval_size=ci, random_state=np.random.RandomState(seed)
@@ -139,6 +164,42 @@ def performance_profiles(
         return np.array([library.run_score_deviation(x, t) for t in tau])
 
     return _estimates({k: _matrix(v) for k, v in scores.items()}, profile, reps, ci, seed)
+
+
+def probability_of_improvement(
+    x: np.ndarray, y: np.ndarray, reps: int = N_BOOT, ci: float = 0.95, seed: int = 0
+) -> tuple[float, float, float]:
+    """rliable's probability of improvement of X over Y and its stratified-bootstrap CI.
+
+    ``P(X > Y) + P(X = Y) / 2`` for a random run of X and a random run of Y (the Mann-Whitney U statistic over the
+    ``n_x * n_y`` pairs), averaged over tasks. The bootstrap resamples X's runs and Y's runs independently, within
+    each task (rliable's ``StratifiedIndependentBootstrap``).
+
+    Args:
+        x, y: ``[runs]`` or ``[runs, tasks]`` scores, the same number of tasks.
+
+    Returns:
+        ``(point, low, high)``.
+    """
+    if not 0.0 < ci < 1.0:
+        raise ValueError(f"ci must be in (0, 1), got {ci}")
+    if reps < 1:
+        raise ValueError(f"reps must be >= 1, got {reps}")
+    xm, ym = _matrix(x), _matrix(y)
+    if xm.shape[1:] != ym.shape[1:]:
+        raise ValueError(f"x and y must score the same tasks, got shapes {xm.shape} and {ym.shape}")
+    library, metrics = _rliable()
+    with warnings.catch_warnings(), _global_numpy_seed(seed):
+        warnings.simplefilter("ignore", FutureWarning)
+        p, i = library.get_interval_estimates(
+            {"xy": [xm, ym]},
+            metrics.probability_of_improvement,
+            reps=reps,
+            confidence_interval_size=ci,
+            random_state=np.random.RandomState(seed),
+        )
+    lo, hi = np.asarray(i["xy"], np.float64).reshape(2)
+    return float(np.asarray(p["xy"], np.float64).reshape(())), float(lo), float(hi)
 
 
 def compare_claim(a: tuple[float, float, float, int], b: tuple[float, float, float, int]) -> str:
