@@ -38,6 +38,7 @@ nav:
   - Testing (oracle tests, the mutant guard, mutation testing): testing.md
   - Libraries we use and do not use: libraries.md
   - Results:
+      - "Evidence: HTR on the point robot, 5 seeds": results/evidence-htr-point-robot.md
       - HTR on the point robot: results/htr-point-robot.md
       - HTR on the MuJoCo goal families: results/htr-mujoco.md
       - PEARL on HalfCheetah-Vel: results/cheetah-vel-pearl.md
