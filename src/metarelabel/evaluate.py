@@ -104,6 +104,19 @@ class AdaptationResult:
 
         return {"returns": nested(self.returns, float), "success": nested(self.success, bool)}
 
+    @classmethod
+    def from_json(cls, returns: list, success: list, n_nominal: int) -> AdaptationResult:
+        """The inverse of :meth:`to_json` (``eval.json``'s ``returns[set]`` and ``success[set]``): a trajectory is
+        played where its return is not ``None``."""
+        played = np.array([[[v is not None for v in run] for run in t] for t in returns], dtype=bool)
+        if played.ndim != 3 or np.asarray(success, dtype=object).shape != played.shape:
+            raise ValueError(f"returns and success must be [tasks, runs, trajectories] of one shape, got {played.shape}")
+        if not 1 <= n_nominal <= int(played.sum(-1).min()):
+            raise ValueError(f"n_nominal must be in [1, the fewest trajectories a run played], got {n_nominal}")
+        ret = np.array([[[np.nan if v is None else v for v in run] for run in t] for t in returns], dtype=np.float64)
+        suc = np.array([[[bool(v) for v in run] for run in t] for t in success], dtype=bool) & played
+        return cls(ret, suc, played, n_nominal)
+
 
 def episode_context(eps: Episodes, reward_kind: str, device: torch.device) -> TorchTransitions:
     """``[n, L, ...]`` context transitions of collected episodes, with the ``reward_kind`` reward."""
