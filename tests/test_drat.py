@@ -1522,3 +1522,70 @@ def test_bootstrap_needs_a_target_v_net_and_a_twin_q(agent):
     s.ctx.agent = agent
     with pytest.raises(TypeError, match=r"drat needs an agent with a target V-net and a twin Q"):
         s._bootstrap(HAND_SLOTS, HAND_TRAJ, HAND_TASK_IDS, _hand_context())
+
+
+def _air_with_known_scores(monkeypatch, n_valid: int, **extra: str):
+    """An AIR strategy whose candidates' relabelled rewards are ``base[call][c, n] * (t + 1)`` at step ``t`` and
+    whose candidate episodes are valid for their first ``n_valid`` steps; returns ``(strategy, bases, references)``
+    with the reference set handed to ``air_assign`` at each selection."""
+    tr = _trainer("air", **{"relabel.selection": "air", "reward.rl": "dense", **extra})
+    s = tr.relabeler
+    n = len(tr.split.train)
+    bases = [np.arange(n * n, dtype=np.float64).reshape(n, n) * (k + 1) + 0.25 * k for k in range(3)]
+    calls, references = iter(bases), []
+    real_episodes, real_assign = s.ctx.rl.sample_episodes, drat_mod.air_assign
+
+    def episodes(*args, **kw):
+        batch, valid = real_episodes(*args, **kw)
+        valid = valid.copy()
+        valid[:, n_valid:] = False
+        return batch, valid
+
+    def rewards_under(batch, tasks, kind):
+        length = batch.reward.shape[1]
+        return (next(calls)[:, :, None] * (np.arange(length) + 1.0)).astype(np.float32)
+
+    def assign(cand, source, reference, rng):
+        references.append(reference.copy())
+        return real_assign(cand, source, reference, rng)
+
+    monkeypatch.setattr(s.ctx.rl, "sample_episodes", episodes)
+    monkeypatch.setattr(s, "_rewards_under", rewards_under)
+    monkeypatch.setattr(drat_mod, "air_assign", assign)
+    s.shared_reward = False  # the tasks' rewards differ (skips the detection, which would draw rewards too)
+    return s, bases, references
+
+
+def test_air_scores_are_returns_discounted_by_the_agents_discount_over_valid_steps(monkeypatch):
+    """GH's score matrix is the discounted return ``sum_t gamma^t r_t`` (``rewards.py::get_discounted_reward``);
+    here with the agent's ``discount`` 0.5 and 2 valid steps of ``base * (t + 1)``: ``base * (1 + 0.5 * 2)``."""
+    s, bases, references = _air_with_known_scores(monkeypatch, n_valid=2, **{"agent.discount": "0.5"})
+    assert s.gamma == 0.5
+    s._select()
+    want = bases[0] * (1.0 + 0.5 * 2.0)
+    np.testing.assert_allclose(references[0], want, rtol=1e-6)
+    np.testing.assert_allclose(s.cache, want, rtol=1e-6)
+
+
+def test_air_cache_is_newest_first_and_keeps_the_last_air_cache_size_return_vectors(monkeypatch):
+    """GH's ``--cache``: ``(new paths + cached)[:500]``. With 4 candidates per selection and a cache of 6, the
+    reference set of each selection is this selection's returns followed by the cache as it was, and the cache
+    then holds the newest 6 return vectors, newest first (the reference set's order is not pinned: percentiles
+    do not depend on it)."""
+    s, bases, references = _air_with_known_scores(monkeypatch, n_valid=3, **{"relabel.air_cache_size": "6"})
+    gamma = s.gamma
+    ret = [b * (1.0 + gamma * 2.0 + gamma**2 * 3.0) for b in bases]
+    caches = []
+    for _ in range(3):
+        s._select()
+        caches.append(s.cache.copy())
+
+    def same_set(got, want):  # a percentile reads each task's column as a set: compare the sorted columns
+        np.testing.assert_allclose(np.sort(got, 0), np.sort(want, 0), rtol=1e-6)
+
+    same_set(references[0], ret[0])
+    np.testing.assert_allclose(caches[0], ret[0], rtol=1e-6)
+    same_set(references[1], np.concatenate([ret[1], ret[0]]))
+    np.testing.assert_allclose(caches[1], np.concatenate([ret[1], ret[0][:2]]), rtol=1e-6)
+    same_set(references[2], np.concatenate([ret[2], ret[1], ret[0][:2]]))
+    np.testing.assert_allclose(caches[2], np.concatenate([ret[2], ret[1][:2]]), rtol=1e-6)

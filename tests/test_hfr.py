@@ -24,6 +24,7 @@ from metarelabel.relabel.hfr import (
 from metarelabel.relabel.hipi import HIPIConfig, HIPIRelabeling, split_by_task, transition_distribution
 from metarelabel.relabel.random_task import (
     CollectionRelabelConfig,
+    RandomRelabelConfig,
     RandomRelabeling,
     concat_episodes,
     relabel_episodes,
@@ -241,7 +242,10 @@ def test_collection_time_relabeling_smoke():
             tr.collect_iteration()
             tr.train_steps(3)
         info = tr.loss_means(3)
-        assert 0 < info["relabel/path_fraction"] < 1, algo
+        if algo == "random-relabel":  # HFR's random baseline relabels every path
+            assert info["relabel/path_fraction"] == 1.0
+        else:  # HFR's and HIPI's coin: about half
+            assert 0 < info["relabel/path_fraction"] < 1, algo
         for buf in (tr.rl_buffer, tr.relabeler.sampler):
             d = buf.state_dict()
             for t in range(len(tr.split.train)):
@@ -287,7 +291,7 @@ def test_random_relabel_routes_every_path_at_prob_one_none_at_zero_and_clears_ea
     ctx, _ = _context(tasks)
     ids = np.arange(4).repeat(3)  # three paths per task, each at a distinct place
     eps = _episodes(np.random.default_rng(0).normal(size=(12, 3, 2)), n_valid=2)
-    always = RandomRelabeling(CollectionRelabelConfig(relabel_prob=1.0), ctx)
+    always = RandomRelabeling(RandomRelabelConfig(relabel_prob=1.0), ctx)
     always.route(ids, eps, iteration=0, phase="initial")
     assert always.sampler.sizes.tolist() == [6, 6, 6, 6]  # valid steps of the initial pool
     rows, moved = always.route(ids, eps, iteration=1, phase="posterior")
@@ -296,7 +300,7 @@ def test_random_relabel_routes_every_path_at_prob_one_none_at_zero_and_clears_ea
     want = relabel_episodes(ctx, eps, tasks[rows])  # rewards of the task each path went to
     np.testing.assert_array_equal(moved.rewards["dense"], want.rewards["dense"])
     assert not np.array_equal(moved.rewards["dense"], relabel_episodes(ctx, eps, tasks[ids]).rewards["dense"])
-    never = RandomRelabeling(CollectionRelabelConfig(relabel_prob=0.0), ctx)
+    never = RandomRelabeling(RandomRelabelConfig(relabel_prob=0.0), ctx)
     assert never.route(ids, eps, iteration=1, phase="posterior") is None
 
 
@@ -701,7 +705,7 @@ def test_relabel_episodes_passes_every_argument_and_masks_padding():
 def test_route_keeps_or_moves_each_path_and_clears_the_sampler_each_round():
     tasks = np.array([[1.0, 0.0], [0.0, 1.0], [-1.0, 0.0], [0.0, -1.0]])
     ctx, _ = _context(tasks)
-    r = RandomRelabeling(CollectionRelabelConfig(relabel_prob=0.5), ctx)
+    r = RandomRelabeling(RandomRelabelConfig(relabel_prob=0.5), ctx)
     ids = np.arange(4).repeat(3)
     eps = _episodes(np.random.default_rng(8).normal(size=(12, 3, 2)), n_valid=2)
     eps.obs[:, 0, 0] = np.arange(12)  # tells the paths apart
@@ -736,7 +740,7 @@ def test_route_keeps_or_moves_each_path_and_clears_the_sampler_each_round():
 def test_route_counts_exactly_and_the_diagnostics():
     tasks = np.array([[1.0, 0.0], [0.0, 1.0], [-1.0, 0.0], [0.0, -1.0]])
     ctx, rl = _context(tasks)
-    r = RandomRelabeling(CollectionRelabelConfig(relabel_prob=0.5), ctx)
+    r = RandomRelabeling(RandomRelabelConfig(relabel_prob=0.5), ctx)
     ids = np.arange(4).repeat(3)
     eps = _episodes(np.random.default_rng(10).normal(size=(12, 3, 2)), n_valid=2)
     eps.obs[:, 0, 0] = np.arange(12)
@@ -767,7 +771,7 @@ def test_route_counts_exactly_and_the_diagnostics():
 def test_collection_context_reads_the_sampler_only_when_every_task_has_an_original_path():
     tasks = np.array([[1.0, 0.0], [0.0, 1.0], [-1.0, 0.0]])
     ctx, _ = _context(tasks)
-    r = RandomRelabeling(CollectionRelabelConfig(relabel_prob=0.5), ctx)
+    r = RandomRelabeling(RandomRelabelConfig(relabel_prob=0.5), ctx)
     far = _episodes(np.full((2, 2, 2), 5.0), n_valid=1)  # one stored step each, far from every goal
     far = relabel_episodes(ctx, far, tasks[[0, 1]])
     assert (far.rewards["dense"][:, 0] < 0).all() and (far.rewards["sparse"] == 0).all()
@@ -783,7 +787,7 @@ def test_collection_context_reads_the_sampler_only_when_every_task_has_an_origin
 def test_random_relabel_draws_every_task_and_the_sampler_keeps_the_familys_reward_kinds():
     tasks = np.array([[1.0, 0.0], [0.0, 1.0], [-1.0, 0.0], [0.0, -1.0]])
     ctx, _ = _context(tasks)
-    r = RandomRelabeling(CollectionRelabelConfig(), ctx)
+    r = RandomRelabeling(RandomRelabelConfig(), ctx)
     ids = np.arange(4).repeat(100)
     eps = _episodes(np.zeros((400, 1, 2)))
     r.counts[2] = 3
@@ -795,17 +799,17 @@ def test_random_relabel_draws_every_task_and_the_sampler_keeps_the_familys_rewar
     assert r.counts[2] == 3 + int((rows == ids).sum()) + int((rows2 == ids).sum())
     one_kind = PointRobot()
     one_kind.reward_kinds = ("dense",)
-    r1 = RandomRelabeling(CollectionRelabelConfig(), dataclasses.replace(ctx, family=one_kind))
+    r1 = RandomRelabeling(RandomRelabelConfig(), dataclasses.replace(ctx, family=one_kind))
     assert r1.sampler.reward_kinds == ("dense",)
 
 
 def test_collection_time_state_round_trip():
     tasks = np.array([[1.0, 0.0], [0.0, 1.0], [-1.0, 0.0]])
     ctx, _ = _context(tasks)
-    fresh = RandomRelabeling(CollectionRelabelConfig(), ctx)
-    fresh.load_state_dict(RandomRelabeling(CollectionRelabelConfig(), ctx).state_dict())  # a never-used one
+    fresh = RandomRelabeling(RandomRelabelConfig(), ctx)
+    fresh.load_state_dict(RandomRelabeling(RandomRelabelConfig(), ctx).state_dict())  # a never-used one
     assert fresh.counts_iteration == -1 and fresh.cleared_at.dtype == np.int64
-    r = RandomRelabeling(CollectionRelabelConfig(relabel_prob=0.5), ctx)
+    r = RandomRelabeling(RandomRelabelConfig(relabel_prob=0.5), ctx)
     eps = _episodes(np.random.default_rng(11).normal(size=(4, 3, 2)), n_valid=2)
     r.route(np.array([0, 0, 1, 1]), eps, iteration=0, phase="initial")
     r.route(np.array([1, 1, 1, 1]), eps, iteration=2, phase="posterior")
@@ -1200,3 +1204,53 @@ def test_hipi_scores_hand_float32_transitions_to_q_from_float64_episodes():
     assert {dt for name, _, dt in agent.log if name == "qf"} == {torch.float32}, agent.log
     want = np.array([0.0, 0.3]) + 3 * action[0, :, 0]  # the recording agent's posterior gives z = 0 for each task
     np.testing.assert_allclose(q[0], np.stack([want, want], -1), rtol=1e-6)
+
+
+def test_random_relabel_relabels_every_path_by_default_and_hfr_and_hipi_half():
+    """HFR's code: its ``random`` branch relabels every collected path; hfr-q, hfr-bellman and hipi flip a 0.5 coin
+    (``collect_data_new``). The preset and the config class agree, and a default random-relabel moves every path
+    of a round (0.5 stays available as ``relabel.relabel_prob=0.5``)."""
+    assert RandomRelabelConfig().relabel_prob == 1.0
+    assert make_config("point-robot", algo="random-relabel").relabel.relabel_prob == 1.0
+    for algo in ("hfr", "hipi"):
+        assert make_config("point-robot", algo=algo).relabel.relabel_prob == 0.5
+    half = apply_overrides(make_config("point-robot", algo="random-relabel"), {"relabel.relabel_prob": "0.5"})
+    assert half.relabel.relabel_prob == 0.5
+    tasks = np.array([[1.0, 0.0], [0.0, 1.0], [-1.0, 0.0], [0.0, -1.0]])
+    ctx, _ = _context(tasks)
+    r = RandomRelabeling(RandomRelabelConfig(), ctx)
+    ids = np.arange(4).repeat(5)
+    eps = _episodes(np.random.default_rng(1).normal(size=(20, 3, 2)))
+    for it in range(1, 4):
+        rows, _ = r.route(ids, eps, iteration=it, phase="posterior")
+        assert len(rows) == 20 and r.counts[0] == r.counts[1] == 20  # routed == relabelled
+
+
+def test_hfr_q_start_states_are_first_observations_of_the_rl_buffers_episodes():
+    """HFR draws start states from task k's RL buffer (``sample_start_obs``). Here the RL, encoder and sampler
+    buffers hold different 3-step episodes, and only the RL episodes' first observations give the utility
+    ``U_k = 2 z_k + mean sum(s0)`` (FakeAgent, a = 0); a task with an episode in the encoder buffer only is not a
+    candidate."""
+    tasks = np.array([[1.0, 0.0], [0.0, 1.0], [-1.0, 0.0]])
+    ctx, rl = _context(tasks)
+    enc = TaskReplay(len(tasks), 100, 2, 2, ctx.family.reward_kinds)
+    ctx = dataclasses.replace(ctx, encoder=enc)
+
+    def eps(starts: np.ndarray, later: float) -> Episodes:  # 3 steps from each start, then at (later, later)
+        nxt = np.full((len(starts), 3, 2), later)
+        return _episodes(nxt + np.arange(3)[None, :, None], obs0=starts)
+
+    rl_starts = np.array([[0.5, 0.0], [0.0, 0.2]])
+    rl.add(np.array([0, 1]), relabel_episodes(ctx, eps(rl_starts, 2.0), tasks[[0, 1]]))
+    # the encoder's episodes start elsewhere too: a one-step episode first, so its second starts at step 1
+    enc.add(np.array([0, 1, 2]), relabel_episodes(ctx, _episodes(np.full((3, 1, 2), -5.0)), tasks))
+    enc.add(np.array([0, 1, 2]), relabel_episodes(ctx, eps(np.full((3, 2), -1.0), -3.0), tasks))
+    hfr = HindsightForesightRelabeling(HFRConfig(utility_batch_size=8), ctx)
+    sampler_eps = eps(np.full((2, 2), 7.0), 8.0)
+    hfr.route(np.array([0, 1]), relabel_episodes(ctx, _episodes(np.full((2, 1, 2), 6.0)), tasks[[0, 1]]), 0, "initial")
+    hfr.route(np.array([0, 1]), relabel_episodes(ctx, sampler_eps, tasks[[0, 1]]), iteration=0, phase="initial")
+    assert rl.episode_counts.tolist() == [1, 1, 0] and enc.episode_counts.tolist() == [2, 2, 2]
+    assert hfr.candidates().tolist() == [0, 1] and hfr.sampler.episode_counts.tolist() == [2, 2, 0]
+    z = torch.tensor([[[0.5], [-1.0]]])
+    got = hfr.utility(z, np.array([0, 1])).numpy()
+    np.testing.assert_allclose(got, 2 * z.numpy()[..., 0] + rl_starts.sum(-1)[None], rtol=1e-6)

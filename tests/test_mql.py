@@ -462,9 +462,9 @@ def test_new_task_transitions_start_an_episode_after_every_terminal_or_truncated
 
 
 def test_adaptation_phases_recomputed_by_hand():
-    """Spying on td3_step and the meta-training draws: the classifier refitted here on the meta-trained critic
-    GRU's features gives the ESS, the mean beta and every main-phase weight; the requested sizes, the phases'
-    batches, anchors, coefficient and generator are the documented ones."""
+    """Spying on td3_step and the meta-training draws: the classifier refitted here on the meta-trained actor
+    GRU's features (the default ``propensity_context``) gives the ESS, the mean beta and every main-phase weight;
+    the requested sizes, the phases' batches, anchors, coefficient and generator are the documented ones."""
     from metarelabel.evaluate import episode_context
 
     tr = tiny_mql()
@@ -486,7 +486,7 @@ def test_adaptation_phases_recomputed_by_hand():
         steps.append((batch, weight, anchors, prox, generator))
         return real(batch, weight=weight, anchors=anchors, prox=prox, generator=generator)
 
-    ctx0 = copy.deepcopy(agent.critic_ctx)
+    ctx0 = copy.deepcopy(agent.actor_ctx)
     params0 = [p.detach().clone() for p in (*agent.actor_params(), *agent.critic_params())]
     agent.td3_step = spy  # type: ignore[method-assign]
     g = torch.Generator().manual_seed(0)
@@ -762,3 +762,142 @@ def test_act_runs_on_the_agents_device(deterministic):
     out = agent.act(obs, z, deterministic=deterministic, generator=torch.Generator().manual_seed(0))
     for t, shape in ((out.action, (4, 3)), (out.pre_tanh, (4, 3)), (out.log_prob, (4,))):
         assert t.device.type == "meta" and tuple(t.shape) == shape
+
+
+def _spy_adaptation(tr: Trainer) -> list[tuple[int, int]]:
+    """Run one adaptation of ``tr``'s agent on a test-task episode; return ``(len(actor_optim.state),
+    len(critic_optim.state))`` seen by every TD3 step it takes."""
+    from metarelabel.evaluate import episode_context
+
+    agent = tr.agent
+    eps = rollout(tr.envs.get(1), agent, tr.split.test[:1], agent.prior(1).sample(), 20, tr.act_rng)
+    ctx, valid = episode_context(eps, "sparse", tr.device), torch.from_numpy(eps.valid)
+    seen, real = [], agent.td3_step
+
+    def spy(*args, **kw):
+        seen.append((len(agent.actor_optim.state), len(agent.critic_optim.state)))
+        return real(*args, **kw)
+
+    agent.td3_step = spy  # type: ignore[method-assign]
+    agent.adapt(ctx, valid, tr.relabeler.adaptation_data(), generator=torch.Generator().manual_seed(0))
+    return seen
+
+
+def test_adaptation_starts_from_empty_optimizer_states():
+    """Meta-training leaves Adam moments in both optimizers; the adaptation's first TD3 step sees neither (the
+    reference builds new Adam optimizers at the start of ``adapt``), and its own steps then fill them."""
+    tr = tiny_mql(**{"agent.policy_delay": "1"})
+    tr.collect_iteration()
+    tr.train_steps(3)
+    n_actor, n_critic = len(tr.agent.actor_params()), len(tr.agent.critic_params())
+    assert (len(tr.agent.actor_optim.state), len(tr.agent.critic_optim.state)) == (n_actor, n_critic)
+    seen = _spy_adaptation(tr)
+    assert seen[0] == (0, 0)
+    assert seen[1] == (n_actor, n_critic)  # the first step (actor and critic, policy_delay 1) filled both again
+
+
+@pytest.mark.parametrize("which", ["actor", "critic"])
+def test_propensity_features_are_the_chosen_networks_meta_trained_gru(which, monkeypatch):
+    """The classifier's features come from a copy of the actor's GRU by default (the reference's
+    ``actor.get_conext_feats``), or of the critic's with ``propensity_context=critic``; the copy is taken before
+    the adaptation changes the weights, and every call of ``features`` during the adaptation gets it."""
+    over = {} if which == "actor" else {"agent.propensity_context": "critic"}
+    tr = tiny_mql(**over)
+    assert tr.cfg.agent.propensity_context == which
+    tr.collect_iteration()
+    tr.train_steps(2)
+    agent = tr.agent
+    chosen = agent.actor_ctx if which == "actor" else agent.critic_ctx
+    want = {k: v.clone() for k, v in chosen.state_dict().items()}
+    used, real = [], agent.features
+
+    def spy(batch, ctx):
+        used.append(ctx)
+        return real(batch, ctx)
+
+    monkeypatch.setattr(agent, "features", spy)
+    _spy_adaptation(tr)
+    assert used and all(m is used[0] for m in used)
+    assert used[0] is not agent.actor_ctx and used[0] is not agent.critic_ctx  # a frozen copy
+    got = used[0].state_dict()
+    assert got.keys() == want.keys() and all(torch.equal(got[k], want[k]) for k in want)
+
+
+def test_defaults_are_the_released_cheetah_vel_command_and_paper_presets_take_each_familys():
+    """MQLConfig's defaults are run_script.py's cheetah_vel values; on a reference-sized preset mql_preset gives
+    MQL two layers of 300 (not PEARL's three) and the family's released settings; CPU-sized presets are kept."""
+    from dataclasses import asdict
+
+    from metarelabel.agents.mql import MQLConfig
+    from metarelabel.config.presets_mql import NET, RELEASED, mql_preset
+
+    d = MQLConfig()
+    cheetah_vel = {
+        "net_size": 300, "n_layers": 2, "context_hidden": 15, "history_length": 20, "lr": 1e-3, "discount": 0.99,
+        "soft_target_tau": 0.005, "policy_delay": 2, "target_noise": 0.3, "noise_clip": 0.5, "expl_noise": 0.3,
+        "beta_clip": 1.0, "lam_csc": 0.1, "enable_beta_obs_cxt": False, "snap_iter_nums": 10,
+        "main_snap_iter_nums": 100, "sample_mult": 5, "adapt_batch_size": 256, "prox_coef": 0.1,
+        "use_ess_clipping": False, "propensity_context": "actor",
+    }  # fmt: skip
+    assert {k: v for k, v in asdict(d).items() if k != "beta_cutoff"} == cheetah_vel
+    assert {k: getattr(d, k) for k in RELEASED["cheetah-vel"]} == RELEASED["cheetah-vel"]
+    assert RELEASED["walker2d-params"]["lr"] == 8e-4 and RELEASED["ant-goal"]["history_length"] == 40
+    for family in ("cheetah-dir", "point-robot"):
+        pearl = make_config(family, "paper", "pearl")
+        assert pearl.agent.n_layers == 3
+        got = mql_preset(make_config(family, "paper", "mql"), pearl).agent
+        want = {**NET, **RELEASED.get(family, {})}
+        assert {k: getattr(got, k) for k in want} == want
+        assert got.discount == pearl.agent.discount  # the family's discount is kept
+        if family == "point-robot":  # no released command: the defaults
+            assert asdict(got) == {**asdict(d), "discount": pearl.agent.discount}
+        fast = make_config(family, "fast", "mql")
+        assert mql_preset(fast, make_config(family, "fast", "pearl")) == fast
+
+
+RUN_SCRIPT = {
+    "cheetah-vel": "policy_freq 2 expl_noise 0.3 history_length 20 beta_clip 1 main_snap_iter_nums 100 "
+    "snap_iter_nums 10 lam_csc 0.1 lr 0.001 sample_mult 5 hiddens_conext 15 policy_noise 0.3",
+    "cheetah-dir": "policy_freq 2 expl_noise 0.3 history_length 20 beta_clip 1.5 main_snap_iter_nums 50 "
+    "snap_iter_nums 10 lam_csc 0.5 hiddens_conext 20 lr 0.0003 sample_mult 10 policy_noise 0.3",
+    "ant-dir": "policy_freq 4 expl_noise 0.2 history_length 25 beta_clip 1.2 main_snap_iter_nums 400 "
+    "snap_iter_nums 5 lam_csc 0.05 lr 0.0003 sample_mult 5 hiddens_conext 30 policy_noise 0.4",
+    "ant-goal": "policy_freq 4 expl_noise 0.3 history_length 40 beta_clip 2 main_snap_iter_nums 150 "
+    "snap_iter_nums 10 lam_csc 0.1 lr 0.0004 sample_mult 1 enable_beta_obs_cxt hiddens_conext 40 policy_noise 0.3",
+    "humanoid-dir": "policy_freq 3 expl_noise 0.2 history_length 15 beta_clip 2 main_snap_iter_nums 15 "
+    "snap_iter_nums 5 lam_csc 0.1 lr 0.0003 sample_mult 5 enable_beta_obs_cxt hiddens_conext 20 policy_noise 0.3",
+    "walker2d-params": "policy_freq 3 expl_noise 0.2 history_length 10 beta_clip 1.1 main_snap_iter_nums 400 "
+    "snap_iter_nums 10 lam_csc 0.06 hiddens_conext 30 lr 0.0008 enable_beta_obs_cxt sample_mult 5 policy_noise 0.2",
+}
+"""The MQL flags of the reference's released commands (amazon-science/meta-q-learning ``run_script.py``; walker:
+``walker-rand-params``), in its flag names; every command also has ``--hidden_sizes 300 300``."""
+FLAG_TO_FIELD = {"policy_freq": "policy_delay", "hiddens_conext": "context_hidden", "policy_noise": "target_noise"}
+
+
+def _flags(line: str) -> dict[str, object]:
+    words, out, i = line.split(), {}, 0
+    while i < len(words):
+        name = FLAG_TO_FIELD.get(words[i], words[i])
+        if name == "enable_beta_obs_cxt":  # a switch
+            out[name], i = True, i + 1
+        else:
+            out[name], i = float(words[i + 1]), i + 2
+    return out
+
+
+@pytest.mark.parametrize("family", sorted(RUN_SCRIPT))
+def test_paper_presets_take_the_families_released_command(family):
+    from metarelabel.config.presets_mql import mql_preset
+
+    got = mql_preset(make_config(family, "paper", "mql"), make_config(family, "paper", "pearl")).agent
+    want = {"enable_beta_obs_cxt": False, **_flags(RUN_SCRIPT[family]), "net_size": 300, "n_layers": 2}
+    assert {k: getattr(got, k) for k in want} == want
+
+
+def test_propensity_context_names_the_setting_when_it_is_neither_network():
+    from metarelabel.agents.mql import MQLConfig
+    from metarelabel.config.schema import ConfigError
+
+    MQLConfig(propensity_context="critic").check()
+    with pytest.raises(ConfigError, match=r"^propensity_context: must be actor or critic, got 'value'$"):
+        MQLConfig(propensity_context="value").check()  # type: ignore[arg-type]

@@ -21,6 +21,7 @@ from metarelabel.agents.mier import MierAgent
 from metarelabel.agents.mql import MQLAgent
 from metarelabel.agents.pearl import PearlAgent
 from metarelabel.config.presets_mier import mier_preset
+from metarelabel.config.presets_mql import mql_preset
 from metarelabel.config.schema import ConfigError, RunConfig, StrategyConfig
 from metarelabel.plugins import load_plugins
 from metarelabel.relabel.base import Relabeler
@@ -126,6 +127,7 @@ ALGORITHMS: dict[str, Algorithm] = {
             MQLAgent,
             HistorySampling,
             "MQL: multi-task TD3 with a GRU history context, propensity-weighted adaptation (Fakoor et al.)",
+            preset=mql_preset,
         ),
     )
 }

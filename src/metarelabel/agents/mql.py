@@ -12,8 +12,8 @@ step of a rollout. Training batches carry the windows in ``Transitions.history``
 weights and optimizers are restored after the run):
 
 1. the new task's transitions ``D_new`` (the exploration trajectories) and ``|D_new| / N_train + 2`` transitions of
-   every train task; features ``x`` = the meta-trained critic GRU's output (with the observation if
-   ``enable_beta_obs_cxt``);
+   every train task; features ``x`` = the meta-trained actor GRU's output (``propensity_context``; with the
+   observation if ``enable_beta_obs_cxt``);
 2. an L2-regularised logistic regression, label ``+1`` = train, ``-1`` = new, fitted by L-BFGS on scikit-learn's
    objective ``C * sum log(1 + exp(-y f(x))) + |w|^2 / 2`` (``C = lam_csc``, intercept not penalised);
 3. propensity ``beta(x) = exp(-f(x))`` with ``f >= -beta_clip`` (so ``beta <= e^beta_clip``), then ``beta < 0.1 -> 0``;
@@ -30,7 +30,7 @@ import copy
 import math
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass
-from typing import Any
+from typing import Any, Literal
 
 import torch
 from torch import nn
@@ -46,13 +46,19 @@ _PRE_TANH_BOUND = 1.0 - 1e-6
 
 @dataclass(frozen=True)
 class MQLConfig:
-    """MQL's networks, TD3 and test-time adaptation (defaults: the released cheetah-vel script)."""
+    """MQL's networks, TD3 and test-time adaptation.
+
+    The defaults are the reference's released cheetah-vel command (``run_script.py::cheetah_vel``: 300-300 nets, a
+    15-unit context GRU over 20 steps, exploration and target noise 0.3, lr 1e-3, beta clip 1, C 0.1, 10 + 100
+    adaptation steps on 5 x 256 transitions). ``paper`` presets of the other families with a released command take
+    that command's values (``config/presets_mql.py``).
+    """
 
     net_size: int = 300
     """Hidden units per layer of the actor and the critic."""
     n_layers: int = 2
     """Hidden layers of the actor and the critic."""
-    context_hidden: int = 30
+    context_hidden: int = 15
     """GRU units of the history context (hiddens_conext)."""
     history_length: int = 20
     """Transitions (a, r, s) of the current episode the GRU reads (zero-padded at the episode's start)."""
@@ -64,11 +70,11 @@ class MQLConfig:
     """Polyak rate of the target networks."""
     policy_delay: int = 2
     """Critic steps per actor (and target) step."""
-    target_noise: float = 0.2
-    """Std of the target policy smoothing noise."""
+    target_noise: float = 0.3
+    """Std of the target policy smoothing noise (policy_noise)."""
     noise_clip: float = 0.5
     """Clip of the target policy smoothing noise."""
-    expl_noise: float = 0.2
+    expl_noise: float = 0.3
     """Std of the Gaussian exploration noise added to the actor's action when acting stochastically."""
     beta_clip: float = 1.0
     """The classifier logit is clamped at >= -beta_clip, so beta <= exp(beta_clip)."""
@@ -78,6 +84,9 @@ class MQLConfig:
     """C (inverse L2 strength) of the logistic propensity classifier."""
     enable_beta_obs_cxt: bool = False
     """Classifier features: the context feature concatenated with the observation (true) or the context only."""
+    propensity_context: Literal["actor", "critic"] = "actor"
+    """Whose meta-trained GRU gives the classifier's context feature: the actor's (the reference's
+    ``actor.get_conext_feats``) or the critic's."""
     snap_iter_nums: int = 10
     """Adaptation TD3 steps on the new task's data alone."""
     main_snap_iter_nums: int = 100
@@ -101,6 +110,8 @@ class MQLConfig:
         for name in ("snap_iter_nums", "main_snap_iter_nums"):
             non_negative(name, getattr(self, name))
         in_unit_interval("discount", self.discount)
+        if self.propensity_context not in ("actor", "critic"):
+            raise ConfigError(f"propensity_context: must be actor or critic, got {self.propensity_context!r}")
         if not 0.0 < self.soft_target_tau <= 1.0:
             raise ConfigError(f"soft_target_tau: must be in (0, 1], got {self.soft_target_tau!r}")
 
@@ -403,7 +414,8 @@ class MQLAgent(Agent):
     ) -> dict[str, float]:
         cfg = self.cfg
         new = new_task_transitions(context, valid, cfg.history_length)
-        meta_ctx = copy.deepcopy(self.critic_ctx)
+        # a frozen copy of the meta-trained GRU: the classifier is fitted and applied in one feature space
+        meta_ctx = copy.deepcopy(self.actor_ctx if cfg.propensity_context == "actor" else self.critic_ctx)
         anchors = [p.detach().clone() for p in (*self.actor_params(), *self.critic_params())]
         info: dict[str, float] = {"adapt/n_new": float(new.reward.shape[0])}
         lam = cfg.prox_coef

@@ -1,8 +1,9 @@
 """HFR, hindsight foresight relabeling (Wan, Peng, Gangwani, ICLR 2022), as its code does it.
 
 Data flow (``relabel/random_task.py``): at collection time each collected path is, with probability
-``relabel.relabel_prob`` (0.5), given to one train task chosen as below and stored in that task's buffers instead of
-its own; the original always goes to its task's sampler buffer (the collection-time posterior's context).
+``relabel.relabel_prob`` (0.5, the code's coin in ``collect_data_new``), given to one train task chosen as below
+and stored in that task's buffers instead of its own; the original always goes to its task's sampler buffer (the
+collection-time posterior's context).
 
 Choosing the task, for a path ``tau`` and every train task ``k`` at once (one encoder pass and one Q pass for all
 ``P`` paths x ``N`` candidates):

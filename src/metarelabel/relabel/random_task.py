@@ -1,7 +1,8 @@
 """Collection-time relabeling (HFR's data flow) and its simplest instance, ``random-relabel``.
 
 HFR (Wan, Peng, Gangwani, ICLR 2022) and the baselines of its code relabel *at collection time, per collected
-path*: with probability ``relabel.relabel_prob`` (0.5 in the code) a collected path is handed to another train task,
+path*: with probability ``relabel.relabel_prob`` a collected path is handed to another train task (0.5 for HFR and
+HIPI, as ``collect_data_new``'s coin; 1 for ``random-relabel``, whose branch there relabels every path),
 its rewards recomputed under that task by the pure reward function, and stored in that task's RL buffer (and encoder
 buffer, in the collection phases that write it) *instead of* its own. The original path always goes into a
 separate *sampler* buffer of its own task, which the collection-time posterior reads, so that collection only sees
@@ -10,7 +11,8 @@ iteration), as PEARL clears its encoder buffer. The initial pool is never relabe
 
 :class:`CollectionTimeRelabeler` implements that data flow once (``route``, ``collection_context``, the sampler
 buffer, the checkpointed state); a subclass only says where the relabelled paths go (:meth:`assign`).
-:class:`RandomRelabeling` sends each one to a uniformly random train task (HFR's ``random`` baseline).
+:class:`RandomRelabeling` sends each one to a uniformly random train task (HFR's ``random`` baseline); its
+:class:`RandomRelabelConfig` relabels every path by default, as that baseline does.
 
 Sampling for the gradient steps is PEARL's own: the relabelling already happened in the buffers.
 """
@@ -33,10 +35,20 @@ class CollectionRelabelConfig(StrategyConfig):
     """Settings shared by the collection-time relabelers (HFR's ``collect_data_new``)."""
 
     relabel_prob: float = 0.5
-    """Probability that a collected path is relabelled to another task (HFR's code: 0.5)."""
+    """Probability that a collected path is relabelled to another task (HFR's code for hfr-q, hfr-bellman and
+    hipi: 0.5)."""
 
     def check(self) -> None:
         in_unit_interval("relabel_prob", self.relabel_prob)
+
+
+@dataclass(frozen=True)
+class RandomRelabelConfig(CollectionRelabelConfig):
+    """``random-relabel``: HFR's data flow, every relabelled path to a uniformly random train task."""
+
+    relabel_prob: float = 1.0
+    """Probability that a collected path is relabelled (HFR's ``random`` branch relabels every path: 1; 0.5 gives
+    HFR's own share)."""
 
 
 def take_episodes(eps: Episodes, idx: np.ndarray) -> Episodes:
@@ -175,7 +187,7 @@ class RandomRelabeling(CollectionTimeRelabeler):
     """HFR's ``random`` baseline: a relabelled path goes to a uniformly random train task."""
 
     name = "random-relabel"
-    config_class = CollectionRelabelConfig
+    config_class = RandomRelabelConfig
 
     def assign(self, task_ids: np.ndarray, episodes: Episodes) -> tuple[np.ndarray, Episodes]:
         rows = self.rng.integers(0, len(self.ctx.train_tasks), size=len(task_ids))
