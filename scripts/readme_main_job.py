@@ -68,15 +68,16 @@ def block() -> str:
     return "\n".join(
         [
             BEGIN,
-            f"What to expect from the main job (seed 0; {wall // 60:.0f} min {wall % 60:.0f} s on a {info['cores']}-core "
-            f"{info['cpu']}, torch {info['torch']}; `scripts/readme_main_job.py run` reruns it and rewrites this block):",
+            f"What to expect from the main job (seed 0; {wall // 60:.0f} min {wall % 60:.0f} s on a "
+            f"{info['cores']}-core {info['cpu']}, torch {info['torch']}; `scripts/readme_main_job.py run` reruns it "
+            "and rewrites this block):",
             "",
             "```",
             printed_output(),
             "```",
             "",
-            "The final evaluation plays one adaptation run per test task, so it is noisy. Re-evaluated with 10 runs per "
-            "task",
+            "The final evaluation plays one adaptation run per test task, so it is noisy. Re-evaluated with 10 runs "
+            "per task",
             f"(`metarelabel eval RUN --num-evals 10`), the same run succeeds in {r['success_last']:.1%} of runs on the "
             f"last trajectory and in {r['success_any']:.1%}",
             f"on some trajectory (test return {r['return_last']:.3f}).",
@@ -120,7 +121,8 @@ def run() -> None:
     atomic_write_text(OUT / "stdout.txt", proc.stdout)
     shutil.copyfile(RUN / "eval.json", OUT / "eval.json")
     prog = read_progress(RUN / "progress.csv")
-    rows = ["Iteration," + FOUND] + [f"{int(i)},{float(f)!r}" for i, f in zip(prog["Iteration"], prog[FOUND], strict=True)]
+    pairs = zip(prog["Iteration"], prog[FOUND], strict=True)
+    rows = ["Iteration," + FOUND] + [f"{int(i)},{float(f)!r}" for i, f in pairs]
     atomic_write_text(OUT / "progress.csv", "\n".join(rows) + "\n")
     s = summarize(load_run(RUN).evaluate(num_evals=10))
     m = machine()

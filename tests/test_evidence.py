@@ -63,7 +63,8 @@ def _fabricate(page: Path, key: str, finals: list[float], curve_tail: float | No
         level = final if curve_tail is None else curve_tail
         curve = np.r_[np.full(32, level), np.full(8, level)] if curve_tail is None else np.linspace(0, level, 40)
         rows = ["Iteration,Number of env steps total,Number of train steps total,time/total_s,eval_test/success_last"]
-        rows += [f"{i},{100 * (i + 1)},{10 * (i + 1)},{6.0 * (i + 1) * (1 + 0.25 * seed)},{curve[i]}" for i in range(40)]
+        wall = 6.0 * (1 + 0.25 * seed)  # seconds per iteration: 4 to 8 min per run
+        rows += [f"{i},{100 * (i + 1)},{10 * (i + 1)},{wall * (i + 1)},{curve[i]}" for i in range(40)]
         (d / "progress.csv").write_text("\n".join(rows) + "\n")
         per_task = [final - 0.01, final + 0.01]  # two test tasks, mean = final
         (d / "reeval.json").write_text(json.dumps({"per_task": {"success_last": per_task}}))
@@ -79,7 +80,7 @@ def test_render_computes_the_page_from_the_data(tmp_path):
     _fabricate(page, "b", b)
     text = ev.render(ev.load_spec(page), figures=False)
     est = aggregate_estimates({"a": np.array(a)})["a"]["mean"]
-    assert f"| A | 5 | " in text and f"{est[0]:.1%} [{est[1]:.1%}, {est[2]:.1%}]" in text
+    assert "| A | 5 | " in text and f"{est[0]:.1%} [{est[1]:.1%}, {est[2]:.1%}]" in text
     assert "| B | success | 2.0% | 0.0% | 3.0% | 1.0% | 4.0% |" in text  # per seed, in seed order
     v = judge("better", a, b, True)
     assert v.verdict == "holds" and f"{v.poi[0]:.2f} [{v.poi[1]:.2f}, {v.poi[2]:.2f}] | **holds**" in text
@@ -141,5 +142,5 @@ def test_collect_summarises_finished_runs(tmp_path):
     assert np.allclose(reeval["per_task"]["return_last"], res.last_return.mean(axis=1), atol=1e-6)
     assert np.allclose(reeval["per_task"]["success_any"], res.any_success.mean(axis=1))
     header = (s1 / "progress.csv").read_text().splitlines()[0]
-    assert header == "Iteration,Number of env steps total,Number of train steps total,time/total_s,eval_test/success_last"
+    assert header.split(",") == [*ev.BASE_COLUMNS, "eval_test/success_last"]
     assert not (page / "data.tmp").exists()

@@ -110,7 +110,7 @@ class AdaptationResult:
         played where its return is not ``None``."""
         played = np.array([[[v is not None for v in run] for run in t] for t in returns], dtype=bool)
         if played.ndim != 3 or np.asarray(success, dtype=object).shape != played.shape:
-            raise ValueError(f"returns and success must be [tasks, runs, trajectories] of one shape, got {played.shape}")
+            raise ValueError(f"returns and success must be [tasks, runs, trajectories] alike, got {played.shape}")
         if not 1 <= n_nominal <= int(played.sum(-1).min()):
             raise ValueError(f"n_nominal must be in [1, the fewest trajectories a run played], got {n_nominal}")
         ret = np.array([[[np.nan if v is None else v for v in run] for run in t] for t in returns], dtype=np.float64)
