@@ -46,6 +46,7 @@ MODULES=(
   "adam|agents/adam.py|tests/test_adam.py tests/test_fused.py"
   "precision|agents/precision.py|tests/test_precision.py"
   "model_relabel|models/model_relabel.py|tests/test_mier.py"
+  "extrapolate|extrapolate.py|tests/test_extrapolate.py tests/test_mier.py::test_extrapolation_modes_and_the_same_data_baseline_run_from_the_cli tests/test_mier.py::test_extrapolation_settings_are_read_as_their_types_with_clear_errors"
   "identity|relabel/identity.py|tests/test_relabel.py tests/test_oracle_relabel.py"
 )
 

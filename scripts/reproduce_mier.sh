@@ -56,9 +56,12 @@ for seed in $SEEDS; do
     if want cheetah-vel-ood; then train cheetah-vel "$algo" cheetah-vel-ood "$seed" 'env.params={"split": "mier"}'; fi
     if want cheetah-negated-joints; then train cheetah-negated-joints "$algo" cheetah-negated-joints "$seed"; fi
   done
-  # the reference's configs: off-policy relabeling for the cheetah-vel OOD split; model rollouts without model
-  # fine-tuning for negated joints
-  if want cheetah-vel-ood; then extrapolate cheetah-vel-ood "$seed" off_policy; fi
+  # the reference's extrapolation configs (env config over exp config): cheetah-vel OOD is reward-only, so
+  # mier-extrapolate-sep-models.json (2 context steps, 100 model steps) with cheetah-vel-{medium,hard}.json's
+  # off-policy relabeling; negated joints change the dynamics, so mier-extrapolate.json (10 context steps) with
+  # cheetah-negated-joints.json's 0 model steps. One difference is kept: 400 adaptation steps (2 trajectories, as
+  # the paper's cheetah-vel OOD experiment) where the released cheetah-vel configs collect 200.
+  if want cheetah-vel-ood; then extrapolate cheetah-vel-ood "$seed" off_policy --context-steps 2; fi
   if want cheetah-negated-joints; then extrapolate cheetah-negated-joints "$seed" model --model-steps 0; fi
 done
 

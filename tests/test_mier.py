@@ -723,18 +723,50 @@ def test_sac_update_steps_each_network_on_its_own_loss_with_its_learning_rate():
     )
 
 
-def test_model_update_clips_each_tensors_meta_gradient_and_update_reports_phi_norm():
+def reference_clip(named: dict[str, torch.Tensor], heads: tuple[int, ...], c: float) -> dict[str, torch.Tensor]:
+    """The reference's outer clip, written out: the trunk (every ``context_model.layers`` tensor) as one flat vector
+    to norm ``c``; each head's slice of each log-variance bound on its own; the state model unclipped."""
+    trunk = [k for k in named if k.startswith("context_model.layers.")]
+    total = float(torch.cat([named[k].flatten() for k in trunk]).norm())
+    out = {k: named[k] * min(1.0, c / total) for k in trunk}
+    for k in ("context_model.max_logvar", "context_model.min_logvar"):
+        parts, start = [], 0
+        for size in heads:
+            part = named[k][start : start + size]
+            parts.append(part * min(1.0, c / float(part.norm())))
+            start += size
+        out[k] = torch.cat(parts)
+    out.update({k: v for k, v in named.items() if k.startswith("state_model.")})
+    return out
+
+
+@pytest.mark.parametrize(("joint", "c", "w"), [(True, 2.0, 1.5), (False, 1.0, 0.75)])
+def test_model_update_clips_the_trunks_meta_gradient_globally_and_update_reports_phi_norm(joint, c, w):
+    """The outer clip ``c`` and the bound weight ``w`` are chosen so that each grouping rule shows."""
     agent, context, rl = agent_and_batch(fast_adapt_lr=0.05, fast_adapt_steps=3, inner_grad_clip=0.5,
-                                         outer_grad_clip=0.5, logvar_bound_weight=0.1)  # fmt: skip
+                                         outer_grad_clip=c, logvar_bound_weight=w, joint_model=joint)  # fmt: skip
     ref = copy.deepcopy(agent)
     lrs = [0.05] * 3
     adapt_b = ModelBatch(context.obs, context.action, context.reward, context.next_obs)
     eval_b = ModelBatch(rl.obs, rl.action, rl.reward, rl.next_obs)
-    loss, phi_t, _ = ref.model.meta_loss(adapt_b, eval_b, lrs, 0.5, 0.1)
-    raw = torch.autograd.grad(loss, list(ref.model.parameters()))
-    norms = [float(gr.norm()) for gr in raw]
-    assert max(norms) > 0.5 > min(norms), "some tensors are clipped, some are not"
-    clipped = [gr * min(1.0, 0.5 / n) for gr, n in zip(raw, norms, strict=True)]
+    loss, phi_t, _ = ref.model.meta_loss(adapt_b, eval_b, lrs, 0.5, w)
+    names = [k for k, _ in ref.model.named_parameters()]
+    raw = dict(zip(names, torch.autograd.grad(loss, list(ref.model.parameters())), strict=True))
+    trunk_norms = [float(v.norm()) for k, v in raw.items() if k.startswith("context_model.layers.")]
+    trunk_total = float(np.linalg.norm(trunk_norms))
+    # the global clip, not a per-tensor one: the trunk is clipped as a whole, yet one of its tensors is below the
+    # norm on its own (a per-tensor clip would leave it alone)
+    assert trunk_total > c > min(trunk_norms), (trunk_total, trunk_norms)
+    cm = ref.model.context_model
+    if joint:  # per head: the whole bound is above the norm, its reward slice below (kept), its state slice above
+        lo = raw["context_model.min_logvar"]
+        assert float(lo.norm()) > c > float(lo[:1].norm()) and float(lo[1:].norm()) > c
+    else:
+        assert float(raw["context_model.min_logvar"].norm()) < c, "a bound below the norm keeps its gradient"
+        state_norm = float(torch.cat([v.flatten() for k, v in raw.items() if k.startswith("state_model.")]).norm())
+        assert state_norm > c, "the state model's gradient would be clipped if it were"
+    expected = reference_clip(raw, cm.heads, c)
+    clipped = [expected[k] for k in names]
     mb = TorchMetaBatch(torch.arange(2), torch.zeros(2, 1), torch.zeros(2, dtype=torch.bool), rl=rl, context=context)
     info = agent.update(mb, generator=torch.Generator().manual_seed(4))
     assert float(info["train/model_loss"]) == pytest.approx(float(loss.detach()), rel=1e-6)
@@ -992,3 +1024,41 @@ def test_extrapolation_settings_are_read_as_their_types_with_clear_errors(tmp_pa
         assert main([str(tmp_path / "nothing"), flag, value]) == 2
         err = capsys.readouterr().err
         assert message in err and "Traceback" not in err, err
+
+
+# --------------------------------------------------------------------------------------------- presets
+
+REFERENCE_ENV_CONFIGS = {
+    # mier_public configs/envs/{benchmarks,ood}/*.json: num_train_epochs, actor/critic arch, num_sample_steps_prior,
+    # num_sample_steps_updated_context, num_sample_steps_for_adaptation, initial_exploration_repeats
+    "cheetah-vel": (400, (300, 3), 400, 600, 200, 5),
+    "cheetah-dir": (500, (300, 3), 1000, 1000, 1000, 2),
+    "ant-dir": (600, (300, 3), 400, 600, 400, 5),
+    "humanoid-dir": (200, (300, 3), 400, 600, 400, 1),
+    "walker2d-params": (1000, (300, 3), 400, 600, 400, 5),
+    "cheetah-negated-joints": (400, (256, 2), 400, 600, 400, 5),
+    "ant-negated-joints": (600, (256, 2), 400, 600, 200, 5),
+}
+
+
+@pytest.mark.parametrize("family", sorted(REFERENCE_ENV_CONFIGS))
+def test_mier_paper_presets_take_the_reference_env_configs(family):
+    """Epochs, SAC widths, steps per epoch (5 task draws: a 2-task family draws each task once with 2.5x the
+    steps, since our trainer draws without replacement), initial exploration and the D_adapt / D_eval size."""
+    from metarelabel import make_config
+    from metarelabel.config.validate import validate
+    from metarelabel.envs.registry import make_family
+
+    epochs, (width, depth), prior, updated, adapt, repeats = REFERENCE_ENV_CONFIGS[family]
+    cfg = make_config(family, preset="paper", algo="mier")
+    validate(cfg)
+    c, a = cfg.collect, cfg.agent
+    n_train = make_family(family).default_n_train
+    assert c.num_tasks_sample == min(5, n_train) <= n_train
+    assert c.num_iterations == epochs and (a.net_size, a.n_layers) == (width, depth)
+    assert c.num_tasks_sample * c.num_steps_prior == 5 * prior and c.num_steps_posterior == 0
+    assert c.num_tasks_sample * c.num_extra_rl_steps_posterior == 5 * updated
+    assert c.num_initial_steps == repeats * prior
+    assert c.batch_size == c.embedding_batch_size == adapt
+    assert (c.num_train_steps_per_itr, c.meta_batch) == (1000, 10)
+    assert a.context_dim == (10 if family == "cheetah-negated-joints" else 5)

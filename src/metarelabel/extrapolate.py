@@ -1,20 +1,23 @@
 """MIER's test-time extrapolation: continued adaptation and cross-task relabeling (paper §4.3, Alg. 2; REFERENCE
 Part B §1.5), and the same test-task data budget for any other agent, so methods compare side by side.
 
-For each test task of a trained MIER run, with its own copy of the agent:
+For each test task of a trained MIER run, with its own copy of the agent and its own random streams (seeded by
+``(seed, task index)``):
 
 1. collect ``adapt_steps`` transitions (whole trajectories, 1-2 episodes) on the test task with ``phi0``;
 2. split them ``train_fraction`` / rest into adaptation and validation data; take ``context_steps`` clipped gradient
    steps on ``phi`` only on the adaptation part (the first ``fast_adapt_steps`` at ``fast_adapt_lr``, then at a tenth
    of it);
-3. take ``model_steps`` Adam steps on the model's weights with ``phi`` fixed (0 disables it, as the reference's
-   negated-joints and ant-dir OOD configs do);
+3. take ``model_steps`` Adam steps on the context model's weights (the reward model in separate mode) with ``phi``
+   fixed, on its NLL plus the log-variance bound penalty (0 disables it, as the reference's negated-joints and
+   ant-dir OOD configs do);
 4. continue training the meta-trained SAC at ``phi`` for ``epochs x sac_steps_per_epoch`` steps of ``sac_repeat``
    updates each. Every ``relabel_interval`` steps, ``rollout_batch_size`` stored states of ``n_cross_tasks`` random
    train tasks are relabelled by the adapted model (:func:`~metarelabel.models.model_relabel.model_relabel`, mode
-   ``model`` or ``off_policy``) into a FIFO model buffer; a SAC batch is ``real_ratio`` real test-task transitions
-   and the rest synthetic ones. ``relabel = "none"`` is the paper's ablation without cross-task relabeling: the
-   policy keeps training on the test task's own collected data only;
+   ``model`` or ``off_policy``) into a FIFO model buffer; a SAC batch is ``int(real_ratio * batch_size)`` real
+   test-task transitions (the reference's rounding down) and the rest synthetic ones. ``relabel = "none"`` is the
+   paper's ablation without cross-task relabeling: the policy keeps training on the test task's own collected data
+   only;
 5. after step 2 (``epoch 0``) and after every epoch, ``eval_episodes`` deterministic episodes at ``phi``.
 
 A run of another agent (PEARL) is evaluated on the same test tasks with the same data: its online-adaptation
@@ -63,7 +66,8 @@ class ExtrapolationConfig:
     context_steps: int = 10
     """Gradient steps on phi (num_fast_adapt_steps_for_context)."""
     model_steps: int = 100
-    """Adam steps on the model's weights at fixed phi (num_extra_fast_adapt_steps_for_model; 0 = none)."""
+    """Adam steps on the context model's weights (in separate mode: the reward model's) at fixed phi, on the NLL plus
+    the log-variance bound penalty (num_extra_fast_adapt_steps_for_model; 0 = none)."""
     model_lr: float = 1e-3
     """Learning rate of those steps."""
     epochs: int = 10
@@ -86,7 +90,8 @@ class ExtrapolationConfig:
     batch_size: int = 256
     """SAC batch size."""
     real_ratio: float = 0.05
-    """Share of a SAC batch drawn from the real test-task transitions (model_real_ratio)."""
+    """Share of a SAC batch drawn from the real test-task transitions (model_real_ratio): ``int(real_ratio *
+    batch_size)`` rows (12 of 256), the rest synthetic."""
     eval_episodes: int = 1
     """Deterministic evaluation episodes after each epoch."""
     sample_model: bool = True
@@ -245,11 +250,13 @@ def extrapolate_task(
     phi = model.adapt(_model_rows(fit), lrs, acfg.inner_grad_clip)
     with torch.no_grad():
         nll_ctx = float(model.nll(_model_rows(val), phi)[0])
-    # 3. model fine-tuning at fixed phi
+    # 3. model fine-tuning at fixed phi, as the reference: the context model only (in separate mode the state model,
+    # the same for every task, stays as meta-trained), on its full loss (the NLL and the log-variance bound penalty)
     if cfg.model_steps:
-        optim = torch.optim.Adam([p for n_, p in model.named_parameters() if not n_.endswith("phi0")], lr=cfg.model_lr)
+        cm = model.context_model
+        optim = torch.optim.Adam([p for n_, p in cm.named_parameters() if n_ != "phi0"], lr=cfg.model_lr)
         for _ in range(cfg.model_steps):
-            loss = model.nll(_model_rows(fit), phi).mean()
+            loss = cm.nll(_model_rows(fit), phi).mean() + cm.bound_penalty(acfg.logvar_bound_weight)
             optim.zero_grad(set_to_none=True)
             loss.backward()
             optim.step()
@@ -258,7 +265,8 @@ def extrapolate_task(
     # 4. continued SAC training on real + relabelled data
     returns = [evaluate_at(family, agent, task, phi, cfg.eval_episodes, eval_kind, rng)]
     synthetic = _Fifo(cfg.model_buffer_size)
-    n_real = cfg.batch_size if cfg.relabel == "none" else max(1, round(cfg.real_ratio * cfg.batch_size))
+    # real rows per SAC batch: all of it without relabeling; otherwise the reference's int(real_ratio * batch_size)
+    n_real = cfg.batch_size if cfg.relabel == "none" else int(cfg.real_ratio * cfg.batch_size)
     n_real_rows = real["reward"].shape[0]
     n_cross = cfg.n_cross_tasks
     per_task = max(1, cfg.rollout_batch_size // n_cross)
@@ -292,6 +300,15 @@ def extrapolate_task(
     return returns, (nll0, nll_ctx, nll_model)
 
 
+def task_rngs(seed: int, task_index: int, device: torch.device) -> tuple[RolloutRng, np.random.Generator]:
+    """The streams of test task ``task_index``: ``(acting RNGs, the stored-state sampler)``, all derived from
+    ``np.random.SeedSequence([seed, task_index])``, so a task's draws do not depend on what earlier tasks drew."""
+    env_ss, torch_ss, sample_ss = np.random.SeedSequence([seed, task_index]).spawn(3)
+    gen = torch.Generator(device=device)
+    gen.manual_seed(int(torch_ss.generate_state(1, np.uint64)[0]))
+    return RolloutRng(np.random.default_rng(env_ss), gen), np.random.default_rng(sample_ss)
+
+
 def extrapolate(
     agent: MierAgent,
     family: TaskFamily,
@@ -303,15 +320,13 @@ def extrapolate(
     seed: int = 0,
 ) -> ExtrapolationResult:
     """:func:`extrapolate_task` on every test task (each from the same meta-trained agent; tasks are independent
-    experiments with their own SAC weights, so they run one after the other)."""
+    experiments with their own SAC weights, so they run one after the other). Each task draws from its own streams,
+    seeded by ``(seed, task index)`` (:func:`task_rngs`), so every ``relabel`` mode starts its SAC training on a task
+    from the same adaptation data, context and fine-tuned model."""
     cfg.check()
-    device = agent.device
-    gen = torch.Generator(device=device)
-    gen.manual_seed(seed)
-    rng = RolloutRng(np.random.default_rng(seed), gen)
-    sample_rng = np.random.default_rng([seed, 1])
     rets, nlls = [], []
-    for task in test_tasks:
+    for i, task in enumerate(test_tasks):
+        rng, sample_rng = task_rngs(seed, i, agent.device)
         r, v = extrapolate_task(agent, family, task, train_tasks, rl_buffer, cfg, rewards, rng, sample_rng)
         rets.append(r)
         nlls.append(v)

@@ -52,7 +52,9 @@ class MierConfig:
     model_lr: float = 1e-3
     """Adam learning rate of the model (theta, the log-variance bounds, and phi0 when learned)."""
     outer_grad_clip: float = 10.0
-    """Each model parameter tensor's meta-gradient is rescaled to this norm where it exceeds it."""
+    """The meta-gradient of the context model's trunk (all its layers as one vector), and that of each head's
+    log-variance bound, is rescaled to this norm where it exceeds it (the reference's clip; the separate mode's state
+    model is not clipped, as there)."""
     logvar_bound_weight: float = 0.01
     """Weight of sum(max_logvar) - sum(min_logvar) in the model loss (PETS)."""
     net_size: int = 300
@@ -229,9 +231,8 @@ class MierAgent(Agent):
         )
         self.model_optim.zero_grad(set_to_none=True)
         loss.backward()
-        for p in self.model.parameters():  # each tensor's gradient clipped to a norm (tf.clip_by_norm per variable)
-            if p.grad is not None:
-                torch.nn.utils.clip_grad_norm_([p], cfg.outer_grad_clip)
+        # the trunk's gradient clipped to a global norm, each log-variance bound's on its own (the reference's)
+        self.model.clip_meta_gradient_(cfg.outer_grad_clip)
         self.model_optim.step()
         return {**info, "train/model_loss": loss.detach(), "phi_t": phi_t}
 

@@ -3,7 +3,9 @@
 :func:`mier_preset` takes the family preset as built for PEARL and the same config with MIER's sections, and
 changes what MIER's reference does differently: the collection schedule (``num_steps_prior`` steps with phi0 to both
 buffers, then the posterior steps with phi_T to the RL buffer only), the batches (``D_adapt`` and ``D_eval`` of equal
-size), the model mode, and an evaluation that adapts on the phi0 trajectories before one more trajectory.
+size), the model mode, and an evaluation that adapts on the phi0 trajectories before one more trajectory. The
+``paper`` preset also takes the reference's env configs' epoch counts, per-family step counts and, for the
+negated-joint families (``configs/envs/ood/``), its 256-256 actor and critics.
 """
 
 from __future__ import annotations
@@ -14,12 +16,30 @@ from dataclasses import replace
 from metarelabel.config.schema import RunConfig
 from metarelabel.envs.registry import make_family
 
-ADAPT_BATCH_200 = frozenset({"cheetah-vel", "ant-negated-joints"})
-"""Families whose ``num_sample_steps_for_adaptation`` is 200 (the others': 400)."""
+ADAPT_STEPS = {"cheetah-vel": 200, "ant-negated-joints": 200, "cheetah-dir": 1000}
+"""``num_sample_steps_for_adaptation`` of the reference's env configs where it is not 400: the size of ``D_adapt``
+and ``D_eval`` and the evaluation's adaptation budget."""
+COLLECT_STEPS = {"cheetah-dir": (1000, 1000)}
+"""``(num_sample_steps_prior, num_sample_steps_updated_context)`` where they are not ``(400, 600)``."""
 INITIAL_REPEATS = {"humanoid-dir": 1, "cheetah-dir": 2}
-"""``initial_exploration_repeats`` of ``num_sample_steps_prior`` = 400 steps per train task (default 5)."""
-EPOCHS = {"cheetah-vel": 400, "humanoid-dir": 200, "walker2d-params": 1000}
-"""Meta-training epochs of the reference's env configs (other families keep PEARL's count)."""
+"""``initial_exploration_repeats`` of ``num_sample_steps_prior`` steps per train task (default 5)."""
+EPOCHS = {
+    "cheetah-vel": 400,
+    "cheetah-dir": 500,
+    "ant-dir": 600,
+    "humanoid-dir": 200,
+    "walker2d-params": 1000,
+    "cheetah-negated-joints": 400,
+    "ant-negated-joints": 600,
+}
+"""``num_train_epochs`` of the reference's env configs (``ant-dir``: 600 in both its benchmark and OOD configs)."""
+SAC_256X2 = frozenset({"cheetah-negated-joints", "ant-negated-joints"})
+"""Families whose reference config (``configs/envs/ood/``) has 256-256 actor and critic instead of 300-300-300. The
+reference's ``ood/ant-dir.json`` does too, but a preset cannot see ``env.params`` (the split is an override applied
+after it), so ``ant-dir`` keeps its benchmark config's 300 x 3 and its OOD split takes ``agent.net_size=256
+agent.n_layers=2`` (``docs/mier.md``)."""
+REFERENCE_TASKS_SAMPLE = 5
+"""``num_tasks_sample``: train tasks drawn per epoch (with replacement in the reference)."""
 CONTEXT_DIM = {"cheetah-negated-joints": 10}
 """Context sizes other than the default 5."""
 FAST_MODEL_HIDDEN = (128, 128)
@@ -34,24 +54,32 @@ def mier_preset(cfg: RunConfig, family_preset: RunConfig) -> RunConfig:
     agent = replace(cfg.agent, joint_model=joint, context_dim=CONTEXT_DIM.get(family, 5))  # type: ignore[call-arg]
     c, e = cfg.collect, cfg.eval
     if cfg.preset == "paper":
-        adapt = 200 if family in ADAPT_BATCH_200 else 400
+        adapt = ADAPT_STEPS.get(family, 400)
+        prior, posterior = COLLECT_STEPS.get(family, (400, 600))
+        fam = make_family(family, **cfg.env.params)
+        n_train = cfg.env.n_train_tasks or fam.default_n_train
+        # the reference draws 5 tasks with replacement; our trainer draws without, so a family of fewer train tasks
+        # draws each once with 5 / n_train times the steps (the same data per epoch, as the PEARL presets do)
+        n_sample = min(REFERENCE_TASKS_SAMPLE, n_train)
+        scale = REFERENCE_TASKS_SAMPLE / n_sample
+        if family in SAC_256X2:
+            agent = replace(agent, net_size=256, n_layers=2)  # type: ignore[call-arg]
         collect = replace(
             c,
             num_iterations=EPOCHS.get(family, c.num_iterations),
-            num_initial_steps=INITIAL_REPEATS.get(family, 5) * 400,
-            num_tasks_sample=5,
-            num_steps_prior=400,
+            num_initial_steps=INITIAL_REPEATS.get(family, 5) * prior,
+            num_tasks_sample=n_sample,
+            num_steps_prior=round(scale * prior),
             num_steps_posterior=0,
-            num_extra_rl_steps_posterior=600,
+            num_extra_rl_steps_posterior=round(scale * posterior),
             num_train_steps_per_itr=1000,
             meta_batch=10,
             batch_size=adapt,
             embedding_batch_size=adapt,
         )
         # evaluation: adapt on ceil(adapt / horizon) trajectories with phi0, then one trajectory with phi_T
-        horizon = make_family(family, **cfg.env.params).horizon
-        n_adapt = math.ceil(adapt / horizon)
-        eval_cfg = replace(e, num_exp_traj_eval=n_adapt, num_steps_per_eval=(n_adapt + 1) * horizon)
+        n_adapt = math.ceil(adapt / fam.horizon)
+        eval_cfg = replace(e, num_exp_traj_eval=n_adapt, num_steps_per_eval=(n_adapt + 1) * fam.horizon)
     else:  # CPU-sized: the family's fast budget with MIER's schedule and equal D_adapt / D_eval batches
         agent = replace(agent, model_hidden=FAST_MODEL_HIDDEN)  # type: ignore[call-arg]
         collect = replace(

@@ -161,6 +161,25 @@ class ContextModel(nn.Module):
         """``weight * (sum max_logvar - sum min_logvar)``: keeps the soft bounds tight (PETS)."""
         return weight * (self.max_logvar.sum() - self.min_logvar.sum())
 
+    def clip_meta_gradient_(self, max_norm: float) -> None:
+        """Rescale the gradients in place, as the reference clips its meta-gradient (``tf.clip_by_norm`` of each
+        variable in its trainable list): the trunk (every layer's weight and bias, which the reference holds as one
+        flat vector) to a global norm of ``max_norm``; each head's ``max_logvar`` and ``min_logvar`` (separate
+        variables there) to ``max_norm`` on its own; a learned ``phi0`` (not in the reference) on its own."""
+        trunk = [p for lin in self.layers for p in lin.parameters() if p.grad is not None]
+        if trunk:
+            nn.utils.clip_grad_norm_(trunk, max_norm)
+        for bound in (self.max_logvar, self.min_logvar):
+            if bound.grad is None:
+                continue
+            start = 0
+            for size in self.heads:  # each head's slice of the bound is its own variable in the reference
+                part = bound.grad[start : start + size]
+                part.mul_(torch.clamp(max_norm / torch.linalg.vector_norm(part).clamp_min(1e-12), max=1.0))
+                start += size
+        if isinstance(self.phi0, nn.Parameter) and self.phi0.grad is not None:
+            nn.utils.clip_grad_norm_([self.phi0], max_norm)
+
     def adapt(
         self,
         batch: ModelBatch,
@@ -283,6 +302,12 @@ class MierModel(nn.Module):
             loss = loss + state + self.state_model.bound_penalty(bound_weight)
             info["train/state_model_loss"] = state.detach()
         return loss, phi_t.detach(), info
+
+    def clip_meta_gradient_(self, max_norm: float) -> None:
+        """Clip the meta-trained context model's gradients as :meth:`ContextModel.clip_meta_gradient_` does. The
+        ``separate`` mode's state model is left unclipped: the reference regresses it with a plain
+        ``optimizer.minimize`` (no clip)."""
+        self.context_model.clip_meta_gradient_(max_norm)
 
     def nll(self, batch: ModelBatch, phi: torch.Tensor) -> torch.Tensor:
         """``[T]`` NLL of reward and state change (summed over the two models in ``separate`` mode)."""
