@@ -44,10 +44,15 @@ class EvidenceError(Exception):
 
 @dataclass(frozen=True)
 class Metric:
-    key: str  # one of REEVAL_METRICS
+    """A seed's score: a re-evaluated quantity (``key`` one of :data:`REEVAL_METRICS`), or with ``window = (a, b)``
+    the mean of the run's own evaluations (``progress``) over the iterations in that share of training (``key`` free:
+    e.g. an early-training return, ``(0, 1/3)``)."""
+
+    key: str
     progress: str  # the progress.csv column of the same quantity (the run's own evaluations)
     title: str
     percent: bool
+    window: tuple[float, float] | None = None
 
     def fmt(self, x: float) -> str:
         return f"{x:.1%}" if self.percent else f"{x:.3f}"
@@ -115,10 +120,20 @@ def load_spec(page_dir: Path | str) -> Spec:
     )
     metrics = []
     for i, m in enumerate(raw["metrics"]):
-        _fields(m, f"{f}: metrics[{i}]", ("key", "progress", "title"), ("percent",))
-        if m["key"] not in REEVAL_METRICS:
-            raise EvidenceError(f"{f}: metrics[{i}].key must be one of {REEVAL_METRICS}, got {m['key']!r}")
-        metrics.append(Metric(m["key"], m["progress"], m["title"], bool(m.get("percent", False))))
+        where = f"{f}: metrics[{i}]"
+        _fields(m, where, ("key", "progress", "title"), ("percent", "window"))
+        window = None
+        if "window" in m:
+            w = m["window"]
+            if not (isinstance(w, list) and len(w) == 2 and 0.0 <= float(w[0]) < float(w[1]) <= 1.0):
+                raise EvidenceError(f"{where}.window must be [a, b] with 0 <= a < b <= 1, got {w!r}")
+            window = (float(w[0]), float(w[1]))
+        elif m["key"] not in REEVAL_METRICS:
+            raise EvidenceError(f"{where}.key must be one of {REEVAL_METRICS} (or give a window), got {m['key']!r}")
+        metrics.append(Metric(m["key"], m["progress"], m["title"], bool(m.get("percent", False)), window))
+    mkeys = [m.key for m in metrics]
+    if len(set(mkeys)) != len(mkeys):
+        raise EvidenceError(f"{f}: metric keys must be distinct, got {mkeys}")
     groups = []
     for i, g in enumerate(raw["groups"]):
         _fields(g, f"{f}: groups[{i}]", ("key", "label", "runs"))
@@ -227,8 +242,14 @@ class RunData:
     progress: dict[str, np.ndarray]
     reeval: dict[str, Any]
 
-    def score(self, metric: str) -> float:
-        return float(np.mean(self.reeval["per_task"][metric]))
+    def score(self, m: Metric) -> float:
+        if m.window is None:
+            return float(np.mean(self.reeval["per_task"][m.key]))
+        curve = self.progress[m.progress]
+        n = curve.size
+        inside = np.zeros(n, bool)
+        inside[int(np.floor(m.window[0] * n)) : int(np.ceil(m.window[1] * n))] = True
+        return float(np.nanmean(curve[inside & np.isfinite(curve)]))
 
 
 def load_data(spec: Spec) -> dict[str, list[RunData]]:
@@ -319,7 +340,7 @@ def render(spec: Spec, figures: bool = True) -> str:
         "",
     ]
     scores = {
-        g.key: {m.key: np.array([r.score(m.key) for r in data[g.key]]) for m in spec.metrics} for g in spec.groups
+        g.key: {m.key: np.array([r.score(m) for r in data[g.key]]) for m in spec.metrics} for g in spec.groups
     }
     head = "| method | seeds | " + " | ".join(f"{m.title}: IQM [95% CI] | mean [95% CI]" for m in spec.metrics) + " |"
     lines += [head, "|---|---:|" + "---:|---:|" * len(spec.metrics)]
@@ -329,12 +350,19 @@ def render(spec: Spec, figures: bool = True) -> str:
             est = aggregate_estimates({"g": scores[g.key][m.key]})["g"]
             cells += [_ci(est["iqm"], m), _ci(est["mean"], m)]
         lines.append(f"| {g.label} | {len(data[g.key])} | " + " | ".join(cells) + " |")
+    for m in spec.metrics:
+        if m.window is not None:
+            lines += [
+                "",
+                f"*{m.title}*: not re-evaluated; a seed's score is the mean of its own evaluations (`{m.progress}`) "
+                f"over the iterations in [{m.window[0]:.0%}, {m.window[1]:.0%}] of its training.",
+            ]
     lines += ["", "Per seed:", ""]
     seeds = sorted({r.seed for g in spec.groups for r in data[g.key]})
     lines += ["| method | metric | " + " | ".join(f"s{s}" for s in seeds) + " |", "|---|---|" + "---:|" * len(seeds)]
     for g in spec.groups:
         for m in spec.metrics:
-            by_seed = {r.seed: r.score(m.key) for r in data[g.key]}
+            by_seed = {r.seed: r.score(m) for r in data[g.key]}
             lines.append(
                 f"| {g.label} | {m.title} | "
                 + " | ".join(m.fmt(by_seed[s]) if s in by_seed else "–" for s in seeds)

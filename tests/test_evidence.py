@@ -144,3 +144,24 @@ def test_collect_summarises_finished_runs(tmp_path):
     header = (s1 / "progress.csv").read_text().splitlines()[0]
     assert header.split(",") == [*ev.BASE_COLUMNS, "eval_test/success_last"]
     assert not (page / "data.tmp").exists()
+
+
+def test_a_window_metric_is_the_mean_of_the_runs_own_evaluations_in_that_share_of_training(tmp_path):
+    page = tmp_path / "p"
+    page.mkdir()
+    spec = SPEC.format(runs_a="x", runs_b="y").replace(
+        '[[groups]]\nkey = "a"',
+        '[[metrics]]\nkey = "early"\nprogress = "eval_test/success_last"\ntitle = "early"\nwindow = [0.0, 0.25]\n'
+        '[[groups]]\nkey = "a"',
+    )
+    (page / "page.toml").write_text(spec)
+    _fabricate(page, "a", [0.1] * 5, curve_tail=0.39)  # curve = linspace(0, 0.39, 40): 0.01 per iteration
+    _fabricate(page, "b", [0.0] * 5)
+    s = ev.load_spec(page)
+    runs = ev.load_data(s)["a"]
+    assert runs[0].score(s.metric("early")) == pytest.approx(np.mean(np.arange(10) * 0.01))  # iterations 0-9 of 40
+    assert runs[0].score(s.metric("success_last")) == pytest.approx(0.1)  # the re-evaluation, not the curve
+    assert "over the iterations in [0%, 25%] of its training" in ev.render(s, figures=False)
+    (page / "page.toml").write_text(spec.replace("window = [0.0, 0.25]", "window = [0.5, 0.25]"))
+    with pytest.raises(ev.EvidenceError, match=r"window must be \[a, b\] with 0 <= a < b <= 1"):
+        ev.load_spec(page)
