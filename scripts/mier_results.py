@@ -30,7 +30,7 @@ EXTRAPOLATED = ("cheetah-vel-ood", "cheetah-negated-joints")
 EXTRAPOLATIONS = (
     ("MIER (cross-task relabeling)", "mier/s*/extrapolation_[mo]*.json"),
     ("MIER without cross-task relabeling", "mier/s*/extrapolation_none.json"),
-    ("PEARL, same data", "pearl/s*/extrapolation_baseline.json"),
+    ("PEARL, same adaptation budget", "pearl/s*/extrapolation_baseline.json"),
 )
 
 

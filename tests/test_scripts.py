@@ -387,6 +387,6 @@ def test_mier_results_tables_from_fabricated_runs(tiny_runs, tmp_path, capsys):
     # seed 0's per-epoch means -15, -6, -4; seed 1's -30, -30, -20: epoch 0 -22.5, final -12, best epoch -12
     assert rows[("MIER (cross-task relabeling)", "2")] == ["-22.5", "-12.0 (-4.0 / -20.0)", "-12.0"]
     assert rows[("MIER without cross-task relabeling", "1")] == ["-15.0", "-19.0 (-19.0)", "-15.0"]
-    assert rows[("PEARL, same data", "1")] == ["-50.0", "-50.0 (-50.0)", "-50.0"]
+    assert rows[("PEARL, same adaptation budget", "1")] == ["-50.0", "-50.0 (-50.0)", "-50.0"]
     one = -fam.horizon * float(np.linalg.norm(tasks["test"][0]))
     assert f"Test tasks extrapolated: the first 1; standing still: {one:.1f}." in text

@@ -20,9 +20,9 @@ For each test task of a trained MIER run, with its own copy of the agent and its
    only;
 5. after step 2 (``epoch 0``) and after every epoch, ``eval_episodes`` deterministic episodes at ``phi``.
 
-A run of another agent (PEARL) is evaluated on the same test tasks with the same data: its online-adaptation
-protocol with the adaptation trajectories as exploration (prior) trajectories, then one trajectory from the
-posterior given them (:func:`metarelabel.evaluate.adapt_online`).
+A run of another agent (PEARL) is evaluated on the same test tasks with the same adaptation budget, not on MIER's
+data: its online-adaptation protocol with as many exploration (prior) trajectories of its own as MIER's adaptation
+steps make, then one trajectory from the posterior given them (:func:`metarelabel.evaluate.adapt_online`).
 
 ``python -m metarelabel.extrapolate RUN_DIR [--key value ...]`` writes ``extrapolation.json`` into the run directory.
 """
