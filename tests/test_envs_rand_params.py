@@ -1,6 +1,6 @@
 """Randomised-dynamics families: every parameter of every family built on ``RandParamsMixin`` takes effect and
-derived constants follow, the point robot's mass and damping, hand-computed rewards, presets, and a tiny PEARL run on
-hopper-params.
+derived constants follow, the point robot's mass and damping, hand-computed rewards, the walker's MIER OOD split
+(oracle and law of its test tasks), presets, and a tiny PEARL run on hopper-params.
 
 The contract every family shares (step rewards equal to the pure reward, capabilities, splits, save/restore,
 Gymnasium checks) is tested once for all registered families in ``tests/test_family_contract.py``."""
@@ -17,7 +17,7 @@ from metarelabel import apply_overrides, make_config, train, validate
 from metarelabel.envs import make_family
 from metarelabel.envs.ant import AntGoalParamsSparse
 from metarelabel.envs.mixins import RAND_PARAM_BASES, RandParamsMixin
-from metarelabel.envs.rand_params import HopperParams, PointRobotParams
+from metarelabel.envs.rand_params import HopperParams, PointRobotParams, Walker2dParams
 from metarelabel.envs.registry import family_names
 from tests.mujoco_helpers import contact_states, step_state
 from tests.test_config_cli import TINY as BASE_TINY
@@ -153,6 +153,90 @@ def test_split_sizes_and_point_robot_exponents() -> None:
     assert (fixed.train[:, :2] == 0.5).all() and (fixed.test[:, :2] == 0.5).all()
 
 
+# the walker's 28 exponents (Gymnasium walker2d.xml): 7 masses, 7 y-moments (base 1.5), 6 dampings (1.3), 8 frictions
+WALKER_BASES = np.array([1.5] * 14 + [1.3] * 6 + [1.5] * 8)
+
+
+def multiplier_moments(base: float, limit: float = 3.0) -> tuple[float, float]:
+    """Mean and standard deviation of ``base ** U(-limit, limit)`` in closed form."""
+    k = 2 * limit * np.log(base)
+    mean = (base**limit - base**-limit) / k
+    second = (base ** (2 * limit) - base ** (-2 * limit)) / (2 * k)
+    return mean, float(np.sqrt(second - mean**2))
+
+
+def test_walker_mier_ood_split_follows_the_reference_rule() -> None:
+    """MIER ``walker_rand_params_wrapper.py`` (``task_mode="ood"``): 40 train tasks ``U(-3, 3)`` drawn first, then
+    20 test tasks whose multipliers are ``|N(mean + 5 std, std)|`` of the train multipliers, element by element;
+    replayed here on the same generator with the normal written as ``loc + scale * z``."""
+    fam = Walker2dParams(split="mier-ood")
+    assert (fam.default_n_train, fam.default_n_test) == (40, 20)
+    assert (Walker2dParams().default_n_train, Walker2dParams().default_n_test) == (40, 10)  # the benchmark's
+    np.testing.assert_array_equal(fam.param_bases(), WALKER_BASES)
+    split = fam.sample_tasks(np.random.default_rng(11))
+    assert split.train.shape == (40, 28) and split.test.shape == (20, 28)
+    rng = np.random.default_rng(11)
+    train = rng.uniform(-3.0, 3.0, size=(40, 28))
+    m = WALKER_BASES**train
+    mean = m.sum(axis=0) / 40
+    std = np.sqrt(((m - mean) ** 2).sum(axis=0) / 40)  # population std, as np.std in the reference
+    z = rng.standard_normal((20, 28))
+    test = np.log(np.abs(mean + 5 * std + std * z)) / np.log(WALKER_BASES)
+    np.testing.assert_array_equal(split.train, train)
+    np.testing.assert_allclose(split.test, test, rtol=1e-12, atol=1e-12)
+    # the train tasks stay in the benchmark's range; the test tasks lie beyond it
+    assert np.abs(split.train).max() <= 3.0
+    assert (split.test.mean(axis=1) > 3.0).all() and (split.test > 3.0).mean() > 0.95
+    # a model built for a test task carries those multipliers (x 5.5 on average for the masses)
+    mult = fam.multipliers(split.test[0])
+    mass = fam.param_layout()[0]
+    np.testing.assert_allclose(mult["body_mass"].flat[mass.index], 1.5 ** split.test[0, :7], rtol=1e-12)
+
+
+def test_walker_mier_ood_test_law() -> None:
+    """With many tasks the test multipliers follow ``N(mu + 5 sd, sd)``, ``mu, sd`` the closed-form moments of
+    ``base ** U(-3, 3)`` (base 1.5: 1.266, 0.849; base 1.3: 1.107, 0.493), and the train ones ``U(-3, 3)``."""
+    split = Walker2dParams(split="mier-ood").sample_tasks(np.random.default_rng(3), n_train=20_000, n_test=20_000)
+    m = WALKER_BASES**split.test
+    for base, cols in ((1.5, WALKER_BASES == 1.5), (1.3, WALKER_BASES == 1.3)):
+        mu, sd = multiplier_moments(base)
+        # atol: the train tasks' estimate of 5 sd moves the centre by up to about 0.07 at 20,000 tasks
+        np.testing.assert_allclose(m[:, cols].mean(axis=0), mu + 5 * sd, atol=0.15)
+        np.testing.assert_allclose(m[:, cols].std(axis=0), sd, atol=0.05)
+    assert multiplier_moments(1.5) == pytest.approx((1.2655, 0.8494), abs=1e-3)
+    np.testing.assert_allclose(split.train.mean(axis=0), 0.0, atol=0.15)
+    np.testing.assert_allclose(split.train.var(axis=0), 3.0, atol=0.2)  # var of U(-3, 3)
+
+
+def test_walker_mier_ood_split_is_seeded_and_checked() -> None:
+    fam = make_family("walker2d-params", split="mier-ood")
+    a, b = fam.sample_tasks(np.random.default_rng(5)), fam.sample_tasks(np.random.default_rng(5))
+    np.testing.assert_array_equal(a.train, b.train)
+    np.testing.assert_array_equal(a.test, b.test)
+    c = fam.sample_tasks(np.random.default_rng(6))
+    assert not np.array_equal(a.train, c.train) and not np.array_equal(a.test, c.test)
+    small = fam.sample_tasks(np.random.default_rng(5), n_train=3, n_test=4)
+    assert small.train.shape == (3, 28) and small.test.shape == (4, 28)
+    with pytest.raises(ValueError, match="n_train >= 2"):
+        fam.sample_tasks(np.random.default_rng(5), n_train=1)
+    with pytest.raises(ValueError, match="unknown split 'mier-ood' for hopper-params"):
+        make_family("hopper-params", split="mier-ood")
+    with pytest.raises(ValueError, match="shape"):
+        fam.sample_shifted_params(np.random.default_rng(0), np.zeros((1, 28)), 2)
+
+
+def test_walker_mier_ood_test_tasks_simulate() -> None:
+    """The heavier, stiffer test dynamics step without blowing up."""
+    fam = Walker2dParams(split="mier-ood")
+    test = fam.sample_tasks(np.random.default_rng(0)).test
+    env = fam.make_env(4)
+    env.reset(test[:4], np.random.default_rng(1))
+    rng = np.random.default_rng(2)
+    for _ in range(30):
+        res = env.step(rng.uniform(-1, 1, size=(4, 6)).astype(np.float32))
+        assert np.isfinite(res.next_obs).all() and np.isfinite(res.rewards["dense"]).all()
+
+
 # ----------------------------------------------------------------------------------------------- presets and PEARL
 
 
@@ -165,6 +249,24 @@ def test_presets() -> None:
     assert make_config("point-robot-params", preset="paper").reward.rl == "sparse"
     assert make_config("ant-goal-params-sparse", preset="paper").reward.eval == "sparse"
     assert make_config("hopper-params", preset="paper").collect.num_train_steps_per_itr == 2000
+
+
+def test_mier_paper_preset_on_the_walker_ood_split() -> None:
+    """MIER ``configs/envs/ood/walker-rand-params.json``: the benchmark's schedule (1000 epochs, 400 / 600 steps,
+    400 adaptation steps, 5 repeats) with 40 / 20 tasks and 256-256 actor and critics. The split and the widths are
+    overrides (a preset is built before ``env.params``), as for ant-dir's OOD split (``docs/mier.md``)."""
+    cfg = apply_overrides(
+        make_config("walker2d-params", preset="paper", algo="mier"),
+        {"env.params.split": "mier-ood", "agent.net_size": "256", "agent.n_layers": "2"},
+    )
+    validate(cfg)
+    fam = make_family(cfg.env.family, **cfg.env.params)
+    split = fam.sample_tasks(np.random.default_rng(0), cfg.env.n_train_tasks, cfg.env.n_test_tasks)
+    assert (len(split.train), len(split.test)) == (40, 20)
+    c = cfg.collect
+    assert c.num_iterations == 1000 and c.num_initial_steps == 5 * 400 and c.num_train_steps_per_itr == 1000
+    assert (c.num_steps_prior, c.num_extra_rl_steps_posterior, c.batch_size) == (400, 600, 400)
+    assert (cfg.agent.net_size, cfg.agent.n_layers) == (256, 2)
 
 
 # the CLI tests' tiny budget, with a horizon short enough for MuJoCo

@@ -1,12 +1,13 @@
 """The task-family contract, checked on every family of the registry (a newly registered family is covered as is).
 
-Splits (seeded, shapes, disjoint), the batched env (shapes, dtypes, truncation), ``step`` rewards equal to the pure
-``reward`` for every kind, success and termination equal to the env's, the episode success (``[n]`` bool, False
-without a valid step, True when every step succeeds, False when none does, monotone in the step flags, blind to
-padded steps), the declared capabilities being true (a hindsight task is solved by its transition wherever some
-task is, by every transition outside :data:`MIN_SPEED_HINDSIGHT`, and no other task scores higher on it; the
-undeclared ones raise ``NotImplementedError``), repr and pickling, reward-kind checks, exact save/restore where an
-env offers it, and the Gymnasium wrapper. The example of ``docs/envs.md`` ("Adding a family") passes the same checks.
+Splits (seeded, shapes, disjoint; also every non-default split of :data:`SPLIT_VARIANTS`), the batched env (shapes,
+dtypes, truncation), ``step`` rewards equal to the pure ``reward`` for every kind, success and termination equal to the
+env's, the episode success (``[n]`` bool, False without a valid step, True when every step succeeds, False when none
+does, monotone in the step flags, blind to padded steps), the declared capabilities being true (a hindsight task is
+solved by its transition wherever some task is, by every transition outside :data:`MIN_SPEED_HINDSIGHT`, and no other
+task scores higher on it; the undeclared ones raise ``NotImplementedError``), repr and pickling, reward-kind checks,
+exact save/restore where an env offers it, and the Gymnasium wrapper. The example of ``docs/envs.md`` ("Adding a
+family") passes the same checks.
 
 Family-specific behaviour (hand-computed rewards, dynamics, presets) is tested in ``tests/test_envs*.py``.
 """
@@ -42,6 +43,17 @@ MIN_SPEED_HINDSIGHT = frozenset({"cheetah-dir", "ant-dir", "humanoid-dir"})
 """Families (by class ``name``) whose step success needs a minimum speed: a slower transition solves no task, so its
 hindsight task (the direction it moved in) is a success only where it solves some task; in every other family the
 hindsight task is a success of every transition. ``tests/test_success.py`` checks fast and slow transitions."""
+SPLIT_VARIANTS: dict[str, tuple[str, dict[str, str]]] = {
+    "cheetah-vel[mier]": ("cheetah-vel", {"split": "mier"}),
+    "cheetah-vel[medium]": ("cheetah-vel", {"split": "medium"}),
+    "cheetah-vel[hard]": ("cheetah-vel", {"split": "hard"}),
+    "ant-dir[mier-ood]": ("ant-dir", {"split": "mier-ood"}),
+    "walker2d-params[mier-ood]": ("walker2d-params", {"split": "mier-ood"}),
+}
+"""Label -> (family, ``env.params``) of the non-default (out-of-distribution) splits: held out, seeded, sized."""
+SHIFTED_TEST_PARAMS = frozenset({"walker2d-params[mier-ood]"})
+"""Splits whose test exponents lie beyond ``log_scale_limit`` by design (MIER's OOD dynamics); their train tasks
+keep the family's ``U(-L, L)``."""
 N_ENVS, STEPS = 3, 25
 EXAMPLE = Path(__file__).resolve().parents[1] / "examples" / "custom_family.py"
 # Warnings check_env emits for any Box(-inf, inf) observation space or for a wrapped env; not errors.
@@ -113,9 +125,12 @@ def check_split(fam: TaskFamily, name: str) -> None:
     if name not in FIXED_TASK_SETS:
         assert not np.array_equal(a.train, fam.sample_tasks(np.random.default_rng(8)).train)
     if isinstance(fam, RandParamsMixin):
-        u = np.concatenate([a.train, a.test])[:, fam.param_offset :]
-        assert u.shape[1] == fam.n_params
+        u_train, u_test = a.train[:, fam.param_offset :], a.test[:, fam.param_offset :]
+        assert u_train.shape[1] == u_test.shape[1] == fam.n_params
+        u = u_train if name in SHIFTED_TEST_PARAMS else np.concatenate([u_train, u_test])
         assert np.abs(u).max() <= fam.log_scale_limit and np.abs(u).max() > 0.8 * fam.log_scale_limit
+        if name in SHIFTED_TEST_PARAMS:  # every test task lies, on average over its elements, beyond the train range
+            assert (u_test.mean(axis=1) > fam.log_scale_limit).all()
 
 
 def check_env_and_rewards(fam: TaskFamily, r: Rollout) -> None:
@@ -331,6 +346,20 @@ def check_family(fam: TaskFamily, name: str, r: Rollout) -> None:
 @pytest.mark.parametrize("name", NAMES)
 def test_split(name: str) -> None:
     check_split(make_family(name), name)
+
+
+@pytest.mark.parametrize("label", sorted(SPLIT_VARIANTS))
+def test_split_variant(label: str) -> None:
+    """Each non-default split passes the split contract, names itself in ``repr`` and survives pickling."""
+    name, params = SPLIT_VARIANTS[label]
+    fam = make_family(name, **params)
+    default = make_family(name).sample_tasks(np.random.default_rng(7)).test
+    assert not np.array_equal(fam.sample_tasks(np.random.default_rng(7)).test, default)  # a different split
+    check_split(fam, label)
+    check_repr_and_pickle(fam)
+    assert f"split={params['split']!r}" in repr(fam)
+    with pytest.raises(ValueError, match="unknown split"):
+        make_family(name, split="no-such-split")
 
 
 @pytest.mark.parametrize("name", NAMES)

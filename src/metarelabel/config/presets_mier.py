@@ -35,9 +35,10 @@ EPOCHS = {
 """``num_train_epochs`` of the reference's env configs (``ant-dir``: 600 in both its benchmark and OOD configs)."""
 SAC_256X2 = frozenset({"cheetah-negated-joints", "ant-negated-joints"})
 """Families whose reference config (``configs/envs/ood/``) has 256-256 actor and critic instead of 300-300-300. The
-reference's ``ood/ant-dir.json`` does too, but a preset cannot see ``env.params`` (the split is an override applied
-after it), so ``ant-dir`` keeps its benchmark config's 300 x 3 and its OOD split takes ``agent.net_size=256
-agent.n_layers=2`` (``docs/mier.md``)."""
+reference's ``ood/ant-dir.json`` and ``ood/walker-rand-params.json`` do too, but a preset cannot see ``env.params``
+(the split is an override applied after it), so ``ant-dir`` and ``walker2d-params`` keep their benchmark configs'
+300 x 3 and their OOD splits (``split="mier-ood"``) take ``agent.net_size=256 agent.n_layers=2`` (``docs/mier.md``;
+the walker's OOD config otherwise repeats its benchmark schedule, with 40 / 20 tasks from the split)."""
 REFERENCE_TASKS_SAMPLE = 5
 """``num_tasks_sample``: train tasks drawn per epoch (with replacement in the reference)."""
 CONTEXT_DIM = {"cheetah-negated-joints": 10}

@@ -359,6 +359,42 @@ class RandParamsMixin(MujocoFamily):
         """``[n, n_params]`` exponents ``~ U(-log_scale_limit, log_scale_limit)``."""
         return rng.uniform(-self.log_scale_limit, self.log_scale_limit, size=(n, self.n_params))
 
+    def param_bases(self) -> np.ndarray:
+        """``[n_params]`` float64 multiplier base of each exponent (1.5 or 1.3, :data:`RAND_PARAM_BASES`)."""
+        bases = np.empty(self.n_params, dtype=np.float64)
+        for block in self.param_layout():
+            bases[block.start : block.stop] = block.base
+        return bases
+
+    def sample_shifted_params(
+        self, rng: np.random.Generator, train_params: np.ndarray, n: int, shift: float = 5.0
+    ) -> np.ndarray:
+        """``[n, n_params]`` exponents of tasks shifted out of the train tasks' distribution (MIER's OOD rule).
+
+        Per element, with ``m = base ** u`` the train tasks' multipliers, ``mu`` their mean and ``sd`` their
+        population standard deviation: each new multiplier is ``|N(mu + shift * sd, sd)|``, returned as its exponent
+        ``log(m) / log(base)``. MIER (``walker_rand_params_wrapper.py``) applies the rule to the parameter values
+        ``init * m``; every element randomised here has ``init > 0``, which factors out of the mean, the deviation
+        and the absolute value, so the rule on ``m`` is the same.
+
+        Args:
+            rng: generator of the normal draws.
+            train_params: ``[n_train, n_params]`` exponents of the train tasks (at least 2, so ``sd > 0``).
+            n: number of tasks to draw.
+            shift: how many train standard deviations the new mean lies above the train mean (MIER: 5).
+
+        Raises:
+            ValueError: on fewer than 2 train tasks.
+        """
+        u = np.asarray(train_params, dtype=np.float64)
+        if u.ndim != 2 or u.shape[1] != self.n_params or len(u) < 2:
+            raise ValueError(f"train_params must have shape [n >= 2, {self.n_params}], got {u.shape}")
+        bases = self.param_bases()
+        m = bases**u
+        mu, sd = m.mean(axis=0), m.std(axis=0)  # np.std's default ddof = 0, as the reference
+        new = np.abs(rng.normal(mu + shift * sd, sd, size=(n, self.n_params)))
+        return np.log(new) / np.log(bases)
+
     def multipliers(self, task: np.ndarray) -> dict[str, np.ndarray]:
         """Field -> multiplier array of the field's shape (1 where not randomised) of one ``[task_dim]`` task."""
         u = self.params(np.asarray(task))

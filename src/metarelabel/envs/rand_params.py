@@ -8,6 +8,7 @@ sliding frictions; the task vector of their exponents) is :class:`~metarelabel.e
 Families:
 
 * ``hopper-params`` / ``walker2d-params`` (PEARL/MIER ``hopper-/walker-rand-params``): dense reward only;
+  ``walker2d-params`` also has MIER's out-of-distribution split (``split="mier-ood"``, :data:`WALKER2D_PARAMS_SPLITS`);
 * ``point-robot-params`` (DRaT): a pure-numpy point robot with inertia, whose mass and damping vary (no MuJoCo).
 
 No family here has a hindsight task: a transition does not reveal the dynamics parameters that produced it.
@@ -16,7 +17,7 @@ No family here has a hindsight task: a transition does not reveal the dynamics p
 from __future__ import annotations
 
 from dataclasses import dataclass
-from typing import TYPE_CHECKING, ClassVar, Literal
+from typing import TYPE_CHECKING, Any, ClassVar, Literal
 
 import numpy as np
 
@@ -40,6 +41,19 @@ if TYPE_CHECKING:
 
 # --------------------------------------------------------------------------------------------- hopper / walker
 
+HOPPER_PARAMS_SPLITS: dict[str, dict[str, Any]] = {
+    "pearl": {"n_train": 40, "n_test": 10, "test_shift": None},
+}
+"""``pearl``: PEARL/MIER ``hopper-rand-params``, train and test exponents ~ U(-L, L), 40 / 10."""
+WALKER2D_PARAMS_SPLITS: dict[str, dict[str, Any]] = {
+    "pearl": {"n_train": 40, "n_test": 10, "test_shift": None},
+    "mier-ood": {"n_train": 40, "n_test": 20, "test_shift": 5.0},
+}
+"""``pearl``: PEARL/MIER ``walker-rand-params`` (``configs/envs/benchmarks/``), train and test exponents ~ U(-L, L),
+40 / 10. ``mier-ood``: MIER's OOD setting (``configs/envs/ood/walker-rand-params.json``, ``task_mode="ood"``): 40
+train tasks as ``pearl``, then 20 test tasks whose every multiplier is ``|N(mu + 5 sd, sd)|`` over the train tasks'
+multipliers of that element (:meth:`~metarelabel.envs.mixins.RandParamsMixin.sample_shifted_params`)."""
+
 
 class _PlanarParams(SustainedSuccessMixin, HealthyTerminationMixin, RandParamsMixin):
     """rand_param_envs' Hopper/Walker2d: forward running under randomised dynamics.
@@ -61,10 +75,12 @@ class _PlanarParams(SustainedSuccessMixin, HealthyTerminationMixin, RandParamsMi
     default_n_train: int = 40
     default_n_test: int = 10
     nq: ClassVar[int]
+    splits: ClassVar[dict[str, dict[str, Any]]]
 
     def __init__(
         self,
         *,
+        split: str = "pearl",
         log_scale_limit: float = 3.0,
         ctrl_cost_weight: float = 1e-3,
         alive_bonus: float = 1.0,
@@ -76,6 +92,7 @@ class _PlanarParams(SustainedSuccessMixin, HealthyTerminationMixin, RandParamsMi
         """Build the family.
 
         Args:
+            split: a key of the family's ``splits`` (``pearl``; the walker also ``mier-ood``).
             log_scale_limit: ``L`` of the multipliers ``base ** U(-L, L)`` (rand_param_envs/PEARL: 3).
             ctrl_cost_weight: weight of ``||a||^2`` (1e-3).
             alive_bonus: per-step bonus (1).
@@ -83,7 +100,15 @@ class _PlanarParams(SustainedSuccessMixin, HealthyTerminationMixin, RandParamsMi
             success_speed: forward speed (m/s) above which a step counts as a success.
             success_fraction: least share of the second half's steps that must succeed for an episode to succeed.
             horizon: episode length (PEARL: 200).
+
+        Raises:
+            ValueError: on an unknown split or an invalid number.
         """
+        if split not in self.splits:
+            raise ValueError(f"unknown split {split!r} for {self.name}; allowed: {', '.join(self.splits)}")
+        self.split = split
+        self.default_n_train = self.splits[split]["n_train"]
+        self.default_n_test = self.splits[split]["n_test"]
         self.log_scale_limit = check_finite(log_scale_limit, "log_scale_limit", non_negative=True)
         self.ctrl_cost_weight = check_finite(ctrl_cost_weight, "ctrl_cost_weight", non_negative=True)
         self.alive_bonus = check_finite(alive_bonus, "alive_bonus")
@@ -105,11 +130,25 @@ class _PlanarParams(SustainedSuccessMixin, HealthyTerminationMixin, RandParamsMi
     def sample_tasks(
         self, rng: np.random.Generator, n_train: int | None = None, n_test: int | None = None
     ) -> TaskSplit:
-        """``n_train + n_test`` exponent vectors ``~ U(-L, L)`` (40 / 10 by default), train first."""
+        """Exponent vectors of the split, train drawn first, then test, from ``rng``.
+
+        ``pearl``: ``n_train + n_test`` vectors ``~ U(-L, L)`` (40 / 10 by default). ``mier-ood``: ``n_train`` (40)
+        train vectors ``~ U(-L, L)``, then ``n_test`` (20) shifted ones (:data:`WALKER2D_PARAMS_SPLITS`), so the
+        test tasks depend on the train tasks drawn; ``n_train`` must be at least 2.
+
+        Returns:
+            ``train`` ``[n_train, n_params]`` and ``test`` ``[n_test, n_params]`` float64 exponents.
+        """
         n_tr = task_count(n_train, self.default_n_train, "n_train")
         n_te = task_count(n_test, self.default_n_test, "n_test")
-        u = self.sample_params(rng, n_tr + n_te)
-        return TaskSplit(train=u[:n_tr].copy(), test=u[n_tr:].copy())
+        shift = self.splits[self.split]["test_shift"]
+        if shift is None:
+            u = self.sample_params(rng, n_tr + n_te)
+            return TaskSplit(train=u[:n_tr].copy(), test=u[n_tr:].copy())
+        if n_tr < 2:
+            raise ValueError(f"split {self.split!r} needs n_train >= 2 (the test tasks use the train std), got {n_tr}")
+        train = self.sample_params(rng, n_tr)
+        return TaskSplit(train=train, test=self.sample_shifted_params(rng, train, n_te, float(shift)))
 
     def forward_velocity(self, obs: np.ndarray, next_obs: np.ndarray) -> np.ndarray:
         """``[...]`` float64 ``(x' - x) / dt`` from the last observation entry."""
@@ -149,6 +188,7 @@ class HopperParams(_PlanarParams):
     """
 
     name: ClassVar[str] = "hopper-params"
+    splits: ClassVar[dict[str, dict[str, Any]]] = HOPPER_PARAMS_SPLITS
     xml: ClassVar[str] = "hopper.xml"
     nq: ClassVar[int] = 6
     n_params: ClassVar[int] = 16
@@ -175,9 +215,12 @@ class Walker2dParams(_PlanarParams):
     floor's).
     Observation (18-D): ``qpos[1:]`` (8), ``clip(qvel, -10, 10)`` (9), torso x. Healthy (rand_param_envs): finite,
     height ``0.8 < qpos[1] < 2`` and ``-1 < qpos[2] < 1``. See :class:`_PlanarParams` for the reward.
+    Splits: ``pearl`` (40 / 10) and MIER's out-of-distribution ``mier-ood`` (40 / 20, test dynamics about 5 train
+    standard deviations above the train mean; :data:`WALKER2D_PARAMS_SPLITS`).
     """
 
     name: ClassVar[str] = "walker2d-params"
+    splits: ClassVar[dict[str, dict[str, Any]]] = WALKER2D_PARAMS_SPLITS
     xml: ClassVar[str] = "walker2d.xml"
     nq: ClassVar[int] = 9
     n_params: ClassVar[int] = 28
@@ -409,4 +452,12 @@ class PointRobotParamsEnv(BatchedEnv):
         return self._state.copy()
 
 
-__all__ = ["HopperParams", "PointRobotParams", "PointRobotParamsEnv", "PointRobotParamsState", "Walker2dParams"]
+__all__ = [
+    "HOPPER_PARAMS_SPLITS",
+    "WALKER2D_PARAMS_SPLITS",
+    "HopperParams",
+    "PointRobotParams",
+    "PointRobotParamsEnv",
+    "PointRobotParamsState",
+    "Walker2dParams",
+]
