@@ -48,3 +48,21 @@ def test_adaptation_result_round_trips_through_json():
     assert np.allclose(back.last_return, res.last_return) and np.allclose(back.curve, res.curve)
     with pytest.raises(ValueError, match="n_nominal"):
         AdaptationResult.from_json(d["returns"], d["success"], 4)
+
+
+def test_the_readmes_refusal_examples_exit_2_with_one_line(tmp_path, capsys):
+    """The README's "Bad input" paragraph: each `--algo ...` example it gives is refused before any work."""
+    import re
+    import shlex
+
+    from metarelabel.cli import main
+
+    text = mj.README.read_text(encoding="utf-8")
+    para = text[text.index("Bad input prints one line") :].split("\n\n", 1)[0]
+    examples = re.findall(r"`(--algo [^`]+)`", para)
+    assert len(examples) == 2, examples
+    for ex in examples:
+        assert main(["train", *shlex.split(ex), "--run-dir", str(tmp_path / "run")]) == 2, ex
+        err = capsys.readouterr().err.strip().splitlines()
+        assert len(err) == 1 and err[0].startswith("metarelabel: error: "), (ex, err)
+        assert not (tmp_path / "run").exists(), ex
