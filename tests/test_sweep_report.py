@@ -7,8 +7,12 @@ import csv
 import importlib
 import json
 import os
+import re
 import shutil
 import signal
+import threading
+import time
+from collections.abc import Callable
 from pathlib import Path
 from typing import Any
 
@@ -19,6 +23,7 @@ from metarelabel.cli import main
 from metarelabel.config import ConfigError, to_dict
 from metarelabel.experiments.report import ReportError, write_report
 from metarelabel.experiments.sweep import ERROR_FILE, expand, load_spec, parse_spec, plan_sweep, run_sweep
+from metarelabel.runlock import LOCK_FILE, RunLock
 from metarelabel.train import TrainingInterrupted, train
 from tests.test_config_cli import TINY, tiny_config
 
@@ -130,6 +135,77 @@ def test_rerun_after_interruption_resumes_restarts_skips_and_reports_a_failure(g
     assert (root / "pearl" / POINTS[3] / "eval.json").stat().st_mtime == (
         (ref_root / "pearl" / POINTS[3] / "eval.json").stat().st_mtime
     )
+
+
+def when_training(run_dir: Path, act: Callable[[int], None]) -> threading.Thread:
+    """A thread that waits until a sweep worker owns ``run_dir`` (its pid in ``run.lock``), then calls ``act(pid)``."""
+
+    def watch() -> None:
+        deadline = time.monotonic() + 300
+        while time.monotonic() < deadline:
+            try:
+                pid = json.loads((run_dir / LOCK_FILE).read_text())["pid"]
+            except (OSError, ValueError, KeyError):  # not there yet, or being written
+                time.sleep(0.01)
+                continue
+            if pid != os.getpid():
+                act(pid)
+                return
+            time.sleep(0.01)
+
+    thread = threading.Thread(target=watch, daemon=True)
+    thread.start()
+    return thread
+
+
+def cited_files(summary: str) -> list[Path]:
+    return [Path(m) for m in re.findall(r"\(traceback: (.*?)\)$", summary, flags=re.M)]
+
+
+def test_a_killed_worker_fails_its_point_only(tmp_path, capsys):
+    """kill -9 of one worker of a 2-worker sweep fails that point only (with the signal): the other point finishes,
+    a point whose directory another process holds fails without writing into it, the summary cites no error.txt
+    that does not exist, and a rerun finishes what failed."""
+    root = tmp_path / "runs"
+    spec = write_spec(tmp_path / "spec.toml", root, axes={}, seeds=(0, 1, 2))
+    victim, healthy, busy = (root / "pearl" / f"s{s}" for s in (0, 1, 2))
+    busy.mkdir(parents=True)
+    killed: list[int] = []
+    with RunLock.acquire(busy):  # this process owns s2's directory
+        watcher = when_training(victim, lambda pid: (os.kill(pid, signal.SIGKILL), killed.append(pid)))
+        assert main(["sweep", str(spec), "--workers", "2"]) == 1
+        watcher.join(timeout=5)
+    out = capsys.readouterr().out
+    summary = out[out.index(f"sweep {root}:") :]
+    assert killed, "the worker of s0 was never seen"
+    assert "3 points: 1 done, 0 skipped, 0 resumed, 2 failed" in summary, out
+    assert f"FAILED pearl s0: worker process {killed[0]} died (killed by SIGKILL)" in summary
+    assert f"FAILED pearl s2: RunDirBusy: run directory {busy} is in use by pid {os.getpid()}" in summary
+    assert "FAILED pearl s1" not in summary
+    assert (healthy / "eval.json").is_file() and len(rows(healthy)) == 3
+    assert all(f.is_file() for f in cited_files(summary)), summary
+    assert not (busy / ERROR_FILE).exists() and sorted(p.name for p in busy.iterdir()) == [LOCK_FILE]
+    # the rerun trains the two failed points and skips the finished one
+    assert main(["sweep", str(spec), "--workers", "2"]) == 0
+    out = capsys.readouterr().out
+    assert re.search(r"3 points: [12] done, 1 skipped, [01] resumed, 0 failed", out), out
+    for d in (victim, busy):
+        assert (d / "eval.json").is_file() and len(rows(d)) == 3
+
+
+def test_sigint_stops_a_local_sweep_with_its_running_point_checkpointed(tmp_path):
+    """SIGINT to the sweep reaches its running worker; points not started stay untouched; status 130."""
+    root = tmp_path / "runs"
+    spec = load_spec(write_spec(tmp_path / "spec.toml", root, axes={}, seeds=(0, 1)))
+    when_training(root / "pearl" / "s0", lambda pid: os.kill(os.getpid(), signal.SIGINT))
+    handler = signal.getsignal(signal.SIGINT)
+    lines: list[str] = []
+    summary = run_sweep(spec, workers=1, log=lines.append)
+    assert summary.exit_code == 130 and summary.counts()["not started"] == 1, summary.format()
+    assert [o.status for o in summary.outcomes] == ["interrupted", "not started"], summary.format()
+    assert "interrupted: run the same command again to resume" in summary.format()
+    assert not (root / "pearl" / "s1").exists()
+    assert signal.getsignal(signal.SIGINT) is handler  # the sweep's own handler is gone
 
 
 def test_whole_spec_is_validated_before_anything_runs(tmp_path, capsys):

@@ -3,13 +3,19 @@
 Every command that fails on bad input prints one line ``metarelabel: error: ...`` and exits with status 2. A fault of
 the environment (a full disk, a read-only directory, memory exhausted) is one line too, with status 3; a stopped
 run (SIGINT, SIGTERM) exits with 128 + the signal, and the NaN guard with 1 (``docs/reliability.md``).
+
+Output paths (``eval --json``, ``plot -o``, ``report -o``) are checked before any work: a path that cannot mean a
+file (or, for ``report``, a directory) is status 2, a place where no file can be created (read-only, no permission)
+status 3; the files are then written atomically, so a write that still fails (a full disk) leaves none half-written.
 """
 
 from __future__ import annotations
 
 import argparse
 import json
+import os
 import sys
+import tempfile
 import time
 from dataclasses import replace
 from pathlib import Path
@@ -25,9 +31,9 @@ def _one_line(msg: str) -> str:
     return "".join(c if c.isprintable() else repr(c)[1:-1] for c in msg)
 
 
-def _fail(msg: str) -> int:
+def _fail(msg: str, status: int = 2) -> int:
     print(f"metarelabel: error: {_one_line(msg)}", file=sys.stderr)
-    return 2
+    return status
 
 
 MAIN_JOB: tuple[str, str, dict[str, str]] = ("point-robot-far", "htr-ec", {"relabel.k": "0.3"})
@@ -157,14 +163,88 @@ def cmd_train(args: argparse.Namespace) -> int:
     return 0
 
 
-def _output_file(flag: str, value: str) -> Path:
-    """An output file path that can be written: not a directory, in an existing directory (else ConfigError)."""
+def _output_path(flag: str, value: str) -> Path:
+    """``value`` as a Path, or ConfigError when no file system could take it (empty, a NUL, a component too long)."""
     path = Path(value)
-    if not value or path.is_dir():
-        raise ConfigError(f"{flag} {value!r}: must name a file, not a directory")
-    if not path.parent.is_dir():
-        raise ConfigError(f"{flag} {value}: directory {path.parent} does not exist")
+    if not value.strip() or "\0" in value or any(len(os.fsencode(part)) > 255 for part in path.parts):
+        raise ConfigError(f"{flag} {value[:80]!r}: not a usable path (empty, a NUL byte or a component too long)")
     return path
+
+
+def _check_writable(flag: str, value: str, directory: Path, name: str) -> None:
+    """Create and remove at once a temporary file in ``directory`` named as the atomic write of ``name`` will name
+    its own (:mod:`metarelabel.io`): what fails here would fail that write.
+
+    Raises:
+        EnvironmentFault: no file can be created there (a read-only file system, a permission, no inode left);
+            exit status 3.
+    """
+    from metarelabel.rundir import EnvironmentFault
+
+    try:
+        fd, tmp = tempfile.mkstemp(prefix=f".{name}.", suffix=".tmp", dir=directory)
+    except OSError as e:
+        why = e.strerror or str(e)
+        raise EnvironmentFault(f"{flag} {value}: cannot write into {directory} ({why}); nothing was run") from e
+    os.close(fd)
+    os.unlink(tmp)
+
+
+def _output_file(flag: str, value: str, suffixes: tuple[str, ...] = ()) -> Path:
+    """An output file that can be written, checked before any work: not a directory and not a device, with one of
+    ``suffixes`` (when given), in an existing directory (else ConfigError, exit 2) where a file can be created (else
+    EnvironmentFault, exit 3)."""
+    from metarelabel.rundir import EnvironmentFault
+
+    path = _output_path(flag, value)
+    try:
+        if path.is_dir():
+            raise ConfigError(f"{flag} {value!r}: must name a file, not a directory")
+        if path.exists() and not path.is_file():
+            raise ConfigError(f"{flag} {value}: not a regular file (a device, a pipe); name a file to write")
+        if suffixes and path.suffix.lower() not in suffixes:
+            raise ConfigError(f"{flag} {path}: name the image with one of {', '.join(suffixes)}")
+        if not path.parent.is_dir():
+            raise ConfigError(f"{flag} {value}: directory {path.parent} does not exist")
+    except OSError as e:  # a directory on the way that this user may not search
+        raise EnvironmentFault(f"{flag} {value}: cannot be checked ({e.strerror or e}); nothing was run") from e
+    _check_writable(flag, value, path.parent, path.name)
+    return path
+
+
+def _output_dir(flag: str, value: str, names: list[str]) -> Path:
+    """An output directory (created later, when the work is done) into which ``names`` can be written, checked
+    before any work: a directory or a path whose nearest existing ancestor is one, with no ``names`` entry that is
+    not a regular file (else ConfigError, exit 2), where a file can be created (else EnvironmentFault, exit 3)."""
+    from metarelabel.rundir import EnvironmentFault
+
+    try:
+        path = _output_path(flag, value)
+    except ConfigError:
+        raise ConfigError(f"{flag} {value[:80]!r}: must name a directory (created if missing)") from None
+    try:
+        if path.exists():
+            if not path.is_dir():
+                raise ConfigError(f"{flag} {value!r}: must name a directory (created if missing)")
+            for name in names:
+                if (path / name).exists() and not (path / name).is_file():
+                    raise ConfigError(f"{flag} {value}: {path / name} is in the way (not a regular file)")
+            where, probe = path, names[0]
+        else:
+            where = next(a for a in path.absolute().parents if a.exists())  # "/" exists
+            if not where.is_dir():
+                raise ConfigError(f"{flag} {value}: cannot be created, {where} is not a directory")
+            probe = path.name
+    except OSError as e:  # a directory on the way that this user may not search
+        raise EnvironmentFault(f"{flag} {value}: cannot be checked ({e.strerror or e}); nothing was run") from e
+    _check_writable(flag, value, where, probe)
+    return path
+
+
+def _write_fault(e: OSError, what: str) -> str:
+    """The one line of a write that failed after the work (a full disk): what was not written, nothing half-written."""
+    where = f" ({e.filename})" if e.filename else ""
+    return f"{e.strerror or e}{where}; {what} (no partial file is left)"
 
 
 def cmd_eval(args: argparse.Namespace) -> int:
@@ -173,6 +253,7 @@ def cmd_eval(args: argparse.Namespace) -> int:
     from metarelabel.config.validate import validate
     from metarelabel.evaluate import summarize
     from metarelabel.io import atomic_write_json
+    from metarelabel.rundir import EnvironmentFault
     from metarelabel.train import eval_json, format_eval_table
 
     try:
@@ -195,6 +276,8 @@ def cmd_eval(args: argparse.Namespace) -> int:
         validate(replace(run.config, eval=protocol))  # sizes that overflow or cannot fit in memory
     except (ConfigError, CheckpointError) as e:
         return _fail(str(e))
+    except EnvironmentFault as e:
+        return _fail(str(e), 3)
     results = run.evaluate(
         num_evals=protocol.num_evals,
         seed=args.seed,
@@ -206,7 +289,10 @@ def cmd_eval(args: argparse.Namespace) -> int:
     print(f"Evaluation of {args.run} ({run.config.reward.eval} return):")
     print(format_eval_table(results))
     if out is not None:
-        atomic_write_json(out, eval_json(results, summary, replace(run.config, eval=protocol)))
+        try:
+            atomic_write_json(out, eval_json(results, summary, replace(run.config, eval=protocol)))
+        except OSError as e:
+            return _fail(_write_fault(e, f"--json {out} not written; the results are printed above"), 3)
     return 0
 
 
@@ -215,14 +301,18 @@ PLOT_SUFFIXES = (".png", ".pdf", ".svg", ".jpg")
 
 def cmd_plot(args: argparse.Namespace) -> int:
     from metarelabel.experiments.plot import plot_runs
+    from metarelabel.rundir import EnvironmentFault
 
     try:
-        out = _output_file("-o", args.output)
-        if out.suffix.lower() not in PLOT_SUFFIXES:
-            raise ConfigError(f"-o {out}: name the image with one of {', '.join(PLOT_SUFFIXES)}")
+        out = _output_path("-o", args.output)
+        out = _output_file("-o", args.output, PLOT_SUFFIXES)
         plot_runs([Path(r) for r in args.runs], out, x=args.x, y=args.y, title=args.title)
-    except ValueError as e:
+    except ValueError as e:  # ConfigError included
         return _fail(str(e))
+    except EnvironmentFault as e:
+        return _fail(str(e), 3)
+    except OSError as e:
+        return _fail(_write_fault(e, f"-o {out} not written"), 3)
     print(f"wrote {out}")
     return 0
 
@@ -327,15 +417,19 @@ def cmd_sweep(args: argparse.Namespace) -> int:
 
 
 def cmd_report(args: argparse.Namespace) -> int:
-    from metarelabel.experiments.report import ReportError, write_report
+    from metarelabel.experiments.report import ReportError, output_names, write_report
+    from metarelabel.rundir import EnvironmentFault
 
     group_by = [k.strip() for k in args.group_by.split(",") if k.strip()] if args.group_by is not None else None
     try:
-        if not args.output.strip() or (Path(args.output).exists() and not Path(args.output).is_dir()):
-            raise ReportError(f"-o {args.output!r}: must name a directory (created if missing)")
-        res = write_report([Path(r) for r in args.runs], Path(args.output), group_by=group_by, profiles=args.profiles)
-    except (ReportError, ValueError) as e:  # ValueError: a run whose progress.csv lacks a plotted column
+        out = _output_dir("-o", args.output, output_names(figures=True, profiles=args.profiles))
+        res = write_report([Path(r) for r in args.runs], out, group_by=group_by, profiles=args.profiles)
+    except (ReportError, ValueError) as e:  # ValueError: ConfigError, a progress.csv that lacks a plotted column
         return _fail(str(e))
+    except EnvironmentFault as e:
+        return _fail(str(e), 3)
+    except OSError as e:
+        return _fail(_write_fault(e, f"the report in {args.output} was not completely written"), 3)
     print(res.markdown.split("\n## Runs")[0].rstrip())
     print("\nwrote " + ", ".join(str(f) for f in res.files))
     return 0

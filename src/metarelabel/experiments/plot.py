@@ -6,6 +6,7 @@ the process-wide backend are left untouched.
 
 from __future__ import annotations
 
+import io
 import json
 import textwrap
 from collections.abc import Callable, Mapping, Sequence
@@ -22,7 +23,7 @@ from metarelabel.logger import PROGRESS_FILE, read_progress
 if TYPE_CHECKING:
     from matplotlib.figure import Figure
 
-__all__ = ["distinguishing_labels", "plot_runs"]
+__all__ = ["distinguishing_labels", "plot_runs", "save_figure"]
 
 LEGEND_WIDTH = 90
 """Legend labels are wrapped at this many characters (the legend spans the figure's width below the axes)."""
@@ -49,6 +50,22 @@ def distinguishing_labels(configs: Sequence[Mapping[str, Any]]) -> list[str]:
         chosen.append(max(rest, key=lambda k: (n_distinct([*chosen, k]), -rest.index(k))))
     names = short_keys(chosen)
     return [", ".join(f"{names[k]}={format_value(c.get(k, MISSING))}" for k in chosen) for c in configs]
+
+
+def save_figure(fig: Figure, path: Path, dpi: int = 150) -> None:
+    """Render ``fig`` in memory, in the format its suffix names (png without one), and write it atomically
+    (:func:`metarelabel.io.atomic_write_bytes`): a failed write (a full disk) leaves the previous file, or none, and
+    never half an image.
+
+    Raises:
+        ValueError: the suffix names no format matplotlib writes.
+        OSError: the write failed; nothing was left at ``path``.
+    """
+    from metarelabel.io import atomic_write_bytes
+
+    buf = io.BytesIO()
+    fig.savefig(buf, format=path.suffix.lstrip(".").lower() or None, dpi=dpi)
+    atomic_write_bytes(path, buf.getvalue())
 
 
 # ---------------------------------------------------------------------------------------------------- runs
@@ -214,5 +231,5 @@ def plot_runs(
     fig.legend(loc="outside lower center", fontsize="small", frameon=False)
     out = Path(out)
     out.parent.mkdir(parents=True, exist_ok=True)
-    fig.savefig(out, dpi=150)
+    save_figure(fig, out)
     return fig

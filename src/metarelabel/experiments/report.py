@@ -39,6 +39,7 @@ __all__ = [
     "find_runs",
     "group_runs",
     "load_record",
+    "output_names",
     "write_report",
 ]
 
@@ -310,7 +311,9 @@ def _profile_figure(groups: Sequence[Group], short: str, title: str, path: Path,
     ax.set_title(f"performance profile: {title} ({CI_LEVEL:.0%} stratified-bootstrap bands)")
     ax.grid(True, alpha=0.3)
     fig.legend(loc="outside lower center", fontsize="small", frameon=False)
-    fig.savefig(path, dpi=150)
+    from metarelabel.experiments.plot import save_figure
+
+    save_figure(fig, path)
 
 
 # --------------------------------------------------------------------------------------------------- writing
@@ -389,6 +392,17 @@ def _csv(groups: Sequence[Group], label_keys: Sequence[str]) -> str:
     return buf.getvalue()
 
 
+def output_names(figures: bool = True, profiles: bool = False) -> list[str]:
+    """The files :func:`write_report` writes into its output directory (``report.md`` first), so that a caller can
+    check the place before the work (``metarelabel report`` does)."""
+    names = ["report.md", "report.csv"]
+    if figures:
+        names += [f"curve_test_{short}.png" for short, _, _ in METRICS]
+    if profiles:
+        names += [f"profile_test_{short}.png" for short, _, _ in METRICS]
+    return names
+
+
 @dataclass(frozen=True)
 class ReportResult:
     """What :func:`write_report` wrote, and the groups it found."""
@@ -406,7 +420,8 @@ def write_report(
     figures: bool = True,
     profiles: bool = False,
 ) -> ReportResult:
-    """Group ``runs`` and write ``report.md``, ``report.csv`` and the learning curves into ``outdir``.
+    """Group ``runs`` and write ``report.md``, ``report.csv`` and the learning curves into ``outdir``
+    (:func:`output_names`), each file atomically.
 
     Args:
         runs: run directories, or directories searched recursively for them (e.g. a sweep's root).

@@ -10,8 +10,9 @@ skips finished points, resumes points that have a checkpoint and starts the othe
 is continued by running the same command again. A point that fails is reported with its error (the traceback goes
 to ``<run_dir>/error.txt``) and does not stop the others.
 
-Backends: ``local`` runs the points in a pool of worker processes (``concurrent.futures`` with the ``spawn``
-context, no extra dependency); ``ray`` runs them as Ray Tune trials on an existing cluster or a local Ray instance
+Backends: ``local`` runs each point in a process of its own (``multiprocessing`` with the ``spawn`` context, at
+most ``--workers`` at once, no extra dependency), so a worker that dies (``kill -9``, the OOM killer) fails its
+point only; ``ray`` runs them as Ray Tune trials on an existing cluster or a local Ray instance
 (needs the ``ray`` extra; Ray is imported only by that backend).
 """
 
@@ -27,10 +28,11 @@ import threading
 import time
 import tomllib
 import traceback
+from collections import deque
 from collections.abc import Callable, Mapping, Sequence
-from concurrent.futures import Future, ProcessPoolExecutor, as_completed
-from concurrent.futures.process import BrokenProcessPool
 from dataclasses import dataclass, field, replace
+from multiprocessing.connection import Connection, wait
+from multiprocessing.process import BaseProcess
 from pathlib import Path
 from typing import Any, Literal
 
@@ -436,6 +438,8 @@ class PointOutcome:
     seconds: float = 0.0
     final: dict[str, float] = field(default_factory=dict)
     """Final test return and success (when the point finished)."""
+    traceback: Path | None = None
+    """The ``error.txt`` this attempt wrote (None when it wrote none: a directory in use, a worker that died)."""
 
 
 @dataclass
@@ -468,7 +472,9 @@ class SweepSummary:
         shown = ", ".join(f"{c[s]} {s}" for s in STATUSES if c[s] or s in ("done", "skipped", "resumed", "failed"))
         lines = [f"sweep {self.root}: {len(self.outcomes)} points: {shown} ({self.seconds:.1f} s)"]
         for o in self.failed:
-            lines.append(f"  FAILED {o.point.label}: {o.error} (traceback: {o.point.run_dir / ERROR_FILE})")
+            # cite only a traceback this attempt wrote and that is there (not a stale one of an earlier attempt)
+            tb = f" (traceback: {o.traceback})" if o.traceback is not None and o.traceback.is_file() else ""
+            lines.append(f"  FAILED {o.point.label}: {o.error}{tb}")
         if c["interrupted"] or c["not started"]:
             lines.append("  interrupted: run the same command again to resume")
         return "\n".join(lines)
@@ -492,8 +498,9 @@ def execute_point(task: Mapping[str, Any]) -> dict[str, Any]:
             directory; ``resume`` = continue from ``checkpoints/last.pt``) and ``config``.
 
     Returns:
-        ``{"status", "error", "seconds", "final"}``; status is ``done``, ``resumed``, ``failed`` (the traceback is
-        written to ``<run_dir>/error.txt``) or ``interrupted`` (SIGINT/SIGTERM; a checkpoint was written).
+        ``{"status", "error", "seconds", "final", "traceback"}``; status is ``done``, ``resumed``, ``failed`` (the
+        traceback is written to ``<run_dir>/error.txt``, whose path is ``traceback``; None when nothing was written,
+        as for a directory in use by another process) or ``interrupted`` (SIGINT/SIGTERM; a checkpoint was written).
     """
     return execute_points([task])[0]
 
@@ -507,7 +514,9 @@ def execute_points(tasks: Sequence[Mapping[str, Any]]) -> list[dict[str, Any]]:
     dirs = [Path(t["run_dir"]) for t in tasks]
     t0 = time.perf_counter()
     resume = tasks[0]["action"] == "resume"
-    outs: list[dict[str, Any]] = [{"status": "failed", "error": None, "seconds": 0.0, "final": {}} for _ in tasks]
+    outs: list[dict[str, Any]] = [
+        {"status": "failed", "error": None, "seconds": 0.0, "final": {}, "traceback": None} for _ in tasks
+    ]
     try:
         if len(tasks) > 1:
             cfgs = None if resume else [from_dict(t["config"]) for t in tasks]
@@ -536,6 +545,7 @@ def execute_points(tasks: Sequence[Mapping[str, Any]]) -> list[dict[str, Any]]:
 
                 d.mkdir(parents=True, exist_ok=True)
                 atomic_write_text(d / ERROR_FILE, f"{t.get('label', d)}{group}\n\n{tb}")
+                out["traceback"] = str(d / ERROR_FILE)
             except OSError:
                 pass
     for out in outs:
@@ -564,13 +574,31 @@ def seed_groups(todo: Sequence[tuple[SweepPoint, Action]], batch: bool) -> list[
     return units
 
 
-def _init_worker() -> None:
-    """Idle workers ignore SIGINT; a training worker handles it itself (checkpoint, then stop)."""
-    signal.signal(signal.SIGINT, signal.SIG_IGN)
+def _point_process(conn: Connection, tasks: list[dict[str, Any]]) -> None:
+    """The body of a point's worker process: train ``tasks`` (one point, or the seeds of one with seed batching)
+    and send their results to the sweep through ``conn``. SIGINT keeps Python's default until ``train`` installs its
+    own handler (checkpoint, then stop), so a Ctrl-C during start-up ends the process as a clean ``interrupted``."""
+    try:
+        results = execute_points(tasks)
+    except KeyboardInterrupt:
+        results = [
+            {"status": "interrupted", "error": "interrupted during start-up", "seconds": 0.0, "final": {}}
+            for _ in tasks
+        ]
+    conn.send(results)
+    conn.close()
 
 
 def _outcome(point: SweepPoint, res: Mapping[str, Any]) -> PointOutcome:
-    return PointOutcome(point, res["status"], res.get("error"), float(res.get("seconds", 0.0)), dict(res["final"]))
+    tb = res.get("traceback")
+    return PointOutcome(
+        point,
+        res["status"],
+        res.get("error"),
+        float(res.get("seconds", 0.0)),
+        dict(res["final"]),
+        Path(tb) if tb else None,
+    )
 
 
 def _describe(o: PointOutcome) -> str:
@@ -584,62 +612,119 @@ def _describe(o: PointOutcome) -> str:
     return f"{o.status:<11} {o.point.label} ({o.seconds:.1f} s{metrics}){err}"
 
 
+@dataclass
+class _Worker:
+    """A running point's process and the read end of the pipe its results come back through."""
+
+    process: BaseProcess
+    conn: Connection
+    points: list[SweepPoint]
+    started: float
+    results: list[dict[str, Any]] | None = None
+    eof: bool = False
+
+    def poll(self, ready: Sequence[object]) -> bool:
+        """Take what ``ready`` (from :func:`multiprocessing.connection.wait`) says about this worker; True once the
+        process has ended and its results (if it sent any) are in."""
+        exited = self.process.sentinel in ready
+        if self.results is None and not self.eof and (self.conn in ready or exited):
+            try:
+                if self.conn in ready or self.conn.poll():
+                    self.results = self.conn.recv()
+            except (EOFError, OSError):  # the process ended without sending: it died
+                self.eof = True
+        if not (exited or self.eof or self.results is not None):
+            return False
+        self.process.join()  # it has sent its results (or died): it is ending
+        self.conn.close()
+        return True
+
+    def death(self) -> str:
+        code = self.process.exitcode
+        if code is not None and code < 0:
+            try:
+                how = f"killed by {signal.Signals(-code).name}"
+            except ValueError:
+                how = f"killed by signal {-code}"
+        else:
+            how = f"exited with status {code} without a result"
+        return f"worker process {self.process.pid} died ({how}); rerun the sweep to resume the point"
+
+    def outcomes(self, stopping: bool) -> list[PointOutcome]:
+        if self.results is not None:
+            return [_outcome(p, r) for p, r in zip(self.points, self.results, strict=True)]
+        # died without a result: during a stop that is an interruption (e.g. SIGTERM to the process group)
+        status: Status = "interrupted" if stopping else "failed"
+        seconds = time.perf_counter() - self.started
+        return [PointOutcome(p, status, self.death(), seconds) for p in self.points]
+
+
 def _run_local(
     todo: Sequence[tuple[SweepPoint, Action]],
     workers: int,
     log: Callable[[str], None],
     seed_batch: bool = False,
 ) -> list[PointOutcome]:
-    """Run ``todo`` in a pool of ``workers`` processes (the seeds of a point together with ``seed_batch``,
-    :func:`seed_groups`). SIGINT (and SIGTERM, as a batch scheduler sends it) stops the sweep: running points
-    write a checkpoint and stop, points not started stay untouched."""
+    """Run ``todo`` with at most ``workers`` points at once, each in a fresh ``spawn`` process of its own (the seeds
+    of a point together with ``seed_batch``, :func:`seed_groups`).
+
+    A process per point rather than a pool: a pool that loses a worker (``kill -9``, the OOM killer) is broken and
+    fails every point it holds (``BrokenProcessPool``), healthy ones included, while a process of its own takes
+    only its point with it, which is reported ``failed`` with the signal and resumed by the next rerun. The cost is
+    one interpreter start (imports) per point, seconds against a run's minutes.
+
+    SIGINT (and SIGTERM, as a batch scheduler sends it) stops the sweep: running points get SIGINT, write a
+    checkpoint and stop; points not started stay untouched."""
     outcomes: list[PointOutcome] = []
     ctx = multiprocessing.get_context("spawn")
-    ex = ProcessPoolExecutor(max_workers=workers, mp_context=ctx, initializer=_init_worker)
-    futures: dict[Future[list[dict[str, Any]]], list[SweepPoint]] = {}
-    old_term = None
+    pending = deque(seed_groups(todo, seed_batch))
+    running: list[_Worker] = []
+    stop: list[int] = []  # the signals received; the handlers only record them (no exception mid-bookkeeping)
+    old: dict[signal.Signals, Any] = {}
     if threading.current_thread() is threading.main_thread():
+        for sig in (signal.SIGINT, signal.SIGTERM):
+            old[sig] = signal.signal(sig, lambda signum, frame: stop.append(signum))
 
-        def on_term(signum: int, frame: Any) -> None:
-            raise KeyboardInterrupt
+    def start(unit: list[tuple[SweepPoint, Action]]) -> None:
+        recv, send = ctx.Pipe(duplex=False)
+        proc = ctx.Process(
+            target=_point_process, args=(send, [_task(p, a) for p, a in unit]), name=f"sweep {unit[0][0].label}"
+        )
+        proc.start()
+        send.close()  # the child holds the write end now: its death closes the pipe
+        running.append(_Worker(proc, recv, [p for p, _ in unit], time.perf_counter()))
 
-        old_term = signal.signal(signal.SIGTERM, on_term)
-    try:
-        for unit in seed_groups(todo, seed_batch):
-            fut = ex.submit(execute_points, [_task(p, a) for p, a in unit])
-            futures[fut] = [p for p, _ in unit]
-        try:
-            for fut in as_completed(futures):
-                points = futures[fut]
-                try:
-                    done = [_outcome(p, r) for p, r in zip(points, fut.result(), strict=True)]
-                except BrokenProcessPool as e:
-                    done = [PointOutcome(p, "failed", f"worker process died ({e})") for p in points]
-                for o in done:
+    def reap(stopping: bool) -> None:
+        # a timeout, so that a recorded signal is acted on promptly
+        ready = wait([w.conn for w in running] + [w.process.sentinel for w in running], timeout=0.2)
+        for w in list(running):
+            if w.poll(ready):
+                running.remove(w)
+                for o in w.outcomes(stopping):
                     outcomes.append(o)
                     log(f"[{len(outcomes)}/{len(todo)}] {_describe(o)}")
-        except KeyboardInterrupt:
+
+    try:
+        while (pending or running) and not stop:
+            while pending and len(running) < workers and not stop:
+                start(pending.popleft())
+            reap(stopping=False)
+        if stop:
             log("interrupted: running points write a checkpoint and stop")
-            for fut in futures:
-                fut.cancel()
-            for child in multiprocessing.active_children():  # workers in train() checkpoint and stop
-                if child.pid is not None:
-                    os.kill(child.pid, signal.SIGINT)
-            done_points = {o.point.run_dir for o in outcomes}
-            for fut, points in futures.items():
-                if all(p.run_dir in done_points for p in points):
-                    continue
-                if fut.cancelled():
-                    outcomes.extend(PointOutcome(p, "not started") for p in points)
-                    continue
-                try:
-                    outcomes.extend(_outcome(p, r) for p, r in zip(points, fut.result(), strict=True))
-                except (BrokenProcessPool, KeyboardInterrupt) as e:
-                    outcomes.extend(PointOutcome(p, "interrupted", repr(e)) for p in points)
+            outcomes.extend(PointOutcome(p, "not started") for unit in pending for p, _ in unit)
+            pending.clear()
+            for w in running:  # a point in train() checkpoints and stops
+                if w.process.pid is not None and w.process.exitcode is None:
+                    os.kill(w.process.pid, signal.SIGINT)
+            while running:
+                reap(stopping=True)
     finally:
-        ex.shutdown(wait=True, cancel_futures=True)
-        if old_term is not None:
-            signal.signal(signal.SIGTERM, old_term)
+        for w in running:  # only after an error of the sweep itself: stop the points as an interrupt would
+            if w.process.pid is not None and w.process.exitcode is None:
+                os.kill(w.process.pid, signal.SIGINT)
+            w.process.join()
+        for sig, handler in old.items():
+            signal.signal(sig, handler)
     return outcomes
 
 
@@ -650,7 +735,13 @@ def _ray_trainable(config: dict[str, Any], tasks: Mapping[str, Mapping[str, Any]
 
     res = execute_point(tasks[config["point"]])
     tune.report(
-        {"status": res["status"], "error": res["error"] or "", "seconds": res["seconds"], **res["final"]},
+        {
+            "status": res["status"],
+            "error": res["error"] or "",
+            "seconds": res["seconds"],
+            "traceback": res.get("traceback") or "",
+            **res["final"],
+        },
     )
 
 
@@ -704,7 +795,10 @@ def _run_ray(
                 o = PointOutcome(point, "failed", f"ray trial failed: {first}")
             else:
                 final = {k: float(m[k]) for k in FINAL_KEYS if k in m}
-                o = PointOutcome(point, m["status"], m["error"] or None, float(m["seconds"]), final)
+                tb = m.get("traceback") or None
+                o = PointOutcome(
+                    point, m["status"], m["error"] or None, float(m["seconds"]), final, Path(tb) if tb else None
+                )
             outcomes.append(o)
             log(f"[{len(outcomes)}/{len(tasks)}] {_describe(o)}")
         return outcomes
