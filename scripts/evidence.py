@@ -171,10 +171,14 @@ def load_spec(page_dir: Path | str) -> Spec:
 
 
 def _run_dirs(root: Path) -> list[tuple[int, Path]]:
-    from metarelabel.experiments.report import find_runs
+    from metarelabel.experiments.report import ReportError, find_runs
 
+    try:
+        found = find_runs([root])
+    except ReportError as e:
+        raise EvidenceError(f"{e} (run the page's command first)") from e
     out = []
-    for d in find_runs([root]):
+    for d in found:
         seed = json.loads((d / "config.json").read_text())["seed"]
         out.append((int(seed), d))
     seeds = [s for s, _ in out]
@@ -206,8 +210,20 @@ def collect(spec: Spec) -> None:
     from metarelabel.experiments.bench import machine
 
     columns = [*BASE_COLUMNS, *dict.fromkeys(m.progress for m in spec.metrics)]
-    staged = spec.path / "data.tmp"
+    staged = spec.path / "data.tmp"  # the committed data is replaced only once every run is summarised
     shutil.rmtree(staged, ignore_errors=True)
+    try:
+        _collect_into(spec, staged, columns)
+    except BaseException:
+        shutil.rmtree(staged, ignore_errors=True)
+        raise
+    m = machine()
+    atomic_write_json(staged / "machine.json", {k: m[k] for k in ("python", "torch", "platform", "cpu_capabilities")})
+    shutil.rmtree(spec.data, ignore_errors=True)
+    staged.rename(spec.data)
+
+
+def _collect_into(spec: Spec, staged: Path, columns: list[str]) -> None:
     for g in spec.groups:
         runs = _run_dirs(ROOT / g.runs)
         for seed, d in runs:
@@ -226,10 +242,6 @@ def collect(spec: Spec) -> None:
             atomic_write_text(out / "progress.csv", "\n".join(lines) + "\n")
             atomic_write_json(out / "reeval.json", reevaluate(d, spec.num_evals))
             print(f"{g.key} s{seed}: {d}")
-    m = machine()
-    atomic_write_json(staged / "machine.json", {k: m[k] for k in ("python", "torch", "platform", "cpu_capabilities")})
-    shutil.rmtree(spec.data, ignore_errors=True)
-    staged.rename(spec.data)
 
 
 # ---------------------------------------------------------------------------------------------------- render
@@ -339,9 +351,7 @@ def render(spec: Spec, figures: bool = True) -> str:
         "seeds with 95% stratified-bootstrap CIs (rliable, 2000 replications).",
         "",
     ]
-    scores = {
-        g.key: {m.key: np.array([r.score(m) for r in data[g.key]]) for m in spec.metrics} for g in spec.groups
-    }
+    scores = {g.key: {m.key: np.array([r.score(m) for r in data[g.key]]) for m in spec.metrics} for g in spec.groups}
     head = "| method | seeds | " + " | ".join(f"{m.title}: IQM [95% CI] | mean [95% CI]" for m in spec.metrics) + " |"
     lines += [head, "|---|---:|" + "---:|---:|" * len(spec.metrics)]
     for g in spec.groups:

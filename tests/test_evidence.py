@@ -165,3 +165,15 @@ def test_a_window_metric_is_the_mean_of_the_runs_own_evaluations_in_that_share_o
     (page / "page.toml").write_text(spec.replace("window = [0.0, 0.25]", "window = [0.5, 0.25]"))
     with pytest.raises(ev.EvidenceError, match=r"window must be \[a, b\] with 0 <= a < b <= 1"):
         ev.load_spec(page)
+
+
+def test_collect_without_runs_is_one_line_and_keeps_the_committed_data(tmp_path, capsys):
+    page = tmp_path / "p"
+    page.mkdir()
+    (page / "page.toml").write_text(SPEC.format(runs_a=tmp_path / "none", runs_b=tmp_path / "none"))
+    _fabricate(page, "a", [0.1] * 5)
+    before = sorted(p.relative_to(page) for p in page.rglob("*"))
+    assert ev.main(["collect", str(page)]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and "no such directory" in err[0] and "run the page's command first" in err[0]
+    assert sorted(p.relative_to(page) for p in page.rglob("*")) == before  # nothing staged left, nothing replaced
