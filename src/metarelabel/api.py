@@ -28,8 +28,8 @@ import torch
 
 from metarelabel.agents.base import Agent
 from metarelabel.algorithms import get_algorithm
-from metarelabel.checkpoint import CheckpointError, read_checkpoint
-from metarelabel.collect import RolloutRng
+from metarelabel.checkpoint import CheckpointError, check_state, read_checkpoint
+from metarelabel.collect import NonFiniteError, NonFiniteRollout, RolloutRng
 from metarelabel.config.presets import from_dict
 from metarelabel.config.schema import ConfigError, EvalConfig, RunConfig
 from metarelabel.config.validate import validate
@@ -37,6 +37,7 @@ from metarelabel.data.types import TorchTransitions, Transitions
 from metarelabel.envs.base import TaskFamily, TaskSplit
 from metarelabel.envs.registry import make_family
 from metarelabel.evaluate import AdaptationResult, evaluate_train_test
+from metarelabel.rundir import NotPlainFile, plain_file_problem, read_plain_file
 from metarelabel.utils import resolve_device
 
 
@@ -88,30 +89,50 @@ class Run:
         Arguments left None keep the run's protocol (``config.eval``); the others replace it, e.g. to evaluate a
         ``fast`` run under the paper's protocol (``num_steps_per_eval=400, num_exp_traj_eval=5``), or with sampled
         actions (``deterministic=False``).
+
+        Raises:
+            NonFiniteError: an action, observation or reward became NaN or infinite (a diverged agent); one line.
         """
         e = self.eval_config(num_evals, n_train_tasks, num_steps_per_eval, num_exp_traj_eval, deterministic)
         rng = np.random.default_rng(seed)
         gen = torch.Generator(device=self.agent.device)
         gen.manual_seed(seed)
-        return evaluate_train_test(
-            self.family,
-            self.family.make_env,
-            self.agent,
-            self.split,
-            e,
-            self.config.reward.context,
-            self.config.reward.eval,
-            RolloutRng(rng, gen),
-        )
+        try:
+            return evaluate_train_test(
+                self.family,
+                self.family.make_env,
+                self.agent,
+                self.split,
+                e,
+                self.config.reward.context,
+                self.config.reward.eval,
+                RolloutRng(rng, gen),
+            )
+        except NonFiniteRollout as err:
+            raise NonFiniteError(
+                f"non-finite {err.what} in the evaluation of {self.run_dir} (the agent has diverged: "
+                f"{self._non_finite_weights() or 'its weights are finite, its outputs are not'})"
+            ) from err
+
+    def _non_finite_weights(self) -> str | None:
+        for name, p in self.agent.named_parameters():
+            if not torch.isfinite(p).all():
+                return f"non-finite parameter {name}"
+        return None
 
 
 def read_run_config(run_dir: Path) -> RunConfig:
     """The validated config of the run in ``run_dir``; ConfigError (one line) for a missing or unreadable one."""
     cfg_path = run_dir / "config.json"
+    why = plain_file_problem(cfg_path, run_dir)
+    if why is not None:
+        raise ConfigError(f"{cfg_path} is {why}, not a run config; refused")
     if not cfg_path.is_file():
         raise ConfigError(f"{run_dir} is not a run directory (no config.json)")
     try:
-        cfg = from_dict(json.loads(cfg_path.read_bytes().decode("utf-8")))
+        cfg = from_dict(json.loads(read_plain_file(cfg_path, run_dir).decode("utf-8")))
+    except NotPlainFile as e:
+        raise ConfigError(f"{cfg_path} is {e}, not a run config; refused") from None
     except ConfigError as e:
         raise ConfigError(f"{cfg_path} is not a valid run config ({e})") from e
     except (ValueError, TypeError, KeyError, AttributeError, RecursionError) as e:  # JSON, encoding, shape
@@ -144,12 +165,13 @@ def load_run_state(
     run_dir = Path(run_dir)
     cfg = read_run_config(run_dir)
     ckpt_path = run_dir / "checkpoints" / f"{checkpoint}.pt"
-    if not ckpt_path.is_file():
+    if not ckpt_path.exists() and not ckpt_path.is_symlink():
         raise ConfigError(f"no checkpoint {ckpt_path}")
     dev = resolve_device(device) if isinstance(device, str) else device
-    state = read_checkpoint(ckpt_path, map_location=dev)
+    state = read_checkpoint(ckpt_path, map_location=dev, within=run_dir)  # a FIFO or a device is refused
     family = make_family(cfg.env.family, **cfg.env.params)
     agent = get_algorithm(cfg.algo).agent.build(family.obs_dim, family.action_dim, cfg.agent, dev)
+    check_state(state, _reference(cfg, family, agent), ckpt_path, *_limits(cfg), optimizer_shapes(agent))
     try:
         agent.load_weights(state["agent"])
         split = TaskSplit(np.asarray(state["split"]["train"]), np.asarray(state["split"]["test"]))
@@ -157,6 +179,23 @@ def load_run_state(
         raise CheckpointError(f"checkpoint {ckpt_path} does not fit the run's config ({type(e).__name__}: {e})") from e
     agent.eval()
     return Run(run_dir, cfg, family, agent, split), state
+
+
+def _reference(cfg: RunConfig, family: TaskFamily, agent: Agent) -> dict[str, Any]:
+    """The parts of a fresh run's state that a checkpoint loaded for evaluation is checked against."""
+    split = family.sample_tasks(np.random.default_rng(0), cfg.env.n_train_tasks, cfg.env.n_test_tasks)
+    return {"agent": agent.full_state(), "split": {"train": split.train, "test": split.test}}
+
+
+def _limits(cfg: RunConfig) -> tuple[int, int]:
+    return cfg.collect.num_iterations, cfg.collect.num_train_steps_per_itr
+
+
+def optimizer_shapes(agent: Agent) -> dict[str, list[tuple[int, ...]]]:
+    """For each optimizer of ``agent``, the shape of each parameter in its ``state_dict`` numbering."""
+    return {
+        n: [tuple(p.shape) for g in getattr(agent, n).param_groups for p in g["params"]] for n in agent.optimizer_names
+    }
 
 
 class Adapter:

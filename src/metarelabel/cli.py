@@ -254,7 +254,7 @@ def cmd_eval(args: argparse.Namespace) -> int:
     from metarelabel.evaluate import summarize
     from metarelabel.io import atomic_write_json
     from metarelabel.rundir import EnvironmentFault
-    from metarelabel.train import eval_json, format_eval_table
+    from metarelabel.train import NonFiniteError, eval_json, format_eval_table
 
     try:
         for name in ("num_evals", "steps_per_eval", "exp_traj"):
@@ -278,13 +278,16 @@ def cmd_eval(args: argparse.Namespace) -> int:
         return _fail(str(e))
     except EnvironmentFault as e:
         return _fail(str(e), 3)
-    results = run.evaluate(
-        num_evals=protocol.num_evals,
-        seed=args.seed,
-        num_steps_per_eval=protocol.num_steps_per_eval,
-        num_exp_traj_eval=protocol.num_exp_traj_eval,
-        deterministic=protocol.deterministic,
-    )
+    try:
+        results = run.evaluate(
+            num_evals=protocol.num_evals,
+            seed=args.seed,
+            num_steps_per_eval=protocol.num_steps_per_eval,
+            num_exp_traj_eval=protocol.num_exp_traj_eval,
+            deterministic=protocol.deterministic,
+        )
+    except NonFiniteError as e:  # NaN weights or a diverged agent: the NaN guard's line, status 1 as in train
+        return _fail(str(e), 1)
     summary = summarize(results)
     print(f"Evaluation of {args.run} ({run.config.reward.eval} return):")
     print(format_eval_table(results))

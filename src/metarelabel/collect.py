@@ -1,7 +1,9 @@
 """Vectorised data collection: ``n`` episodes, each under its own task, one policy forward per step for all.
 
 Nothing here writes to a buffer: :func:`rollout` returns :class:`~metarelabel.data.Episodes` and the caller decides
-where they go.
+where they go. A non-finite action (a diverged agent), observation or reward stops the rollout with
+:class:`NonFiniteError` before it reaches the environment or a buffer: one ``isfinite`` over each step's batched
+arrays, the cheapest place that sees every value collection and evaluation produce.
 """
 
 from __future__ import annotations
@@ -14,6 +16,25 @@ import torch
 from metarelabel.agents.base import Agent
 from metarelabel.data.types import Episodes
 from metarelabel.envs.base import BatchedEnv
+
+
+class NonFiniteError(RuntimeError):
+    """A loss, a parameter, an action, an observation or a reward became NaN or infinite (the NaN guard)."""
+
+
+class NonFiniteRollout(NonFiniteError):
+    """A rollout met a non-finite value; ``what`` names it (``action``, ``observation``, ``reward dense``). The
+    trainer turns it into the NaN guard's message with the iteration and the diagnostic checkpoint."""
+
+    def __init__(self, what: str, step: int) -> None:
+        self.what, self.step = what, step
+        super().__init__(f"non-finite {what} at step {step} of an episode (the agent or the environment diverged)")
+
+
+def _check_finite(x: np.ndarray, alive: np.ndarray, what: str, step: int) -> None:
+    """NonFiniteRollout if a slot still playing has a non-finite value in ``x`` ``[n, ...]``."""
+    if not np.isfinite(x).all() and not np.isfinite(x[alive]).all():  # the fancy index only on the slow path
+        raise NonFiniteRollout(what, step)
 
 
 @dataclass
@@ -49,9 +70,14 @@ def rollout(
 
     Returns:
         The ``n`` episodes, padded to ``horizon`` (``valid`` marks steps before an early termination).
+
+    Raises:
+        NonFiniteRollout: an action, next observation or reward of a slot still playing is NaN or infinite
+            (checked at every step, before the action reaches the environment).
     """
     n = env.n
     obs = env.reset(tasks, rng.env)
+    _check_finite(obs, np.ones(n, bool), "observation", 0)
     obs_buf = np.zeros((n, horizon, obs.shape[-1]), np.float32)
     next_buf = np.zeros_like(obs_buf)
     act_buf = np.zeros((n, horizon, agent.action_dim), np.float32)
@@ -67,13 +93,16 @@ def rollout(
     for t in range(horizon):
         out = agent.act(torch.from_numpy(obs).to(device), z, deterministic, rng.torch)
         a_np = out.action.cpu().numpy()
+        _check_finite(a_np, alive, "action", t)
         res = env.step(a_np)
+        _check_finite(res.next_obs, alive, "observation", t)
         obs_buf[:, t] = obs
         act_buf[:, t] = a_np
         pre_buf[:, t] = out.pre_tanh.cpu().numpy()
         lp_buf[:, t] = out.log_prob.cpu().numpy()
         next_buf[:, t] = res.next_obs
         for kind, r in res.rewards.items():
+            _check_finite(np.asarray(r), alive, f"reward {kind}", t)
             if kind not in rew_buf:
                 rew_buf[kind] = np.zeros((n, horizon), np.float32)
             rew_buf[kind][:, t] = r

@@ -5,13 +5,95 @@ write, exhausted memory). Used by :func:`metarelabel.train.train`; see ``docs/re
 from __future__ import annotations
 
 import os
+import stat
 from dataclasses import dataclass
 from pathlib import Path
 
 from metarelabel.config.schema import ConfigError
-from metarelabel.runlock import LOCK_FILE, RunLock
+from metarelabel.runlock import LOCK_FILE, RunLock, file_kind
 
-__all__ = ["EnvironmentFault", "RunGuard", "check_progress", "check_run_dir", "fault_message", "has_run_files"]
+__all__ = [
+    "RUN_DIRS",
+    "RUN_FILES",
+    "EnvironmentFault",
+    "NotPlainFile",
+    "RunGuard",
+    "check_progress",
+    "check_run_dir",
+    "check_run_files",
+    "fault_message",
+    "has_run_files",
+    "plain_file_problem",
+    "progress_rows",
+    "read_plain_file",
+]
+
+RUN_FILES = ("config.json", "meta.json", "tasks.npz", "progress.csv", "eval.json", "checkpoints/last.pt")
+"""The files of a run directory that a resume reads or rewrites in place: each must be a regular file."""
+RUN_DIRS = ("checkpoints", "tb")
+"""The directories of a run that a resume writes into."""
+
+
+class NotPlainFile(ValueError):
+    """A path where a run expects a regular file is something else (its message says what); callers re-raise it
+    as their own one-line error."""
+
+
+def plain_file_problem(path: Path, within: Path | None = None, directory: bool = False) -> str | None:
+    """Why ``path`` cannot be used as a regular file (``directory``: as a directory), or None (also when absent).
+
+    Refused: a FIFO, a device, a socket, a directory (a file, for ``directory``), a dangling symlink and, with
+    ``within``, a symlink that leads out of ``within``. Only ``lstat`` and ``stat`` are called: nothing is opened,
+    so a FIFO cannot block.
+    """
+    try:
+        st = os.lstat(path)
+    except FileNotFoundError:
+        return None
+    except OSError as e:
+        return f"cannot be examined ({e.strerror or e})"
+    want = stat.S_ISDIR if directory else stat.S_ISREG
+    if stat.S_ISLNK(st.st_mode):
+        try:
+            target = path.resolve(strict=True)
+            st = os.stat(path)
+        except (OSError, RuntimeError):
+            return "a dangling or looping symlink"
+        if within is not None and not target.is_relative_to(Path(within).resolve()):
+            return f"a symlink out of the run directory (to {target})"
+    if not want(st.st_mode):
+        return "a regular file, not a directory" if directory and stat.S_ISREG(st.st_mode) else file_kind(st.st_mode)
+    return None
+
+
+def read_plain_file(path: Path, within: Path | None = None) -> bytes:
+    """The bytes of the regular file ``path``; NotPlainFile (saying what it is) for anything else.
+
+    The name is checked with :func:`plain_file_problem`, then opened non-blocking and checked again with ``fstat``
+    (what was opened, even if the name changed meanwhile), so a FIFO or a device is never read from.
+    """
+    why = plain_file_problem(path, within)
+    if why is not None:
+        raise NotPlainFile(why)
+    fd = os.open(path, os.O_RDONLY | getattr(os, "O_NONBLOCK", 0) | getattr(os, "O_CLOEXEC", 0))
+    try:
+        mode = os.fstat(fd).st_mode
+        if not stat.S_ISREG(mode):
+            raise NotPlainFile(file_kind(mode))
+        with os.fdopen(fd, "rb", closefd=False) as f:
+            return f.read()
+    finally:
+        os.close(fd)
+
+
+def check_run_files(run_dir: Path) -> None:
+    """ConfigError (one line, nothing read or written) if a file or directory of the run that a resume reads or
+    writes in place is a FIFO, a device, the wrong kind, or a symlink out of ``run_dir``."""
+    for names, directory in ((RUN_FILES, False), (RUN_DIRS, True)):
+        for name in names:
+            why = plain_file_problem(run_dir / name, run_dir, directory)
+            if why is not None:
+                raise ConfigError(f"cannot resume {run_dir}: {name} is {why}; refused")
 
 
 class EnvironmentFault(RuntimeError):
@@ -68,14 +150,29 @@ def check_run_dir(run_dir: Path | str) -> Path:
     return path
 
 
+def progress_rows(run_dir: Path) -> int:
+    """Complete data rows of ``run_dir/progress.csv`` (0 when it is absent or not a regular file)."""
+    path = run_dir / "progress.csv"
+    try:
+        return max(read_plain_file(path, run_dir).count(b"\n") - 1, 0) if path.exists() else 0
+    except (NotPlainFile, OSError):
+        return 0
+
+
 def check_progress(run_dir: Path, n_rows: int) -> None:
     """Refuse (ConfigError, before anything is rewritten) a ``progress.csv`` the checkpoint cannot continue."""
     path = run_dir / "progress.csv"
+    why = plain_file_problem(path, run_dir)
+    if why is not None:
+        raise ConfigError(f"cannot resume {run_dir}: progress.csv is {why}; refused")
     if not path.is_file():
         if n_rows:
             raise ConfigError(f"cannot resume {run_dir}: progress.csv is missing, the checkpoint expects {n_rows} rows")
         return
-    data = path.read_bytes()
+    try:
+        data = read_plain_file(path, run_dir)
+    except NotPlainFile as e:
+        raise ConfigError(f"cannot resume {run_dir}: progress.csv is {e}; refused") from None
     try:
         data.decode("utf-8")
     except UnicodeDecodeError as e:

@@ -20,16 +20,22 @@ import time
 from collections.abc import Callable, Iterator, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any
+from typing import Any, NoReturn
 
 import numpy as np
 import torch
 
 from metarelabel.agents.base import Agent, Belief
 from metarelabel.algorithms import get_algorithm
-from metarelabel.api import read_run_config
-from metarelabel.checkpoint import CHECKPOINT_FORMAT, CheckpointError, read_checkpoint, write_checkpoint
-from metarelabel.collect import RolloutRng, rollout
+from metarelabel.api import optimizer_shapes, read_run_config
+from metarelabel.checkpoint import (
+    CHECKPOINT_FORMAT,
+    CheckpointError,
+    check_state,
+    read_checkpoint,
+    write_checkpoint,
+)
+from metarelabel.collect import NonFiniteError, NonFiniteRollout, RolloutRng, rollout
 from metarelabel.config.schema import ConfigError, RunConfig, to_dict
 from metarelabel.config.validate import validate
 from metarelabel.data.replay import TaskReplay
@@ -46,9 +52,11 @@ from metarelabel.rundir import (
     RunGuard,
     check_progress,
     check_run_dir,
+    check_run_files,
     fault_message,
     has_run_files,
     out_of_memory,
+    progress_rows,
 )
 from metarelabel.runlock import RunLock
 from metarelabel.utils import RunRngs, resolve_device
@@ -353,12 +361,33 @@ class Trainer:
             "enc_buffer": self.enc_buffer.state_dict() if include_buffers else None,
         }
 
-    def restore(self, state: dict[str, Any]) -> None:
-        """Load a :meth:`state` (of the same config) into this freshly created trainer."""
+    def restore(self, state: dict[str, Any], path: Path | str = "checkpoint") -> None:
+        """Load a :meth:`state` (of the same config) into this freshly created trainer.
+
+        The state is checked against this trainer's own (:func:`~metarelabel.checkpoint.check_state`: keys, types,
+        shapes, counter ranges) before anything is restored.
+
+        Raises:
+            CheckpointError: one line naming ``path`` and what does not fit.
+        """
+        c = self.cfg.collect
+        check_state(
+            state, self.state(), path, c.num_iterations, c.num_train_steps_per_itr, optimizer_shapes(self.agent)
+        )
         if state["rl_buffer"] is None:
             raise CheckpointError(
-                "checkpoint has no replay buffers (checkpoint_buffers=false); it cannot be resumed exactly"
+                f"checkpoint {path} has no replay buffers (checkpoint_buffers=false); it cannot be resumed exactly"
             )
+        try:
+            self._restore(state)
+        except (KeyError, TypeError, ValueError, IndexError, AttributeError, RuntimeError) as e:
+            if out_of_memory(e):
+                raise
+            first = str(e).strip().splitlines()[0] if str(e).strip() else ""
+            what = f"{type(e).__name__}: {first}"
+            raise CheckpointError(f"checkpoint {path} does not fit its run ({what}); refused") from e
+
+    def _restore(self, state: dict[str, Any]) -> None:
         for k in ("iteration", "phase", "train_done", "env_steps", "grad_steps", "log_rows"):
             setattr(self, k, state[k])
         self.loss_sums = dict(state["loss_sums"])
@@ -376,10 +405,6 @@ class Trainer:
         self.enc_buffer.load_state_dict(state["enc_buffer"])
 
 
-class NonFiniteError(RuntimeError):
-    """A loss or a parameter became NaN or infinite."""
-
-
 class TrainingInterrupted(RuntimeError):
     """SIGINT or SIGTERM arrived; a checkpoint was written and the run can be resumed."""
 
@@ -394,9 +419,9 @@ class TrainingInterrupted(RuntimeError):
 
 
 def load_checkpoint(path: Path, cfg: RunConfig) -> dict[str, Any]:
-    """Read and check a checkpoint: intact (checksum), safe to load, current format, made with ``cfg``. Raises
-    CheckpointError."""
-    state = read_checkpoint(path)
+    """Read and check a checkpoint: a regular file in its run directory, intact (checksum), safe to load, current
+    format, made with ``cfg`` (its structure is checked by :meth:`Trainer.restore`). Raises CheckpointError."""
+    state = read_checkpoint(path, within=path.parent.parent)
     if state.get("config_hash") != config_hash(cfg):
         raise CheckpointError(f"checkpoint {path} was made with another config than {path.parent.parent}/config.json")
     return state
@@ -549,9 +574,10 @@ def _faults(guards: Sequence[RunGuard]) -> Iterator[None]:
 
 def _prepare(
     cfg: RunConfig | None, run_dir: Path | str | None, overwrite: bool, resume: bool, guard: RunGuard
-) -> tuple[RunConfig, Path, dict[str, Any] | None]:
-    """Check a run's input before any work: its config, run directory and (to resume) checkpoint."""
-    state = None
+) -> tuple[RunConfig, Path, Trainer | None]:
+    """Check a run's input before any work: its config, run directory and (to resume) checkpoint, restored into
+    the trainer returned (None: a fresh start, or a resume of a run that never checkpointed)."""
+    trainer = None
     if resume:
         if run_dir is None:
             raise ConfigError("resume needs the run directory")
@@ -561,13 +587,21 @@ def _prepare(
             raise ConfigError(f"cannot resume {run_dir}: no config.json (not a run directory)")
         guard.lock = RunLock.acquire(run_dir)
         guard.run_dir = run_dir
+        check_run_files(run_dir)  # no FIFO, device or symlink out of the directory is read or written through
         saved = read_run_config(run_dir)
         if cfg is not None and cfg != saved:
             raise ConfigError(f"cannot resume {run_dir} with a different config (drop the overrides)")
         cfg = saved
         ckpt = run_dir / "checkpoints" / "last.pt"
-        state = load_checkpoint(ckpt, cfg) if ckpt.exists() else None
-        check_progress(run_dir, state["log_rows"] if state is not None else 0)
+        if ckpt.exists():
+            trainer = Trainer.create(cfg, validated=True)
+            trainer.restore(load_checkpoint(ckpt, cfg), ckpt)  # checked whole before anything is restored
+        elif rows := progress_rows(run_dir):  # a run that logged rows has checkpointed: last.pt was lost
+            raise ConfigError(
+                f"cannot resume {run_dir}: checkpoints/last.pt is missing but progress.csv has {rows} rows; "
+                "restore the checkpoint, or start over in a new --run-dir (or with --overwrite)"
+            )
+        check_progress(run_dir, trainer.log_rows if trainer is not None else 0)
     else:
         if cfg is None:
             raise ConfigError("train() needs a config")
@@ -575,7 +609,7 @@ def _prepare(
         run_dir = check_run_dir(run_dir) if run_dir is not None else default_run_dir(cfg)
         if run_dir.exists() and has_run_files(run_dir) and not overwrite:
             raise _exists(run_dir)
-    return cfg, run_dir, state
+    return cfg, run_dir, trainer
 
 
 def _exists(run_dir: Path) -> FileExistsError:
@@ -591,7 +625,7 @@ class _RunLoop:
         self,
         cfg: RunConfig,
         run_dir: Path,
-        state: dict[str, Any] | None,
+        trainer: Trainer | None,
         overwrite: bool,
         resume: bool,
         on_iteration: Callable[[int, dict[str, float]], None] | None,
@@ -600,9 +634,7 @@ class _RunLoop:
         bar: bool = True,
     ) -> None:
         self.cfg, self.run_dir, self.resume, self.on_iteration, self.quiet = cfg, run_dir, resume, on_iteration, quiet
-        tr = self.tr = Trainer.create(cfg, validated=True)
-        if state is not None:
-            tr.restore(state)
+        tr = self.tr = trainer if trainer is not None else Trainer.create(cfg, validated=True)
         if not resume:
             run_dir.mkdir(parents=True, exist_ok=True)
             guard.lock = RunLock.acquire(run_dir)
@@ -661,7 +693,10 @@ class _RunLoop:
         tr = self.tr
         if tr.phase == "collect":
             t0 = time.perf_counter()
-            tr.collect_iteration()
+            try:
+                tr.collect_iteration()
+            except NonFiniteRollout as e:
+                self.stop_non_finite(f"{e.what} in collection")
             tr.iter_times["collect"] = time.perf_counter() - t0
             tr.iter_times["train"] = 0.0
             tr.phase, tr.train_done, tr.loss_sums, tr.diag_sums = "train", 0, {}, {}
@@ -672,20 +707,30 @@ class _RunLoop:
         self.tr.train_step()
         self.tr.iter_times["train"] += time.perf_counter() - t0
 
+    def stop_non_finite(self, bad: str) -> NoReturn:
+        """The NaN guard: write the run's state to ``diagnostic_it<N>.pt`` beside the untouched ``last.pt`` and
+        raise NonFiniteError naming ``bad`` (a loss, a parameter, or an action, observation or reward of a
+        rollout)."""
+        it = self.tr.iteration
+        diag = self.run_dir / "checkpoints" / f"diagnostic_it{it}.pt"
+        self.checkpoint(diag)
+        ckpt = self.ckpt_path
+        good = f"last good checkpoint {ckpt}" if ckpt.is_file() else "no checkpoint written before"
+        raise NonFiniteError(f"non-finite {bad} at iteration {it}; {good}, diagnostic {diag}")
+
     def end_iteration(self) -> None:
         """The iteration's non-finite check, evaluation, log row, checkpoint and progress bar."""
         tr, cfg, n_it, it = self.tr, self.cfg, self.n_it, self.tr.iteration
         bad = tr.non_finite()
         if bad is not None:
-            diag = self.run_dir / "checkpoints" / f"diagnostic_it{it}.pt"
-            self.checkpoint(diag)
-            ckpt = self.ckpt_path
-            good = f"last good checkpoint {ckpt}" if ckpt.is_file() else "no checkpoint written before"
-            raise NonFiniteError(f"non-finite {bad} at iteration {it}; {good}, diagnostic {diag}")
+            self.stop_non_finite(bad)
         # -- evaluate
         t0 = time.perf_counter()
         if it % cfg.eval.every == 0 or it == n_it - 1:
-            eval_row, self.results = tr.evaluate()
+            try:
+                eval_row, self.results = tr.evaluate()
+            except NonFiniteRollout as e:
+                self.stop_non_finite(f"{e.what} in evaluation")
             tr.last_eval, tr.last_results = eval_row, self.results
         else:
             eval_row = _eval_keys_nan(tr.last_eval)
@@ -754,9 +799,9 @@ def _train(
     quiet: bool,
     guard: RunGuard,
 ) -> TrainResult:
-    cfg, run_dir, state = _prepare(cfg, run_dir, overwrite, resume, guard)
+    cfg, run_dir, trainer = _prepare(cfg, run_dir, overwrite, resume, guard)
     torch.set_num_threads(cfg.num_threads)
-    loop = _RunLoop(cfg, run_dir, state, overwrite, resume, on_iteration, quiet, guard)
+    loop = _RunLoop(cfg, run_dir, trainer, overwrite, resume, on_iteration, quiet, guard)
     with contextlib.ExitStack() as stack, _StopRequest() as stop:
         loop.open_logger(stack)
 
@@ -851,20 +896,20 @@ def train_seeds(
                     g.lock = None
             if why is not None and len(dirs) > 1 and not quiet:
                 print(f"training the {len(dirs)} runs one after the other: {why}")
-            return [
-                train(None if resume else c, d, overwrite=overwrite, resume=resume, quiet=quiet) for c, d, _ in prepared
-            ]
+            runs = [(c, d) for c, d, _ in prepared]
+            del prepared  # each run is prepared (and its checkpoint restored) again by train()
+            return [train(None if resume else c, d, overwrite=overwrite, resume=resume, quiet=quiet) for c, d in runs]
         return _train_batched(prepared, overwrite, resume, quiet, guards)
 
 
-def _progress_point(state: dict[str, Any] | None) -> tuple[int, str, int]:
-    if state is None:
+def _progress_point(tr: Trainer | None) -> tuple[int, str, int]:
+    if tr is None:
         return (0, "collect", 0)
-    return (int(state["iteration"]), str(state["phase"]), int(state["train_done"]))
+    return (tr.iteration, tr.phase, tr.train_done)
 
 
 def _train_batched(
-    prepared: list[tuple[RunConfig, Path, dict[str, Any] | None]],
+    prepared: list[tuple[RunConfig, Path, Trainer | None]],
     overwrite: bool,
     resume: bool,
     quiet: bool,

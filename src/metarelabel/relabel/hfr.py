@@ -63,6 +63,12 @@ def value_agent(ctx: StrategyContext) -> ValueAgent:
     return cast(ValueAgent, agent)
 
 
+MAX_UTILITY_BATCH = 65_536
+"""Most start states or transitions per task in one utility evaluation (``utility_batch_size``)."""
+MAX_LOG_Z_SAMPLES = 4_096
+"""Most latent samples per task in the estimate of ``log Z`` (``log_z_samples``)."""
+
+
 @dataclass(frozen=True)
 class HFRConfig(CollectionRelabelConfig):
     """HFR: relabel probability, utility, assignment and the partition estimate."""
@@ -78,9 +84,12 @@ class HFRConfig(CollectionRelabelConfig):
 
     def check(self) -> None:
         super().check()
-        for name in ("utility_batch_size", "log_z_samples"):
-            if getattr(self, name) < 1:
-                raise ConfigError(f"{name}: must be >= 1, got {getattr(self, name)!r}")
+        for name, most in (("utility_batch_size", MAX_UTILITY_BATCH), ("log_z_samples", MAX_LOG_Z_SAMPLES)):
+            v = getattr(self, name)
+            if v < 1:
+                raise ConfigError(f"{name}: must be >= 1, got {v!r}")
+            if v > most:  # each task's batch (or samples) is gathered at once, for every candidate task
+                raise ConfigError(f"{name}: at most {most} (one array per candidate task holds that many), got {v!r}")
 
 
 # --------------------------------------------------------------------------------------------- pure pieces

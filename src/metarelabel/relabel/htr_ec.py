@@ -36,6 +36,12 @@ from metarelabel.relabel.base import (
     standard_batches,
 )
 
+MAX_EC_CELLS = 65_536
+"""Most hindsight buffers: the cell table ``[ec_max_cells, task_dim]`` and the pool's slot map are allocated when
+the strategy is built."""
+MAX_EXPLORATION_RATIO = 100.0
+"""Most episodes copied into a cell per collected episode that reaches it (``np.repeat`` makes that many copies)."""
+
 
 @dataclass(frozen=True)
 class ECConfig(RelabelProbabilityConfig):
@@ -57,7 +63,18 @@ class ECConfig(RelabelProbabilityConfig):
         for name in ("ec_max_cells", "ec_buffer_size"):
             if getattr(self, name) < 1:
                 raise ConfigError(f"{name}: must be > 0, got {getattr(self, name)!r}")
+        if self.ec_max_cells > MAX_EC_CELLS:  # the cell table and the pool's slot map are allocated up front
+            raise ConfigError(
+                f"ec_max_cells: at most {MAX_EC_CELLS} hindsight buffers (their tables are allocated at the start), "
+                f"got {self.ec_max_cells!r}"
+            )
         non_negative("ec_exploration_ratio", self.ec_exploration_ratio)
+        if self.ec_exploration_ratio > MAX_EXPLORATION_RATIO:  # episodes copied per collected episode
+            raise ConfigError(
+                f"ec_exploration_ratio: at most {MAX_EXPLORATION_RATIO:g} episodes copied per episode that reaches a "
+                f"cell (each copy is a whole episode; a larger ratio only repeats them), got "
+                f"{self.ec_exploration_ratio!r}"
+            )
 
 
 class EpisodeClustering(Relabeler):
