@@ -278,3 +278,41 @@ def test_config_json_of_the_flat_relabel_format_still_loads():
         "only_unrewarded": False,
     }
     assert from_dict(old) == new
+
+
+def test_help_config_shows_each_keys_value_in_the_config_the_command_line_builds(capsys):
+    assert main(["train", "--help-config", "--family", "cheetah-vel", "--algo", "mier", "agent.net_size=77"]) == 0
+    lines = capsys.readouterr().out.splitlines()
+    assert lines[0].startswith("# value: the mier config on cheetah-vel, preset fast")
+    rows = {}
+    for line in lines[2:]:
+        key, tp, value = line.split()[:3]
+        rows.setdefault(key, []).append((tp, value, line))
+    assert [v for _, v, _ in rows["agent.net_size"] if v != "-"] == ["77"]  # only MIER's row has a value
+    assert any("[mier]" in line for _, v, line in rows["agent.net_size"] if v == "77")
+    assert rows["collect.num_iterations"][0][:2] == ("int", "80")  # cheetah-vel's fast preset
+    assert rows["relabel.k"][0][1] == "-"  # an HTR setting, not MIER's
+    assert all(not tp.startswith("<class") for r in rows.values() for tp, _, _ in r)
+    assert main(["train", "--help-config"]) == 0  # without --family/--algo: the main job
+    main_rows = {ln.split()[0]: ln.split()[2] for ln in capsys.readouterr().out.splitlines()[2:]}
+    got = (main_rows["algo"], main_rows["env.family"], main_rows["relabel.k"])
+    assert got == ("'htr-ec'", "'point-robot-far'", "0.3")
+
+
+def test_help_config_of_a_bad_command_line_is_one_line(capsys):
+    assert main(["train", "--help-config", "--family", "nope"]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and err[0].startswith("metarelabel: error: unknown family 'nope'")
+
+
+def test_a_closed_stdout_ends_the_command_quietly():
+    import subprocess
+    import sys
+
+    cmd = [sys.executable, "-c", "import sys; from metarelabel.cli import main; sys.exit(main())", "train"]
+    cmd.append("--help-config")
+    proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.PIPE)
+    assert proc.stdout is not None
+    proc.stdout.close()  # the reader is gone before the first line (as `| head -0`): every write fails with EPIPE
+    _, err = proc.communicate(timeout=120)
+    assert proc.returncode == 141 and b"Traceback" not in err, err.decode()

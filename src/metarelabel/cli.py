@@ -99,11 +99,40 @@ def parse_seeds(spec: str) -> list[int]:
     return seeds
 
 
+def _help_config(args: argparse.Namespace) -> int:
+    """``train --help-config``: every key, its type, its value in the config this command line builds (the main
+    job's without --family/--algo/--config), and its meaning."""
+    from dataclasses import asdict
+
+    from metarelabel.algorithms import get_algorithm
+    from metarelabel.config import flatten_dict
+
+    try:
+        cfg = _build_config(args)
+    except ConfigError as e:
+        return _fail(str(e))
+    values = flatten_dict(asdict(cfg))
+    algo = get_algorithm(cfg.algo).name
+    print(
+        f"# value: the {cfg.algo} config on {cfg.env.family}, preset {cfg.preset} (other --family, --preset, --algo or"
+        " key=value arguments show theirs); '-' marks a key of another algorithm"
+    )
+    print(f"{'key':<42} {'type':<22} {'value':<24} meaning")
+    for key, tp, doc in help_rows():
+        owners = doc[1 : doc.index("]")].split(", ") if doc.startswith("[") and "]" in doc else None
+        mine = key in values and (owners is None or algo in owners)  # a row of the chosen algorithm's setting
+        value = _short(repr(values[key])) if mine else "-"
+        print(f"{key:<42} {tp:<22} {value:<24} {doc}")
+    return 0
+
+
+def _short(text: str, width: int = 24) -> str:
+    return text if len(text) <= width else text[: width - 3] + "..."
+
+
 def cmd_train(args: argparse.Namespace) -> int:
     if args.help_config:
-        for key, tp, doc in help_rows():
-            print(f"{key:<42} {tp:<22} {doc}")
-        return 0
+        return _help_config(args)
     from metarelabel.config.validate import validate
     from metarelabel.train import (
         CheckpointError,
@@ -462,7 +491,9 @@ def build_parser() -> argparse.ArgumentParser:
         default=None,
         help="task family (metarelabel list; default point-robot-far without --algo, else point-robot)",
     )
-    t.add_argument("--preset", default="fast", help="preset: paper or fast")
+    t.add_argument(
+        "--preset", default="fast", help="preset of the family (default fast; metarelabel list names each family's)"
+    )
     t.add_argument("--algo", default=None, help="algorithm (default: htr-ec, K=0.3, without --family; else pearl)")
     t.add_argument("--seed", type=int, default=None)
     t.add_argument(
@@ -585,6 +616,10 @@ def main(argv: list[str] | None = None) -> int:
     except KeyboardInterrupt:  # before the run's own handler is installed (start-up) or after it (final plot)
         print("metarelabel: interrupted", file=sys.stderr)
         return 130
+    except BrokenPipeError:  # the reader of stdout went away (`... | head`): stop quietly, as Unix tools do
+        devnull = os.open(os.devnull, os.O_WRONLY)
+        os.dup2(devnull, sys.stdout.fileno())  # the interpreter's final flush must not fail again
+        return 141
 
 
 if __name__ == "__main__":

@@ -208,6 +208,11 @@ def field_docs(cls: type) -> dict[str, str]:
     return docs
 
 
+def type_name(tp: Any) -> str:
+    """A field's type as it is written in the source: ``int``, ``tuple[int, ...]``, ``int | None``."""
+    return tp.__name__ if isinstance(tp, type) else str(tp).replace("typing.", "")
+
+
 def config_help(obj: Any, prefix: str = "") -> list[tuple[str, str, str]]:
     """``(dotted key, type, docstring)`` for every leaf field of a config instance or class."""
     cls = obj if isinstance(obj, type) else type(obj)
@@ -219,5 +224,5 @@ def config_help(obj: Any, prefix: str = "") -> list[tuple[str, str, str]]:
         if is_dataclass(sub):
             out += config_help(sub, prefix + f.name + ".")
         else:
-            out.append((prefix + f.name, str(hints[f.name]).replace("typing.", ""), docs.get(f.name, "")))
+            out.append((prefix + f.name, type_name(hints[f.name]), docs.get(f.name, "")))
     return out
