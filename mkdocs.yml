@@ -40,6 +40,7 @@ nav:
   - Results:
       - "Evidence: HTR on the point robot, 5 seeds": results/evidence-htr-point-robot.md
       - "Evidence: the oracle's budget probe": results/evidence-htr-oracle-budget.md
+      - "Evidence: DRaT against PEARL on Hopper-Params": results/evidence-drat-hopper.md
       - HTR on the point robot: results/htr-point-robot.md
       - HTR on the MuJoCo goal families: results/htr-mujoco.md
       - PEARL on HalfCheetah-Vel: results/cheetah-vel-pearl.md
