@@ -17,20 +17,13 @@ from metarelabel.collect import RolloutRng, rollout
 from metarelabel.data.replay import TaskReplay
 from metarelabel.envs.registry import make_family
 from metarelabel.models.mier_model import MierModel
+from tests.test_mier import one_thread  # noqa: F401  (autouse: one torch thread, as test_mier)
 
 CPU = torch.device("cpu")
 SMALL = ex.ExtrapolationConfig(adapt_steps=40, context_steps=4, model_steps=2, epochs=1, sac_steps_per_epoch=3,
                                relabel_interval=2, n_cross_tasks=2, rollout_batch_size=20, batch_size=20,
                                real_ratio=0.25)  # fmt: skip
 """Three SAC steps of ``sac_repeat`` (2) updates each, relabeling before steps 0 and 2."""
-
-
-@pytest.fixture(autouse=True)
-def one_thread():
-    before = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(before)
 
 
 def setup(joint: bool = True, **agent_kw):

@@ -23,6 +23,7 @@ from metarelabel.config.schema import ConfigError
 from metarelabel.runlock import RunLock
 from metarelabel.train import train
 from tests.test_config_cli import TINY, tiny_config, tiny_overrides
+from tests.test_hostile import copy_run, one_error_line
 
 WAIT_S = 60.0
 """How long a refusal may take before the test calls it a hang."""
@@ -34,17 +35,6 @@ def finished_run(tmp_path_factory) -> Path:
     run = tmp_path_factory.mktemp("finished") / "run"
     train(tiny_config(), run_dir=run, quiet=True)
     return run
-
-
-def copy_run(src: Path, dst: Path) -> Path:
-    shutil.copytree(src, dst, ignore=shutil.ignore_patterns("run.lock"))
-    return dst
-
-
-def one_error_line(err: str) -> str:
-    lines = err.strip().splitlines()
-    assert len(lines) == 1 and lines[0].startswith("metarelabel: error:") and "Traceback" not in err, err
-    return lines[0]
 
 
 def run_within(fn: Any, fifos: list[Path] = ()) -> Any:

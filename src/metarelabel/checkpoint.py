@@ -213,6 +213,16 @@ def _what(v: Any) -> str:
     return f"{type(v).__name__} {v!r}"[:80]
 
 
+def _same_keys(v: dict[str, Any], keys: Any, where: str) -> None:
+    """_Bad naming the first of ``keys`` that ``v`` lacks, else the first key of ``v`` not among them."""
+    missing = [k for k in keys if k not in v]
+    if missing:
+        raise _Bad(f"{where} has no {missing[0]!r}")
+    extra = [k for k in v if k not in keys]
+    if extra:
+        raise _Bad(f"{where} has an unexpected key {extra[0]!r}")
+
+
 def _like(v: Any, ref: Any, where: str, loose: bool = False) -> None:
     """``v`` has ``ref``'s structure: the same keys, container kinds, number kinds, and tensor/array shapes
     (``loose``: arrays and tensors of any size along their axes, lists of any length, anything where ``ref`` is
@@ -233,12 +243,7 @@ def _like(v: Any, ref: Any, where: str, loose: bool = False) -> None:
     elif isinstance(ref, dict):
         if not isinstance(v, dict):
             raise _Bad(f"{where} is {_what(v)}, expected a dict")
-        missing = [k for k in ref if k not in v]
-        if missing:
-            raise _Bad(f"{where} has no {missing[0]!r}")
-        extra = [k for k in v if k not in ref]
-        if extra:
-            raise _Bad(f"{where} has an unexpected key {extra[0]!r}")
+        _same_keys(v, ref, where)
         for k in ref:
             _like(v[k], ref[k], f"{where}.{k}", loose)
     elif isinstance(ref, list | tuple):
@@ -347,12 +352,7 @@ def _optimizer(v: Any, ref: dict[str, Any], shapes: list[tuple[int, ...]], where
 def _agent(v: Any, ref: dict[str, Any], optimizers: dict[str, list[tuple[int, ...]]]) -> None:
     if not isinstance(v, dict):
         raise _Bad(f"agent is {_what(v)}, expected a dict")
-    for k in ref:
-        if k not in v:
-            raise _Bad(f"agent has no {k!r}")
-    extra = [k for k in v if k not in ref]
-    if extra:
-        raise _Bad(f"agent has an unexpected key {extra[0]!r}")
+    _same_keys(v, ref, "agent")
     for k, r in ref.items():
         if k == "modules":
             _like(v[k], r, "agent.modules")
@@ -396,12 +396,7 @@ def _check(
     steps: int,
     optimizers: dict[str, list[tuple[int, ...]]],
 ) -> None:
-    missing = [k for k in _TOP if k not in state]
-    if missing:
-        raise _Bad(f"it has no {missing[0]!r}")
-    extra = [k for k in state if k not in _TOP]
-    if extra:
-        raise _Bad(f"it has an unexpected key {extra[0]!r}")
+    _same_keys(state, _TOP, "it")
     for k in ("config_hash", "phase"):
         if not isinstance(state[k], str):
             raise _Bad(f"{k} is {_what(state[k])}, expected a string")
