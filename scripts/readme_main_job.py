@@ -16,6 +16,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import os
 import re
 import shutil
 import subprocess
@@ -130,7 +131,7 @@ def run() -> None:
         OUT / "run.json",
         {
             "wall_s": round(wall, 1),
-            "cores": len(__import__("os").sched_getaffinity(0)),
+            "cores": len(os.sched_getaffinity(0)),
             "cpu": m["cpu_capabilities"].get("model", m["cpu"]),
             "torch": m["torch"],
             "reeval10": {

@@ -22,7 +22,14 @@ from pathlib import Path
 from typing import NoReturn
 
 from metarelabel.config.overrides import parse_override_args
-from metarelabel.config.presets import PRESETS, apply_overrides, from_dict, help_rows, make_config
+from metarelabel.config.presets import (
+    PRESETS,
+    apply_overrides,
+    from_dict,
+    help_rows_by_algorithm,
+    make_config,
+    owned_doc,
+)
 from metarelabel.config.schema import ConfigError, RunConfig
 
 
@@ -118,11 +125,10 @@ def _help_config(args: argparse.Namespace) -> int:
         " key=value arguments show theirs); '-' marks a key of another algorithm"
     )
     print(f"{'key':<42} {'type':<22} {'value':<24} meaning")
-    for key, tp, doc in help_rows():
-        owners = doc[1 : doc.index("]")].split(", ") if doc.startswith("[") and "]" in doc else None
-        mine = key in values and (owners is None or algo in owners)  # a row of the chosen algorithm's setting
+    for key, tp, doc, algos in help_rows_by_algorithm():
+        mine = key in values and (algos is None or algo in algos)  # a row of the chosen algorithm's setting
         value = _short(repr(values[key])) if mine else "-"
-        print(f"{key:<42} {tp:<22} {value:<24} {doc}")
+        print(f"{key:<42} {tp:<22} {value:<24} {owned_doc(doc, algos)}")
     return 0
 
 

@@ -164,20 +164,32 @@ def from_dict(d: Mapping[str, Any]) -> RunConfig:
     return cfg
 
 
-def help_rows() -> list[tuple[str, str, str]]:
-    """``(key, type, doc)`` of every config key; a key of an algorithm-specific section that not every algorithm
-    has names the algorithms that have it."""
+def help_rows_by_algorithm() -> list[tuple[str, str, str, tuple[str, ...] | None]]:
+    """``(key, type, doc, algorithms)`` of every config key: ``algorithms`` names the algorithms whose config has
+    the row's setting, None for a setting of every algorithm (an algorithm-specific section can hold one key
+    several times, with a type or meaning of each algorithm's)."""
     load_plugins()
     common = config_help(RunConfig)
-    rows: list[tuple[str, str, str]] = []
+    rows: list[tuple[str, str, str, tuple[str, ...] | None]] = []
     for f in fields(RunConfig):
         if f.name not in POLYMORPHIC_SECTIONS:
-            rows += [r for r in common if r[0] == f.name or r[0].startswith(f.name + ".")]
+            rows += [(*r, None) for r in common if r[0] == f.name or r[0].startswith(f.name + ".")]
             continue
         owners: dict[tuple[str, str, str], list[str]] = {}
         for a in ALGORITHMS.values():
             for row in config_help(_section_classes(a.name)[f.name], prefix=f"{f.name}."):
                 owners.setdefault(row, []).append(a.name)
-        for (key, tp, doc), algos in owners.items():
-            rows.append((key, tp, doc if len(algos) == len(ALGORITHMS) else f"[{', '.join(algos)}] {doc}"))
+        for row, algos in owners.items():
+            rows.append((*row, None if len(algos) == len(ALGORITHMS) else tuple(algos)))
     return rows
+
+
+def help_rows() -> list[tuple[str, str, str]]:
+    """``(key, type, doc)`` of every config key; a key of an algorithm-specific section that not every algorithm
+    has names the algorithms that have it."""
+    return [(key, tp, owned_doc(doc, algos)) for key, tp, doc, algos in help_rows_by_algorithm()]
+
+
+def owned_doc(doc: str, algorithms: tuple[str, ...] | None) -> str:
+    """``doc`` of a help row, prefixed with ``[the algorithms]`` that have the setting when not all do."""
+    return doc if algorithms is None else f"[{', '.join(algorithms)}] {doc}"
